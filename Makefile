@@ -1,0 +1,48 @@
+# safer-lit: every target builds .venv from environment.lock first, if needed.
+#   make repro   run every notebook at the default budget (small)
+#   make test    run the test suite (notebooks included, at the smoke budget)
+# Others: make notebooks | html | lock | bench | clean.  BUDGET=smoke|small|paper
+
+PYTHON ?= python3
+BUDGET ?= small
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-from-lock
+export MPLBACKEND ?= Agg
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+
+.PHONY: venv repro test notebooks html lock bench clean
+
+$(STAMP): environment.lock pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet -r environment.lock
+	$(BIN)/python -m pip install --quiet --no-deps -e .
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+repro: venv
+	$(BIN)/safer-lit notebooks run --budget $(BUDGET)
+
+test: venv
+	$(BIN)/python -m pytest
+
+# Write the .ipynb twins next to the py:percent sources (git-ignored).
+notebooks: venv
+	$(BIN)/jupytext --sync notebooks/[0-9][0-9]_*.py
+
+# HTML pages of the executed notebooks of a budget (run `make repro` first).
+html: venv
+	$(BIN)/jupyter nbconvert --to html --output-dir build/$(BUDGET)/html build/$(BUDGET)/*.ipynb
+
+# Re-resolve environment.lock from pyproject.toml with pip-tools' pip-compile.
+lock:
+	@test -x .venv-tools/bin/pip-compile || ($(PYTHON) -m venv .venv-tools && .venv-tools/bin/pip install --quiet pip-tools)
+	.venv-tools/bin/pip-compile --quiet --strip-extras --extra test --extra cluster \
+	    --no-emit-index-url --no-emit-find-links -o environment.lock pyproject.toml
+
+bench: venv
+	@for script in benchmarks/[a-z]*.py; do echo "== $$script"; $(BIN)/python $$script || exit 1; done
+
+clean:
+	rm -rf build .pytest_cache

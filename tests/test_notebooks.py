@@ -1,0 +1,80 @@
+"""Every notebook: its structure, and a real papermill run at the smoke budget."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from safer_lit.notebooks import discover, parameters_of, run_notebooks
+
+NOTEBOOKS = discover()
+
+
+def test_there_are_notebooks():
+    assert "01_cmdp" in NOTEBOOKS
+
+
+@pytest.mark.parametrize("name", sorted(NOTEBOOKS))
+def test_structure(name):
+    """One parameters cell of literals starting with BUDGET = "small"; a summary and exercises."""
+    path = NOTEBOOKS[name]
+    params = parameters_of(path)
+    assert params["BUDGET"] == "small"
+    text = path.read_text()
+    assert '# %% tags=["parameters"]\nBUDGET = "small"' in text
+    assert "from_parameters(" in text, "the notebook must validate its parameters"
+    assert "## Summary" in text and "## Exercises" in text
+    # notebooks import from safer_lit and never define functions of their own
+    assert "\ndef " not in text, "define functions in src/safer_lit, not in the notebook"
+
+
+@pytest.mark.notebooks
+@pytest.mark.parametrize("name", sorted(NOTEBOOKS))
+def test_runs_at_smoke_budget(name, tmp_path):
+    results = run_notebooks("smoke", only=[name], out=tmp_path, echo=lambda line: None)
+    assert len(results) == 1
+    result = results[0]
+    assert result.ok, f"{name} failed in cell {result.cell}: {result.error}"
+    executed = json.loads((tmp_path / f"{name}.ipynb").read_text())
+    injected = [c for c in executed["cells"]
+                if "injected-parameters" in c["metadata"].get("tags", [])]
+    assert injected and 'BUDGET = "smoke"' in "".join(injected[0]["source"])
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "safer_lit.cli", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_rejects_unknown_budget_at_once():
+    proc = _cli("notebooks", "run", "--budget", "tiny")
+    assert proc.returncode == 2
+    assert "tiny" in proc.stderr and "smoke" in proc.stderr and "paper" in proc.stderr
+
+
+def test_cli_rejects_unknown_notebook():
+    proc = _cli("notebooks", "run", "--budget", "smoke", "--only", "99_nope")
+    assert proc.returncode == 2
+    assert "99_nope" in proc.stderr and "01_cmdp" in proc.stderr
+
+
+def test_cli_rejects_parameter_of_wrong_type_before_kernel():
+    proc = _cli("notebooks", "run", "--budget", "smoke", "--only", "01_cmdp", "--param", "SEED=abc")
+    assert proc.returncode == 2
+    assert "SEED" in proc.stderr and "int" in proc.stderr
+    proc = _cli("notebooks", "run", "--budget", "smoke", "--only", "01_cmdp", "--param", "NOPE=1")
+    assert proc.returncode == 2 and "NOPE" in proc.stderr
+
+
+def test_failing_notebook_is_reported_with_cell(tmp_path):
+    nb_dir = tmp_path / "notebooks"
+    nb_dir.mkdir()
+    (nb_dir / "90_fails.py").write_text(
+        '# %% [markdown]\n# A notebook that fails\n\n'
+        '# %% tags=["parameters"]\nBUDGET = "small"\n\n'
+        '# %%\nraise RuntimeError("boom " + BUDGET)\n')
+    results = run_notebooks("smoke", out=tmp_path / "out", directory=nb_dir, echo=lambda s: None)
+    assert not results[0].ok
+    assert "RuntimeError" in results[0].error and "boom smoke" in results[0].error
+    assert results[0].cell is not None
