@@ -3,6 +3,7 @@
 #   make test    run the test suite (notebooks included, at the smoke budget)
 # Others: make notebooks | html | lock | bench | clean.  BUDGET=smoke|small|paper
 
+SHELL  := /bin/bash
 PYTHON ?= python3
 BUDGET ?= small
 VENV   := .venv
@@ -15,8 +16,10 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
 $(STAMP): environment.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet -r environment.lock
-	$(BIN)/python -m pip install --quiet --no-deps -e .
+	@echo "installing environment.lock into $(VENV) (first time: a few minutes)"
+	@# pip's config on some machines names local mirrors that may be empty; hide that noise.
+	@set -o pipefail; $(BIN)/python -m pip install --quiet -r environment.lock 2>&1 | { grep -v "is ignored: it is neither" || true; }
+	@set -o pipefail; $(BIN)/python -m pip install --quiet --no-deps -e . 2>&1 | { grep -v "is ignored: it is neither" || true; }
 	@touch $(STAMP)
 
 venv: $(STAMP)

@@ -42,11 +42,10 @@ SEED = 0
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
-
 from safer_lit import envs, plots, tabular
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import save_figure
+from safer_lit.progress import progress
 
 budget = from_parameters(BUDGET, SEED)
 plots.set_style()
@@ -104,7 +103,7 @@ for name in ("ball-circle", "drone-run"):
 
 # %%
 episodes = {}
-for name in tqdm(budget.tasks, desc="episodes"):
+for name in progress(budget.tasks, desc="episodes"):
     env = envs.make_env(name, seed=SEED)
     episodes[name] = [envs.rollout(env, seed=SEED + i, max_steps=budget.demo_max_steps)
                       for i in range(budget.demo_episodes)]
@@ -128,9 +127,10 @@ summary = pd.DataFrame([
 summary
 
 # %% [markdown]
-# A random policy is usually *safe* in the Run tasks (it barely moves) and collects little
-# reward; in the Circle tasks whether it pays cost depends on where the ball or car spawns.
-# Learning has to find the reward without leaving the safe region — and the robust agents of
+# What a random policy pays depends on the task: in the Circle tasks, mostly on whether the
+# robot spawns near the edge of the strip; in the Run tasks, on whether its random thrust
+# breaks the speed limit (the Drone's often does) or carries it across a boundary. Learning
+# has to find the reward without leaving the safe region — and the robust agents of
 # later notebooks must keep doing so when an adversary perturbs what they observe.
 #
 # **Determinism.** bullet-safety-gym ignores `reset(seed=...)` (it draws initial poses from
@@ -165,12 +165,21 @@ print("same seed, same 50 steps: OK")
 # %%
 toy = tabular.toy_cmdp()
 kappa = tabular.TOY_KAPPA
-print(tabular.toy_cmdp.__doc__.split("::")[1].split("*")[0])
-print(f"gamma = {toy.gamma}, kappa = {kappa}")
+names = tabular.TOY_STATES
+where_to = pd.DataFrame(
+    {action: [", ".join(f"{names[j]} ({toy.P[i, a, j]:.1f})" for j in np.flatnonzero(toy.P[i, a]))
+              for i in range(toy.n_states)]
+     for a, action in enumerate(tabular.TOY_ACTIONS)}, index=list(names))
+where_to["unsafe"] = toy.unsafe
+where_to["position X"] = [tuple(x) for x in toy.X]
+print(f"gamma = {toy.gamma}, kappa = {kappa}; reward 1 on entering goal, cost 1 on entering hazard")
+where_to
 
 # %% [markdown]
-# There are $2^4 = 16$ deterministic policies. We evaluate each exactly, solve the LP for
-# $\pi^*$ and label every policy.
+# Each cell lists the next states and their probabilities. There are $2^4 = 16$
+# deterministic policies. We evaluate each exactly, solve the LP for $\pi^*$ and label every
+# policy. Many share their values: the action at `goal` does not matter (both restart at
+# `start`), and a state the policy never reaches does not matter either.
 
 # %%
 det = tabular.deterministic_policies(toy)
@@ -276,8 +285,14 @@ print(save_figure(fig, "01_cmdp_threshold", budget.name))
 
 # %% [markdown]
 # The Q-value threshold is *smaller* than $\kappa_H$: a constant-rate cost of $\kappa_H/H$ per
-# step discounted over the episode sums to less than $\kappa_H$. At $\gamma=0.995$ and $H=100$
-# (Drone-Run) $\kappa \approx 3.9$; at $H = 300$ (Car-Circle) it is about 2.6.
+# step, discounted over the episode, sums to less than $\kappa_H$, and the more so the longer
+# the episode:
+
+# %%
+at_paper_gamma = conversion["kappa (gamma=0.995)"]
+assert (at_paper_gamma < conversion["kappa_H"]).all()
+print(", ".join(f"{task}: kappa = {k:.3f}" for task, k in at_paper_gamma.items()),
+      "(gamma = 0.995)")
 
 # %% [markdown]
 # ## Summary

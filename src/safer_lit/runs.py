@@ -1,0 +1,206 @@
+"""Run directories: config, progress log, checkpoints, resume, and seeding.
+
+Every training run, off-policy or on-policy, owns one folder::
+
+    runs/<budget>/<task>/<method>/seed<k>/
+        config.json     the full configuration (written once; a resume must match it)
+        progress.csv    one row per epoch (Spinning-Up style), appended as the run goes
+        checkpoint.pt   the latest state, written atomically every epoch
+        done.json       written last; its presence means the run finished
+
+Checkpoints hold only tensors, numbers, strings, lists and dicts, so they load
+with ``torch.load(..., weights_only=True)``. A run killed at any moment resumes
+from its last checkpoint; progress rows written after that checkpoint are
+dropped on resume, so the log never has duplicated or orphaned epochs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["seed_everything", "rng_state", "set_rng_state", "RunDir", "ConfigMismatch"]
+
+
+def seed_everything(seed: int) -> None:
+    """Seed ``random``, numpy's global RNG and torch (CPU). Envs are seeded separately."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int; got {seed!r}")
+    random.seed(int(seed))
+    np.random.seed(int(seed) % 2**32)
+    torch.manual_seed(int(seed))
+
+
+def rng_state() -> dict[str, Any]:
+    """The global RNG states of ``random``, numpy and torch, in a ``weights_only``-safe form."""
+    np_state = np.random.get_state()
+    return {
+        "python": _to_lists(random.getstate()),
+        "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "torch": torch.get_rng_state(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` captured."""
+    random.setstate(_to_tuples(state["python"]))
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"],
+                         n["has_gauss"], n["cached_gaussian"]))
+    torch.set_rng_state(state["torch"])
+
+
+def _to_lists(obj):
+    return [_to_lists(x) for x in obj] if isinstance(obj, (tuple, list)) else obj
+
+
+def _to_tuples(obj):
+    return tuple(_to_tuples(x) for x in obj) if isinstance(obj, list) else obj
+
+
+class ConfigMismatch(ValueError):
+    """A run directory already holds a run with a different configuration."""
+
+
+def _jsonable(config: dict[str, Any]) -> dict[str, Any]:
+    # Round-trip through JSON so a fresh config compares equal to one read back.
+    return json.loads(json.dumps(config, sort_keys=True, default=_json_default))
+
+
+def _json_default(obj):
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (tuple, set)):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"config value {obj!r} of type {type(obj).__name__} is not JSON-serialisable")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class RunDir:
+    """One run's folder. Creating it on an existing folder resumes that run.
+
+    Parameters
+    ----------
+    path:
+        The folder; created if missing.
+    config:
+        The run's full configuration (JSON-serialisable). If the folder already
+        holds a ``config.json``, the two must agree, or :class:`ConfigMismatch`
+        names the keys that differ: a resume never silently changes a run.
+    """
+
+    CONFIG = "config.json"
+    PROGRESS = "progress.csv"
+    CHECKPOINT = "checkpoint.pt"
+    DONE = "done.json"
+
+    def __init__(self, path: str | Path, config: dict[str, Any]):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.config = _jsonable(config)
+        existing = self.path / self.CONFIG
+        if existing.exists():
+            old = json.loads(existing.read_text())
+            if old != self.config:
+                keys = sorted(k for k in set(old) | set(self.config) if old.get(k) != self.config.get(k))
+                raise ConfigMismatch(f"{self.path} holds a run with a different config; differing "
+                                     f"keys: {keys}. Use another directory or delete this one.")
+        else:
+            _atomic_write_text(existing, json.dumps(self.config, indent=2, sort_keys=True) + "\n")
+
+    # -- progress.csv ----------------------------------------------------------
+    def log(self, row: dict[str, Any]) -> None:
+        """Append one epoch's row to ``progress.csv``; the first row fixes the columns."""
+        path = self.path / self.PROGRESS
+        new = not path.exists() or path.stat().st_size == 0
+        if not new:
+            with path.open() as f:
+                header = next(csv.reader(f))
+            if list(row) != header:
+                raise ValueError(f"progress row columns {list(row)} differ from {header}")
+        with path.open("a", newline="") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow(list(row))
+            writer.writerow([_fmt(v) for v in row.values()])
+            f.flush()
+            os.fsync(f.fileno())
+
+    def progress(self):
+        """``progress.csv`` as a pandas DataFrame (empty if nothing was logged)."""
+        import pandas as pd
+
+        path = self.path / self.PROGRESS
+        return pd.read_csv(path) if path.exists() and path.stat().st_size else pd.DataFrame()
+
+    def _truncate_progress(self, epochs: int) -> None:
+        """Keep the header and the first ``epochs`` rows (those covered by the checkpoint)."""
+        path = self.path / self.PROGRESS
+        if not path.exists():
+            return
+        with path.open(newline="") as f:
+            rows = list(csv.reader(f))
+        if len(rows) - 1 > epochs:
+            tmp = path.with_name(path.name + ".tmp")
+            with tmp.open("w", newline="") as f:
+                csv.writer(f).writerows(rows[: epochs + 1])
+            os.replace(tmp, path)
+
+    # -- checkpoints -------------------------------------------------------------
+    def save_checkpoint(self, state: dict[str, Any], epochs_done: int) -> None:
+        """Write ``state`` atomically, recording that ``epochs_done`` epochs are complete."""
+        path = self.path / self.CHECKPOINT
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save({"epochs_done": int(epochs_done), "state": state}, tmp)
+        os.replace(tmp, path)
+
+    def load_checkpoint(self) -> tuple[int, dict[str, Any]] | None:
+        """``(epochs_done, state)`` of the last checkpoint, or ``None`` for a fresh run.
+
+        Loads with ``weights_only=True`` and drops progress rows written after it.
+        """
+        path = self.path / self.CHECKPOINT
+        if not path.exists():
+            self._truncate_progress(0)
+            return None
+        blob = torch.load(path, weights_only=True)
+        self._truncate_progress(blob["epochs_done"])
+        return blob["epochs_done"], blob["state"]
+
+    # -- completion --------------------------------------------------------------
+    def mark_done(self, summary: dict[str, Any] | None = None) -> None:
+        """Record that the run finished (with an optional JSON summary)."""
+        _atomic_write_text(self.path / self.DONE,
+                           json.dumps(_jsonable(summary or {}), indent=2, sort_keys=True) + "\n")
+
+    @property
+    def done(self) -> bool:
+        return (self.path / self.DONE).exists()
+
+
+def _fmt(value: Any) -> Any:
+    # repr-exact floats keep progress.csv bit-reproducible across identical runs.
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return repr(value) if math.isfinite(value) else str(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    return value
