@@ -1,0 +1,377 @@
+r"""The M-step: vanilla (Eq. 7) and robust (Eqs. 8, 62-66), with the ablations of Tables 3 and 8.
+
+The E-step (``safer_lit.estep``) returns, for N states and K actions sampled from
+the old policy $\pi_{\theta_i}$, the weights $q^*(a_k|s_n)$ of Eq. (5), shape
+``(N, K)``, each row normalised (Algorithm 2, line 15). The M-step fits the
+parametric policy to them:
+
+**Vanilla M-step, Eq. (7)**, the M-step of CVPO:
+$$\max_\theta\ \mathbb{E}_{s}\big[\textstyle\sum_k q^*(a_k|s)\log\pi_\theta(a_k|s)\big]
+\quad\text{s.t.}\quad \mathbb{E}_s\, D_{KL}(\pi_{\theta_i}(\cdot|s)\,\|\,\pi_\theta(\cdot|s)) \le \xi .$$
+
+**Robust M-step, Eq. (62)**: the vanilla step plus an adversarial step, Eq. (8), on
+the perturbed states $\nu(s)$ (computed by the caller, e.g. with
+:func:`safer_lit.attacks.mc_attack`):
+$$L(\theta,\beta,\tilde\beta) = \mathbb{E}_s\big[\mathbb{E}_{q^*}\log\pi_\theta(a|s)
+ + \beta(\xi - D_{KL}(\pi_{\theta_i}(\cdot|s)\|\pi_\theta(\cdot|s)))\big]
+ + \mathbb{E}_s\big[\mathbb{E}_{q^*}\log\pi_\theta(a|\nu(s))
+ + \tilde\beta(\tilde\xi - D_{KL}(\pi_{\theta_i}(\cdot|s)\|\pi_\theta(\cdot|\nu(s))))\big].$$
+The adversarial KL goes from the *old, benign* policy at the clean state to the
+*new* policy at the corrupted state. It smooths $\pi_\theta$ around s and also
+keeps it in the trust region. The targets $q^*$ of the adversarial MLE are the
+benign state's weights: the policy at $\nu(s)$ should act as the E-step wants at s.
+
+Each iteration is one round of the gradient descent-ascent of Eqs. (63)-(66), in
+the order of Algorithm 2, lines 19-20. First the multipliers take a step from the
+current KLs, $\beta \leftarrow \mathrm{clip}(\beta - \alpha_\beta(\xi - D_{KL}), 0, \beta_{max})$
+(Eqs. 64-65). The multipliers are clipped to $[0, \beta_{max}]$, as in the public
+CVPO code. Then the policy takes one optimizer step on $-L$ (Eq. 66). The
+multipliers persist across calls, like the public code's.
+
+Which KL each M-step uses, and why
+----------------------------------
+* The **vanilla term** uses the MPO/CVPO **decoupled** KL by default
+  (``vanilla_kl="decoupled"``). The mean part
+  $D_{KL}(\mathcal N(\mu_i,\Sigma_i)\|\mathcal N(\mu_\theta,\Sigma_i))$ gets bound
+  ``xi_mean``; the covariance part
+  $D_{KL}(\mathcal N(\mu_i,\Sigma_i)\|\mathcal N(\mu_i,\Sigma_\theta))$ gets bound
+  ``xi_cov``; each has its own multiplier. The likelihood is decoupled the same
+  way: $\log\mathcal N(a;\mu_\theta,\Sigma_i) + \log\mathcal N(a;\mu_i,\Sigma_\theta)$.
+  This is what the public CVPO code (SAFER's base) does, and CVPO-vanilla is that
+  code's algorithm. Decoupling lets the mean move by ``xi_mean`` while the
+  covariance is held much tighter (``xi_cov`` = 1e-4), so the policy does not
+  shrink its variance to fit the weights. That collapse is what MPO introduced the
+  split to prevent. ``vanilla_kl="full"`` gives Eq. (7) literally: one full KL
+  with bound ``xi``, the single "VM-step KL threshold" of Table 4.
+* The **adversarial term** always uses the **full** KL with one bound
+  ``xi_adv`` ($\tilde\xi$, Table 4 "KL threshold in Eq. (8)"). The paper gives one
+  threshold, and Theorem 2 bounds the cost through this one KL. Its job is
+  smoothing, for which a shift in mean and a change in covariance between
+  $\pi(\cdot|s)$ and $\pi(\cdot|\nu(s))$ both count.
+* ``stop_gradient=True`` is the variant in Appendix B.1. It replaces the adversarial KL by
+  $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)] \| \pi_\theta(\cdot|\nu(s)))$, so the
+  gradient flows only through the corrupted path.
+
+The likelihood is the paper's expectation $\sum_k q^*_k \log\pi_\theta(a_k|s)$ (rows of
+$q^*$ sum to 1). The public code takes the *mean* over the K particles, which is
+this expectation divided by K. The loss of the public code is therefore ours
+divided by K, once our multipliers are K times its own. The default multiplier
+rates and caps below are the public code's times 32 (K = 32, Table 4). With Adam
+(scale-invariant), they give the same updates at K = 32.
+
+Ablations (Table 3 / Table 8, Sec. 5.2 and B.4)
+-----------------------------------------------
+They are fields of :class:`MStepConfig`, see :meth:`MStepConfig.ablation`:
+
+* ``without_vm``: drop the vanilla M-step, Eq. (7), from Eq. (62). Both its MLE
+  term and its $\xi$ constraint go; only Eq. (8) is left.
+* ``without_kl``: drop the $\tilde\xi$ KL constraint of the adversarial step. What
+  remains is the vanilla M-step plus the adversarial MLE.
+* ``without_mle``: drop the adversarial MLE term $\log\pi_\theta(a|\nu(s))$. What
+  remains is the vanilla M-step plus the $\tilde\xi$ KL constraint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from safer_lit.networks import CholeskyGaussian, kl_cov, kl_full, kl_mean
+
+__all__ = ["MStepConfig", "MStep", "ABLATIONS", "VANILLA_KL", "weighted_log_likelihood"]
+
+ABLATIONS: tuple[str, ...] = ("full", "without_vm", "without_kl", "without_mle")
+"""Names of :meth:`MStepConfig.ablation`: full SAFER and the three rows of Table 3."""
+
+VANILLA_KL: tuple[str, ...] = ("decoupled", "full")
+"""Choices of :attr:`MStepConfig.vanilla_kl`."""
+
+
+@dataclass(frozen=True)
+class MStepConfig:
+    """Hyperparameters of one M-step. Defaults: the vanilla (CVPO) M-step.
+
+    :meth:`safer` gives the robust M-step of SAFER and :meth:`ablation` gives the
+    rows of Table 3. ``beta`` is $\\beta$ of Eq. (62) and ``beta_tilde`` is $\\tilde\\beta$.
+    """
+
+    iterations: int = 5
+    """Policy steps per call, M (Table 4 "M-step iterations": 6, 15, 6, 8; public code 5)."""
+    vanilla_kl: str = "decoupled"
+    """``"decoupled"`` (mean and covariance bounds, as in the public CVPO code) or ``"full"`` (Eq. 7)."""
+    xi: float = 0.01
+    """$\\xi$: bound of the full vanilla KL, used when ``vanilla_kl="full"`` (Table 4 "VM-step KL threshold")."""
+    xi_mean: float = 0.01
+    """Bound of the mean part of the decoupled vanilla KL (public code 0.01; Table 4's $\\xi$ per task)."""
+    xi_cov: float = 1e-4
+    """Bound of the covariance part of the decoupled vanilla KL (public code 1e-4)."""
+    xi_adv: float = 0.05
+    """$\\tilde\\xi$: bound of the adversarial KL of Eq. (8) (Table 4: 0.05, 0.012, 0.06, 0.06)."""
+    lr_beta: float = 320.0
+    """$\\alpha_\\beta$ of Eq. (64) for the full vanilla KL (public discrete-action code: 10, times 32)."""
+    lr_beta_mean: float = 32.0
+    """Rate of the mean-part multiplier (public code 1.0, times 32)."""
+    lr_beta_cov: float = 3200.0
+    """Rate of the covariance-part multiplier (public code 100, times 32)."""
+    lr_beta_tilde: float = 320.0
+    """$\\alpha_{\\tilde\\beta}$ of Eq. (65) (no public value; the same as ``lr_beta``)."""
+    beta_max: float = 32.0
+    """Cap of $\\beta$ for the full vanilla KL (public discrete-action code: 1, times 32)."""
+    beta_mean_max: float = 3.2
+    """Cap of the mean-part multiplier (public code 0.1, times 32)."""
+    beta_cov_max: float = 320.0
+    """Cap of the covariance-part multiplier (public code 10, times 32)."""
+    beta_tilde_max: float = 32.0
+    """Cap of $\\tilde\\beta$ (no public value; the same as ``beta_max``)."""
+    vanilla_step: bool = True
+    """Include the vanilla M-step, Eq. (7) (its MLE and its KL constraint); ``False`` is "without VM"."""
+    adversarial_mle: bool = False
+    """Include the adversarial MLE $\\mathbb{E}_{q^*}\\log\\pi_\\theta(a|\\nu(s))$ of Eq. (8); ``False`` in "without MLE"."""
+    adversarial_kl: bool = False
+    """Include the $\\tilde\\xi$ constraint of Eq. (8); ``False`` in "without KL"."""
+    stop_gradient: bool = False
+    """Adversarial KL against ``sg[pi_theta(.|s)]`` instead of $\\pi_{\\theta_i}(\\cdot|s)$ (Appendix B.1)."""
+    max_grad_norm: float | None = None
+    """Clip the actor's gradient norm before each step; ``None`` = no clipping (the paper
+    states none; the public code clips at 0.01, i.e. 0.32 in this loss's scale at K = 32)."""
+
+    def __post_init__(self):
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) \
+                or self.iterations <= 0:
+            raise ValueError(f"iterations must be a positive int; got {self.iterations!r}")
+        if self.vanilla_kl not in VANILLA_KL:
+            raise ValueError(f"vanilla_kl must be one of {list(VANILLA_KL)}; got {self.vanilla_kl!r}")
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name.startswith(("xi", "lr_beta", "beta")):
+                if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                        or not math.isfinite(value) or value <= 0:
+                    raise ValueError(f"{f.name} must be a finite number > 0; got {value!r}")
+            elif f.type in ("bool",) and not isinstance(value, bool):
+                raise TypeError(f"{f.name} must be a bool; got {value!r}")
+        if self.max_grad_norm is not None and not (
+                isinstance(self.max_grad_norm, (int, float)) and self.max_grad_norm > 0):
+            raise ValueError(f"max_grad_norm must be None or > 0; got {self.max_grad_norm!r}")
+        if not (self.vanilla_step or self.adversarial_mle or self.adversarial_kl):
+            raise ValueError("an M-step needs at least one of vanilla_step, adversarial_mle, "
+                             "adversarial_kl")
+
+    @property
+    def robust(self) -> bool:
+        """Whether the adversarial step, Eq. (8), is on, which needs the perturbed states."""
+        return self.adversarial_mle or self.adversarial_kl
+
+    @classmethod
+    def cvpo(cls, **overrides: Any) -> MStepConfig:
+        """The vanilla M-step of CVPO, Eq. (7)."""
+        return cls(**overrides)
+
+    @classmethod
+    def safer(cls, **overrides: Any) -> MStepConfig:
+        """The robust M-step of SAFER, Eq. (62): vanilla step + adversarial MLE + $\\tilde\\xi$ KL."""
+        return cls(**{"adversarial_mle": True, "adversarial_kl": True, **overrides})
+
+    @classmethod
+    def ablation(cls, name: str, **overrides: Any) -> MStepConfig:
+        """SAFER with one component removed (Table 3 / Table 8), or ``"full"`` SAFER."""
+        flags = {"full": {}, "without_vm": {"vanilla_step": False},
+                 "without_kl": {"adversarial_kl": False},
+                 "without_mle": {"adversarial_mle": False}}
+        if name not in flags:
+            raise ValueError(f"unknown ablation {name!r}; valid ablations are {list(ABLATIONS)}")
+        return cls.safer(**{**flags[name], **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def weighted_log_likelihood(dist: CholeskyGaussian, actions: Tensor, weights: Tensor) -> Tensor:
+    r"""$\mathbb{E}_s \sum_k q^*(a_k|s) \log \pi(a_k|s)$, the MLE objective of Eqs. (7)-(8).
+
+    ``actions`` ``(N, K, d_a)``, ``weights`` ``(N, K)`` with rows summing to 1.
+    """
+    return (weights * dist.log_prob(actions)).sum(-1).mean()
+
+
+def _as_float_tensor(name: str, x, dtype: torch.dtype, ndim: int) -> Tensor:
+    if isinstance(x, np.ndarray):   # e.g. the E-step's weights
+        x = torch.from_numpy(x)
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor or numpy array; got {type(x).__name__}")
+    if x.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions; got shape {tuple(x.shape)}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return x.detach().to(dtype)
+
+
+class MStep:
+    """Runs M-steps with persistent Lagrange multipliers (``beta*``), Eqs. (62)-(66).
+
+    Multipliers: ``beta`` (full vanilla KL), ``beta_mean`` and ``beta_cov``
+    (decoupled vanilla KL), ``beta_tilde`` (adversarial KL). All start at 0 and
+    are 0-dimensional tensors; :meth:`state_dict` / :meth:`load_state_dict`
+    checkpoint them.
+    """
+
+    MULTIPLIERS: tuple[str, ...] = ("beta", "beta_mean", "beta_cov", "beta_tilde")
+
+    def __init__(self, config: MStepConfig | None = None):
+        config = MStepConfig() if config is None else config
+        if not isinstance(config, MStepConfig):
+            raise TypeError(f"config must be an MStepConfig; got {type(config).__name__}")
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Set every multiplier to 0."""
+        for name in self.MULTIPLIERS:
+            setattr(self, name, torch.zeros((), dtype=torch.float64))
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return {name: getattr(self, name).clone() for name in self.MULTIPLIERS}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        missing = set(self.MULTIPLIERS) - set(state)
+        if missing:
+            raise ValueError(f"state lacks multipliers {sorted(missing)}")
+        for name in self.MULTIPLIERS:
+            setattr(self, name, torch.as_tensor(state[name], dtype=torch.float64).clone().reshape(()))
+
+    def _ascend(self, name: str, kl: Tensor, bound: float, lr: float, cap: float) -> None:
+        r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
+        value = getattr(self, name) - lr * (bound - float(kl.detach()))
+        setattr(self, name, value.clamp(0.0, cap))
+
+    def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
+               states: Tensor, actions: Tensor, weights: Tensor,
+               perturbed_states: Tensor | None = None) -> dict[str, float]:
+        r"""Run ``config.iterations`` steps of the configured M-step; return diagnostics.
+
+        Parameters
+        ----------
+        actor:
+            $\pi_\theta$ (a :class:`~safer_lit.networks.GaussianActor`), updated in place.
+        actor_old:
+            $\pi_{\theta_i}$, a separate frozen snapshot: the policy the E-step
+            sampled from. It is the reference of every trust region.
+        optimizer:
+            Optimizer over ``actor``'s parameters (Table 4 "actor learning rate").
+        states, actions, weights:
+            The E-step's batch: ``(N, d_s)``, ``(N, K, d_a)`` sampled from
+            ``actor_old``, and $q^*$ ``(N, K)`` with rows summing to 1
+            (tensors, or numpy arrays such as ``estep.optimal_weights``'s).
+        perturbed_states:
+            $\nu(s)$, ``(N, d_s)``. It is required exactly when the adversarial
+            step is on, and it is held fixed over the iterations (Algorithm 2,
+            line 17, computes it once before the loop). For Algorithm 1, which
+            attacks at every iteration, call with ``iterations=1`` repeatedly.
+
+        Returns
+        -------
+        Floats. From the last iteration: ``loss`` ($-L$), ``mle``
+        ($\mathbb{E}_{q^*}\log\pi_\theta(a|s)$) and ``mle_adv``. Measured *after*
+        the update: ``kl``, ``kl_mean``, ``kl_cov`` (old vs new at s) and ``kl_adv``
+        (the adversarial KL in the configured form, ``nan`` without perturbed
+        states). Also every multiplier's value after the update.
+        """
+        cfg = self.config
+        if actor_old is actor:
+            raise ValueError("actor_old must be a separate snapshot of the policy (pi_theta_i), "
+                             "not the actor being updated")
+        dtype = next(actor.parameters()).dtype
+        states = _as_float_tensor("states", states, dtype, 2)
+        actions = _as_float_tensor("actions", actions, dtype, 3)
+        weights = _as_float_tensor("weights", weights, dtype, 2)
+        N, K = actions.shape[:2]
+        if states.shape[0] != N or weights.shape != (N, K):
+            raise ValueError(f"need states (N, d_s), actions (N, K, d_a), weights (N, K); got "
+                             f"{tuple(states.shape)}, {tuple(actions.shape)}, {tuple(weights.shape)}")
+        if bool((weights < 0).any()) or \
+                float((weights.sum(-1) - 1.0).abs().max()) > 1e-3:
+            raise ValueError("weights must be non-negative with rows summing to 1 "
+                             "(the normalised q* of Algorithm 2, line 15)")
+        if cfg.robust:
+            if perturbed_states is None:
+                raise ValueError("this M-step has an adversarial term (Eq. 8) and needs "
+                                 "perturbed_states = nu(s)")
+            perturbed_states = _as_float_tensor("perturbed_states", perturbed_states, dtype, 2)
+            if perturbed_states.shape != states.shape:
+                raise ValueError(f"perturbed_states must have the shape of states "
+                                 f"{tuple(states.shape)}; got {tuple(perturbed_states.shape)}")
+        elif perturbed_states is not None:
+            raise ValueError("perturbed_states given to an M-step without an adversarial term; "
+                             "use MStepConfig.safer() or an ablation to use them")
+
+        with torch.no_grad():
+            old = actor_old.distribution(states).detach()
+        inputs = torch.cat([states, perturbed_states]) if cfg.robust else states
+
+        def forward() -> tuple[CholeskyGaussian, CholeskyGaussian | None]:
+            both = actor.distribution(inputs)
+            if not cfg.robust:
+                return both, None
+            return (CholeskyGaussian(both.mean[:N], both.scale_tril[:N]),
+                    CholeskyGaussian(both.mean[N:], both.scale_tril[N:]))
+
+        params = [p for p in actor.parameters() if p.requires_grad]
+        nan = float("nan")
+        loss_value = mle_value = mle_adv_value = nan
+        for _ in range(cfg.iterations):
+            new, new_adv = forward()
+            loss = new.mean.new_zeros(())
+            # -- vanilla M-step, Eq. (7) -------------------------------------
+            if cfg.vanilla_step:
+                if cfg.vanilla_kl == "decoupled":
+                    k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
+                    self._ascend("beta_mean", k_mean, cfg.xi_mean, cfg.lr_beta_mean,
+                                 cfg.beta_mean_max)
+                    self._ascend("beta_cov", k_cov, cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
+                    mle_fit = (weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
+                                                       actions, weights)
+                               + weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
+                                                         actions, weights))
+                    loss = loss - mle_fit + float(self.beta_mean) * k_mean \
+                        + float(self.beta_cov) * k_cov
+                else:
+                    k_full = kl_full(old, new).mean()
+                    self._ascend("beta", k_full, cfg.xi, cfg.lr_beta, cfg.beta_max)
+                    loss = loss - weighted_log_likelihood(new, actions, weights) \
+                        + float(self.beta) * k_full
+            # -- adversarial step, Eq. (8) -----------------------------------
+            if cfg.adversarial_kl:
+                ref = new.detach() if cfg.stop_gradient else old
+                k_adv = kl_full(ref, new_adv).mean()
+                self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
+                             cfg.beta_tilde_max)
+                loss = loss + float(self.beta_tilde) * k_adv
+            if cfg.adversarial_mle:
+                mle_adv = weighted_log_likelihood(new_adv, actions, weights)
+                loss = loss - mle_adv
+                mle_adv_value = float(mle_adv.detach())
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            loss_value = float(loss.detach())
+            with torch.no_grad():
+                mle_value = float(weighted_log_likelihood(new, actions, weights))
+
+        with torch.no_grad():
+            new, new_adv = forward()
+            out = {"loss": loss_value, "mle": mle_value, "mle_adv": mle_adv_value,
+                   "kl": float(kl_full(old, new).mean()),
+                   "kl_mean": float(kl_mean(old, new).mean()),
+                   "kl_cov": float(kl_cov(old, new).mean()), "kl_adv": nan}
+            if new_adv is not None:
+                ref = new if cfg.stop_gradient else old
+                out["kl_adv"] = float(kl_full(ref, new_adv).mean())
+        out.update({name: float(getattr(self, name)) for name in self.MULTIPLIERS})
+        return out

@@ -1,0 +1,311 @@
+"""safer_lit.mstep: vanilla M-step (Eq. 7), robust M-step (Eqs. 8, 62-66) and its ablations."""
+
+import copy
+import io
+import math
+
+import pytest
+import torch
+from torch.distributions import MultivariateNormal, kl_divergence
+
+from safer_lit.mstep import ABLATIONS, MStep, MStepConfig
+from safer_lit.networks import GaussianActor, kl_full, make_target
+
+torch.set_num_threads(1)
+N, K, D_S, D_A = 32, 8, 3, 2
+
+
+def problem(seed=0, dtype=torch.float32, shift_old=0.0):
+    """Actor, its snapshot, and an E-step batch whose q* favours a large first action."""
+    torch.manual_seed(seed)
+    actor = GaussianActor(D_S, D_A, hidden_sizes=(32, 32)).to(dtype)
+    old = make_target(actor)
+    if shift_old:   # make pi_theta differ from pi_theta_i so that every KL term has a gradient
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.add_(shift_old * torch.randn_like(p))
+    states = torch.randn(N, D_S, dtype=dtype)
+    actions = old.sample(states, K)
+    weights = torch.softmax(3.0 * actions[..., 0], dim=-1)
+    perturbed = states + 0.3 * torch.randn(N, D_S, dtype=dtype)
+    return actor, old, states, actions, weights, perturbed
+
+
+def expected_log_lik(dist, actions, weights):
+    """E_s sum_k q* log pi(a_k|s), with torch.distributions (an independent code path)."""
+    return (weights * dist.log_prob(actions.transpose(0, 1)).T).sum(-1).mean()
+
+
+def mvn(mean, L):
+    return MultivariateNormal(mean, scale_tril=L)
+
+
+def reference_loss(cfg, m, actor, old, states, actions, weights, perturbed):
+    """-L(theta, beta, beta_tilde) of Eq. (62) written out with torch.distributions."""
+    with torch.no_grad():
+        o = old.distribution(states)
+    n = actor.distribution(states)
+    loss = 0.0
+    if cfg.vanilla_step:
+        if cfg.vanilla_kl == "decoupled":
+            kl_m = kl_divergence(mvn(o.mean, o.scale_tril), mvn(n.mean, o.scale_tril)).mean()
+            kl_c = kl_divergence(mvn(o.mean, o.scale_tril), mvn(o.mean, n.scale_tril)).mean()
+            loss = loss - expected_log_lik(mvn(n.mean, o.scale_tril), actions, weights) \
+                - expected_log_lik(mvn(o.mean, n.scale_tril), actions, weights) \
+                + float(m.beta_mean) * kl_m + float(m.beta_cov) * kl_c
+        else:
+            loss = loss - expected_log_lik(mvn(n.mean, n.scale_tril), actions, weights) \
+                + float(m.beta) * kl_divergence(mvn(o.mean, o.scale_tril),
+                                                mvn(n.mean, n.scale_tril)).mean()
+    if cfg.robust:
+        a = actor.distribution(perturbed)
+        if cfg.adversarial_kl:
+            ref = mvn(n.mean.detach(), n.scale_tril.detach()) if cfg.stop_gradient \
+                else mvn(o.mean, o.scale_tril)
+            loss = loss + float(m.beta_tilde) * kl_divergence(ref, mvn(a.mean, a.scale_tril)).mean()
+        if cfg.adversarial_mle:
+            loss = loss - expected_log_lik(mvn(a.mean, a.scale_tril), actions, weights)
+    return loss
+
+
+CONFIGS = {
+    "cvpo-decoupled": MStepConfig.cvpo(),
+    "cvpo-full": MStepConfig.cvpo(vanilla_kl="full"),
+    "safer": MStepConfig.safer(),
+    "safer-full-kl": MStepConfig.safer(vanilla_kl="full"),
+    "safer-stop-gradient": MStepConfig.safer(stop_gradient=True),
+    **{name: MStepConfig.ablation(name) for name in ABLATIONS if name != "full"},
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_policy_step_is_the_gradient_of_eq_62(name):
+    """One SGD step moves theta by exactly -lr * grad of the hand-written Lagrangian."""
+    base = CONFIGS[name]
+    cfg = MStepConfig(**{**base.to_dict(), "iterations": 1, "lr_beta": 1e-12,
+                         "lr_beta_mean": 1e-12, "lr_beta_cov": 1e-12, "lr_beta_tilde": 1e-12})
+    actor, old, states, actions, weights, perturbed = problem(dtype=torch.float64, shift_old=0.05)
+    m = MStep(cfg)
+    m.load_state_dict({"beta": torch.tensor(2.0), "beta_mean": torch.tensor(0.7),
+                       "beta_cov": torch.tensor(5.0), "beta_tilde": torch.tensor(3.0)})
+    ref_actor = copy.deepcopy(actor)
+    loss = reference_loss(cfg, m, ref_actor, old, states, actions, weights,
+                          perturbed if cfg.robust else None)
+    grads = torch.autograd.grad(loss, list(ref_actor.parameters()), allow_unused=True)
+    lr = 1e-3
+    before = [p.detach().clone() for p in actor.parameters()]
+    out = m.update(actor, old, torch.optim.SGD(actor.parameters(), lr=lr), states, actions,
+                   weights, perturbed if cfg.robust else None)
+    assert out["loss"] == pytest.approx(float(loss.detach()), rel=1e-6)
+    for p0, p1, g in zip(before, actor.parameters(), grads):
+        g = torch.zeros_like(p0) if g is None else g
+        torch.testing.assert_close((p1.detach() - p0) / -lr, g, atol=1e-6, rtol=1e-5)
+
+
+def test_ablation_flags_match_table_3():
+    full = MStepConfig.ablation("full")
+    assert (full.vanilla_step, full.adversarial_mle, full.adversarial_kl) == (True, True, True)
+    assert full == MStepConfig.safer()
+    flags = lambda c: (c.vanilla_step, c.adversarial_mle, c.adversarial_kl)  # noqa: E731
+    assert flags(MStepConfig.ablation("without_vm")) == (False, True, True)
+    assert flags(MStepConfig.ablation("without_kl")) == (True, True, False)
+    assert flags(MStepConfig.ablation("without_mle")) == (True, False, True)
+    assert not MStepConfig.cvpo().robust and MStepConfig.safer().robust
+    with pytest.raises(ValueError, match=r"'no_vm'.*without_vm.*without_kl.*without_mle"):
+        MStepConfig.ablation("no_vm")
+
+
+# -- multipliers ----------------------------------------------------------------
+
+def test_small_step_stays_in_the_trust_region_and_multipliers_stay_zero():
+    for vanilla_kl in ("decoupled", "full"):
+        actor, old, states, actions, weights, _ = problem()
+        m = MStep(MStepConfig(iterations=5, vanilla_kl=vanilla_kl))
+        out = m.update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-5), states, actions,
+                       weights)
+        assert 0 < out["kl_mean"] <= m.config.xi_mean and out["kl_cov"] <= m.config.xi_cov
+        assert out["kl"] <= m.config.xi
+        assert out["beta_mean"] == out["beta_cov"] == out["beta"] == 0.0
+
+
+def test_a_violated_bound_makes_the_multiplier_grow():
+    actor, old, states, actions, weights, _ = problem()
+    m = MStep(MStepConfig(iterations=10))
+    out = m.update(actor, old, torch.optim.Adam(actor.parameters(), lr=3e-2), states, actions,
+                   weights)
+    assert out["kl_mean"] > m.config.xi_mean and out["beta_mean"] > 0
+    assert out["kl_cov"] > m.config.xi_cov and out["beta_cov"] > 0
+
+
+def test_vanilla_multiplier_follows_eq_64_exactly():
+    cfg = MStepConfig(iterations=1)
+    actor, old, states, actions, weights, _ = problem()
+    m = MStep(cfg)
+    m.load_state_dict({**m.state_dict(), "beta_mean": torch.tensor(1.0)})
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    out = m.update(actor, old, opt, states, actions, weights)
+    # first iteration: theta = theta_i, KL = 0, so beta <- beta - lr * xi
+    assert out["beta_mean"] == pytest.approx(1.0 - cfg.lr_beta_mean * cfg.xi_mean)
+    assert out["beta_cov"] == 0.0                                     # clipped at 0
+    # the next call starts from the KL measured after this one
+    out2 = m.update(actor, old, opt, states, actions, weights)
+    expected = min(cfg.beta_mean_max, max(0.0, out["beta_mean"]
+                                          - cfg.lr_beta_mean * (cfg.xi_mean - out["kl_mean"])))
+    assert out2["beta_mean"] == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("stop_gradient", [False, True])
+def test_beta_tilde_moves_with_the_adversarial_constraint_violation(stop_gradient):
+    actor, old, states, actions, weights, perturbed = problem(shift_old=0.05)
+    far = states + 2.0
+    with torch.no_grad():
+        ref = actor.distribution(states) if stop_gradient else old.distribution(states)
+        kl0 = float(kl_full(ref, actor.distribution(far)).mean())
+    # violated (xi_adv below the KL): beta_tilde rises by lr * (KL - xi_adv)
+    cfg = MStepConfig.safer(iterations=1, xi_adv=1e-4, stop_gradient=stop_gradient)
+    m = MStep(cfg)
+    frozen = copy.deepcopy(actor)
+    out = m.update(frozen, old, torch.optim.SGD(frozen.parameters(), lr=0.0), states, actions,
+                   weights, far)
+    assert kl0 > cfg.xi_adv
+    assert out["beta_tilde"] == pytest.approx(min(cfg.beta_tilde_max,
+                                                  cfg.lr_beta_tilde * (kl0 - 1e-4)), rel=1e-5)
+    # satisfied (xi_adv far above the KL): beta_tilde falls, here to its floor 0
+    m2 = MStep(MStepConfig.safer(iterations=1, xi_adv=10.0, stop_gradient=stop_gradient))
+    m2.load_state_dict({**m2.state_dict(), "beta_tilde": torch.tensor(5.0)})
+    out = m2.update(actor, old, torch.optim.SGD(actor.parameters(), lr=1e-4), states, actions,
+                    weights, far)
+    assert out["beta_tilde"] == 0.0
+
+
+def test_ablations_leave_unused_multipliers_alone():
+    actor, old, states, actions, weights, perturbed = problem(shift_old=0.05)
+    for name, untouched in (("without_vm", ("beta_mean", "beta_cov")),
+                            ("without_kl", ("beta_tilde",))):
+        m = MStep(MStepConfig.ablation(name, iterations=3))
+        m.load_state_dict({k: torch.tensor(1.0) for k in MStep.MULTIPLIERS})
+        learner = copy.deepcopy(actor)
+        out = m.update(learner, old, torch.optim.SGD(learner.parameters(), lr=1e-3), states,
+                       actions, weights, perturbed)
+        for key in untouched:
+            assert out[key] == 1.0, (name, key)
+        assert not math.isnan(out["kl_adv"])
+
+
+# -- learning does what the MLE asks --------------------------------------------
+
+def test_m_step_increases_the_weighted_likelihood_and_moves_the_mean():
+    actor, old, states, actions, weights, _ = problem()
+    with torch.no_grad():
+        mean0 = actor.mean_action(states)
+        ll0 = expected_log_lik(actor.distribution(states).to_torch(), actions, weights)
+    m = MStep(MStepConfig(iterations=10))
+    m.update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-3), states, actions, weights)
+    with torch.no_grad():
+        ll1 = expected_log_lik(actor.distribution(states).to_torch(), actions, weights)
+        mean1 = actor.mean_action(states)
+    assert ll1 > ll0
+    assert float((mean1 - mean0)[:, 0].mean()) > 0   # q* favours a large first action
+
+
+def smoothness(actor, states, perturbed):
+    """E_s KL(pi(.|s) || pi(.|nu(s))) of the current policy."""
+    with torch.no_grad():
+        return float(kl_full(actor.distribution(states), actor.distribution(perturbed)).mean())
+
+
+def test_adversarial_kl_term_pulls_the_corrupted_policy_toward_the_benign_one():
+    actor, old, states, actions, weights, perturbed = problem()
+    with torch.no_grad():
+        kl_before = float(kl_full(old.distribution(states), actor.distribution(perturbed)).mean())
+    only_kl = MStepConfig(iterations=20, vanilla_step=False, adversarial_kl=True, xi_adv=1e-4)
+    out = MStep(only_kl).update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-3), states,
+                                actions, weights, perturbed)
+    assert out["kl_adv"] < 0.5 * kl_before and out["beta_tilde"] > 0
+
+
+def test_robust_m_step_gives_a_smoother_policy_than_the_vanilla_one():
+    results = {}
+    for name, cfg in (("cvpo", MStepConfig(iterations=20)),
+                      ("safer", MStepConfig.safer(iterations=20, xi_adv=1e-4))):
+        actor, old, states, actions, weights, perturbed = problem()
+        MStep(cfg).update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-3), states,
+                          actions, weights, perturbed if cfg.robust else None)
+        results[name] = smoothness(actor, states, perturbed)
+    assert results["safer"] < 0.8 * results["cvpo"]
+
+
+def test_gradient_clipping_bounds_the_step():
+    actor, old, states, actions, weights, _ = problem(shift_old=0.05)
+    before = torch.nn.utils.parameters_to_vector(actor.parameters()).detach().clone()
+    m = MStep(MStepConfig(iterations=1, max_grad_norm=0.01))
+    m.update(actor, old, torch.optim.SGD(actor.parameters(), lr=1.0), states, actions, weights)
+    step = torch.nn.utils.parameters_to_vector(actor.parameters()).detach() - before
+    assert 0 < float(step.norm()) <= 0.01 + 1e-6
+
+
+# -- checkpoints and bad input ---------------------------------------------------
+
+def test_multipliers_round_trip_through_torch_weights_only():
+    m = MStep(MStepConfig.safer())
+    m.load_state_dict({"beta": torch.tensor(1.5), "beta_mean": torch.tensor(0.25),
+                       "beta_cov": torch.tensor(7.0), "beta_tilde": torch.tensor(2.0)})
+    blob = io.BytesIO()
+    torch.save(m.state_dict(), blob)
+    blob.seek(0)
+    m2 = MStep(MStepConfig.safer())
+    m2.load_state_dict(torch.load(blob, weights_only=True))
+    assert {k: float(v) for k, v in m2.state_dict().items()} == \
+        {"beta": 1.5, "beta_mean": 0.25, "beta_cov": 7.0, "beta_tilde": 2.0}
+    m2.reset()
+    assert all(float(v) == 0 for v in m2.state_dict().values())
+    with pytest.raises(ValueError, match="beta_tilde"):
+        m2.load_state_dict({"beta": torch.tensor(1.0)})
+
+
+def test_update_rejects_bad_batches():
+    actor, old, states, actions, weights, perturbed = problem()
+    opt = torch.optim.SGD(actor.parameters(), lr=1e-3)
+    vanilla, robust = MStep(MStepConfig()), MStep(MStepConfig.safer())
+    with pytest.raises(ValueError, match="rows summing to 1"):
+        vanilla.update(actor, old, opt, states, actions, 2 * weights)
+    negative = torch.zeros_like(weights)
+    negative[:, 0], negative[:, 1] = 1.5, -0.5          # rows sum to 1, one weight < 0
+    with pytest.raises(ValueError, match="non-negative"):
+        vanilla.update(actor, old, opt, states, actions, negative)
+    bad = states.clone()
+    bad[0, 0] = math.nan
+    with pytest.raises(ValueError, match="NaN"):
+        vanilla.update(actor, old, opt, bad, actions, weights)
+    with pytest.raises(ValueError, match="perturbed_states"):
+        robust.update(actor, old, opt, states, actions, weights)
+    with pytest.raises(ValueError, match="perturbed_states"):
+        vanilla.update(actor, old, opt, states, actions, weights, perturbed)
+    with pytest.raises(ValueError, match="shape"):
+        robust.update(actor, old, opt, states, actions, weights, perturbed[:-1])
+    with pytest.raises(ValueError, match="snapshot"):
+        vanilla.update(actor, actor, opt, states, actions, weights)
+    with pytest.raises(ValueError):
+        vanilla.update(actor, old, opt, states, actions[:-1], weights)
+
+
+@pytest.mark.parametrize("kwargs", [dict(xi_mean=0.0), dict(xi_adv=-1.0), dict(iterations=0),
+                                    dict(vanilla_kl="reverse"), dict(beta_max=math.inf),
+                                    dict(max_grad_norm=0.0),
+                                    dict(vanilla_step=False, adversarial_mle=False,
+                                         adversarial_kl=False)])
+def test_config_rejects_bad_values(kwargs):
+    with pytest.raises(ValueError):
+        MStepConfig(**kwargs)
+
+
+def test_numpy_weights_from_the_e_step_are_accepted():
+    actor, old, states, actions, weights, _ = problem()
+    a, b = copy.deepcopy(actor), copy.deepcopy(actor)
+    out_t = MStep().update(a, old, torch.optim.SGD(a.parameters(), lr=1e-2), states, actions, weights)
+    out_n = MStep().update(b, old, torch.optim.SGD(b.parameters(), lr=1e-2), states, actions,
+                           weights.double().numpy())
+    assert out_n["kl_mean"] == pytest.approx(out_t["kl_mean"], rel=1e-5)
+    with pytest.raises(TypeError):
+        MStep().update(b, old, torch.optim.SGD(b.parameters(), lr=1e-2), states, actions,
+                       weights.tolist())

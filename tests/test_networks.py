@@ -1,0 +1,253 @@
+"""safer_lit.networks: Gaussian actor, closed-form KLs, critics and their targets (Eqs. 58-61)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import MultivariateNormal, kl_divergence
+
+from safer_lit.networks import (CholeskyGaussian, GaussianActor, QEnsemble, critic_loss, kl_cov,
+                                kl_full, kl_mean, make_target, polyak_update, td_target)
+
+torch.set_num_threads(1)
+
+
+def random_gaussians(B, d, seed, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    mean = torch.randn(B, d, generator=g, dtype=dtype)
+    L = torch.randn(B, d, d, generator=g, dtype=dtype).tril(-1)
+    L = L + torch.diag_embed(0.3 + torch.rand(B, d, generator=g, dtype=dtype))
+    return CholeskyGaussian(mean, L)
+
+
+# -- Gaussians and KL ----------------------------------------------------------
+
+@pytest.mark.parametrize("d", [1, 2, 4])
+def test_log_prob_matches_torch_for_one_and_k_particles(d):
+    p = random_gaussians(5, d, seed=d)
+    ref = p.to_torch()
+    a = torch.randn(5, d, dtype=torch.float64)
+    torch.testing.assert_close(p.log_prob(a), ref.log_prob(a))
+    a_k = torch.randn(5, 7, d, dtype=torch.float64)                       # (B, K, d)
+    torch.testing.assert_close(p.log_prob(a_k), ref.log_prob(a_k.transpose(0, 1)).T)
+
+
+@pytest.mark.parametrize("d", [1, 3, 8])
+def test_kl_full_matches_torch(d):
+    p, q = random_gaussians(6, d, seed=1), random_gaussians(6, d, seed=2)
+    torch.testing.assert_close(kl_full(p, q), kl_divergence(p.to_torch(), q.to_torch()))
+
+
+@pytest.mark.parametrize("d", [1, 3, 8])
+def test_decoupled_kl_parts_are_the_mpo_definitions_and_their_exact_relation(d):
+    p, q = random_gaussians(6, d, seed=3), random_gaussians(6, d, seed=4)
+    torch_kl = lambda m1, L1, m2, L2: kl_divergence(MultivariateNormal(m1, scale_tril=L1),  # noqa: E731
+                                                    MultivariateNormal(m2, scale_tril=L2))
+    # mean part: new mean, old covariance; covariance part: old mean, new covariance
+    torch.testing.assert_close(kl_mean(p, q), torch_kl(p.mean, p.scale_tril, q.mean, p.scale_tril))
+    torch.testing.assert_close(kl_cov(p, q), torch_kl(p.mean, p.scale_tril, p.mean, q.scale_tril))
+    # full = mean + cov + 0.5 dmu^T (Sq^-1 - Sp^-1) dmu
+    dmu = (q.mean - p.mean).unsqueeze(-1)
+    cross = 0.5 * (dmu.transpose(-1, -2) @ (torch.linalg.inv(q.covariance)
+                                            - torch.linalg.inv(p.covariance)) @ dmu).reshape(-1)
+    torch.testing.assert_close(kl_full(p, q), kl_mean(p, q) + kl_cov(p, q) + cross)
+    assert cross.abs().max() > 1e-3  # the cross term is really there for distinct covariances
+
+
+def test_decoupled_parts_sum_to_full_kl_when_covariances_or_means_agree():
+    p, q = random_gaussians(4, 3, seed=5), random_gaussians(4, 3, seed=6)
+    same_cov = CholeskyGaussian(q.mean, p.scale_tril)
+    torch.testing.assert_close(kl_full(p, same_cov), kl_mean(p, same_cov) + kl_cov(p, same_cov))
+    torch.testing.assert_close(kl_cov(p, same_cov), torch.zeros(4, dtype=torch.float64))
+    same_mean = CholeskyGaussian(p.mean, q.scale_tril)
+    torch.testing.assert_close(kl_full(p, same_mean), kl_cov(p, same_mean))
+    torch.testing.assert_close(kl_mean(p, same_mean), torch.zeros(4, dtype=torch.float64))
+
+
+def test_kl_of_a_distribution_with_itself_is_zero():
+    p = random_gaussians(3, 4, seed=7)
+    for f in (kl_full, kl_mean, kl_cov):
+        torch.testing.assert_close(f(p, p), torch.zeros(3, dtype=torch.float64))
+
+
+def test_kl_rejects_mismatched_batches():
+    with pytest.raises(ValueError):
+        kl_full(random_gaussians(3, 2, 0), random_gaussians(4, 2, 1))
+
+
+# -- Actor ---------------------------------------------------------------------
+
+def test_actor_mean_respects_action_bounds_and_initial_covariance():
+    torch.manual_seed(0)
+    actor = GaussianActor(5, 3, hidden_sizes=(16, 16), init_std=0.4)
+    obs = 1e3 * torch.randn(64, 5)                       # far outside any training range
+    dist = actor.distribution(obs)
+    assert dist.mean.abs().max() <= 1.0
+    torch.testing.assert_close(actor.mean_action(obs), dist.mean)
+    L = dist.scale_tril
+    assert torch.equal(L, L.tril()) and (L.diagonal(dim1=-2, dim2=-1) > 0).all()
+    torch.testing.assert_close(dist.covariance, 0.16 * torch.eye(3).expand(64, 3, 3))
+
+
+def test_actor_has_full_covariance_after_training_signal():
+    torch.manual_seed(0)
+    actor = GaussianActor(2, 2, hidden_sizes=(8,))
+    opt = torch.optim.Adam(actor.parameters(), lr=0.05)
+    obs = torch.randn(32, 2)
+    target = torch.tensor([[1.0, 0.9], [0.9, 1.0]]).expand(32, 2, 2)
+    for _ in range(50):
+        opt.zero_grad()
+        (actor.distribution(obs).covariance - target).square().mean().backward()
+        opt.step()
+    assert actor.distribution(obs).covariance[:, 0, 1].min() > 0.5
+
+
+def test_sample_shape_reproducibility_and_statistics():
+    torch.manual_seed(0)
+    actor = GaussianActor(4, 2, hidden_sizes=(16,))
+    obs = torch.randn(3, 4)
+    a1 = actor.sample(obs, 32, generator=torch.Generator().manual_seed(1))
+    a2 = actor.sample(obs, 32, generator=torch.Generator().manual_seed(1))
+    assert a1.shape == (3, 32, 2) and torch.equal(a1, a2) and not a1.requires_grad
+    big = actor.sample(obs, 20000, generator=torch.Generator().manual_seed(2))
+    dist = actor.distribution(obs)
+    torch.testing.assert_close(big.mean(1), dist.mean.detach(), atol=0.02, rtol=0)
+    centred = big - big.mean(1, keepdim=True)
+    emp_cov = centred.transpose(1, 2) @ centred / big.shape[1]
+    torch.testing.assert_close(emp_cov, dist.covariance.detach(), atol=0.01, rtol=0)
+
+
+def test_log_prob_staticmethod_and_act_numpy():
+    torch.manual_seed(0)
+    actor = GaussianActor(4, 2, hidden_sizes=(16,))
+    obs = torch.randn(3, 4)
+    dist = actor.distribution(obs)
+    a = dist.sample(5)
+    torch.testing.assert_close(GaussianActor.log_prob(dist, a), dist.log_prob(a))
+    single = actor.act(np.zeros(4), deterministic=True)
+    assert single.shape == (2,) and isinstance(single, np.ndarray)
+    np.testing.assert_allclose(single, actor.mean_action(torch.zeros(1, 4))[0].detach().numpy())
+    assert actor.act(np.zeros((6, 4))).shape == (6, 2)
+
+
+@pytest.mark.parametrize("kwargs", [dict(obs_dim=0, act_dim=2), dict(obs_dim=3, act_dim=2.5),
+                                    dict(obs_dim=3, act_dim=2, hidden_sizes=()),
+                                    dict(obs_dim=3, act_dim=2, init_std=1e-4)])
+def test_actor_rejects_bad_sizes(kwargs):
+    with pytest.raises(ValueError):
+        GaussianActor(**kwargs)
+
+
+# -- Critics -------------------------------------------------------------------
+
+def reference_member(critic, j, obs, act):
+    """Member j as a plain MLP on the concatenated [s; a]."""
+    x = torch.cat([obs, act], -1)
+    for layer in range(critic.n_layers):
+        x = x @ critic.weights[j * critic.n_layers + layer].T + critic.biases[j * critic.n_layers + layer]
+        if layer < critic.n_layers - 1:
+            x = torch.relu(x)
+    return x.squeeze(-1)
+
+
+def test_ensemble_particles_match_flattened_and_plain_mlp():
+    torch.manual_seed(0)
+    critic = QEnsemble(5, 3, hidden_sizes=(16, 16), n_members=2)
+    obs, act = torch.randn(4, 5), torch.randn(4, 7, 3)
+    q = critic.members(obs, act)
+    assert q.shape == (2, 4, 7)
+    flat_obs = obs.unsqueeze(1).expand(4, 7, 5)
+    torch.testing.assert_close(critic.members(flat_obs, act), q)
+    torch.testing.assert_close(critic.members(flat_obs.reshape(28, 5), act.reshape(28, 3)),
+                               q.reshape(2, 28))
+    for j in range(2):
+        torch.testing.assert_close(q[j], reference_member(critic, j, flat_obs, act))
+
+
+def test_ensemble_forward_is_min_over_members():
+    torch.manual_seed(0)
+    critic = QEnsemble(3, 2, hidden_sizes=(8,), n_members=2)
+    obs, act = torch.randn(50, 3), torch.randn(50, 2)
+    q = critic.members(obs, act)
+    assert not torch.equal(q[0], q[1])
+    torch.testing.assert_close(critic(obs, act), torch.minimum(q[0], q[1]))
+    single = QEnsemble(3, 2, hidden_sizes=(8,), n_members=1)
+    torch.testing.assert_close(single(obs, act), single.members(obs, act)[0])
+
+
+def test_ensemble_rejects_bad_shapes():
+    critic = QEnsemble(3, 2, hidden_sizes=(8,))
+    with pytest.raises(ValueError):
+        critic(torch.randn(4, 3), torch.randn(5, 2))
+    with pytest.raises(ValueError):
+        critic(torch.randn(4, 2), torch.randn(4, 2))
+    with pytest.raises(ValueError):
+        QEnsemble(3, 2, n_members=0)
+
+
+def test_td_target_done_blocks_bootstrap_and_truncation_bootstraps():
+    torch.manual_seed(0)
+    target = QEnsemble(3, 2, hidden_sizes=(8,), n_members=2)
+    reward = torch.tensor([1.0, -2.0, 0.5])
+    obs_next, a_next = torch.randn(3, 3), torch.randn(3, 2)
+    terminated = torch.tensor([1.0, 1.0, 1.0])
+    torch.testing.assert_close(td_target(target, reward, terminated, obs_next, a_next, 0.99), reward)
+    # done = 0 (a truncated or ordinary step) bootstraps from the min over members
+    y = td_target(target, reward, torch.zeros(3), obs_next, a_next, 0.99)
+    q = target.members(obs_next, a_next).detach()
+    torch.testing.assert_close(y, reward + 0.99 * torch.minimum(q[0], q[1]))
+    mixed = td_target(target, reward, torch.tensor([0.0, 1.0, 0.0]), obs_next, a_next, 0.99)
+    torch.testing.assert_close(mixed[1], reward[1])
+    torch.testing.assert_close(mixed[[0, 2]], y[[0, 2]])
+
+
+def test_td_target_averages_k_next_actions_of_the_min():
+    torch.manual_seed(0)
+    target = QEnsemble(3, 2, hidden_sizes=(8,), n_members=2)
+    obs_next, a_next = torch.randn(3, 3), torch.randn(3, 4, 2)
+    y = td_target(target, torch.zeros(3), torch.zeros(3), obs_next, a_next, 0.5)
+    torch.testing.assert_close(y, 0.5 * target(obs_next, a_next).detach().mean(-1))
+    assert not y.requires_grad
+    with pytest.raises(ValueError):
+        td_target(target, torch.zeros(3), torch.zeros(3), obs_next, a_next, 1.0)
+
+
+def test_critic_loss_sums_member_mses():
+    torch.manual_seed(0)
+    critic = QEnsemble(3, 2, hidden_sizes=(8,), n_members=2)
+    obs, act, y = torch.randn(10, 3), torch.randn(10, 2), torch.randn(10)
+    loss = critic_loss(critic, obs, act, y)
+    q = critic.members(obs, act)
+    torch.testing.assert_close(loss, ((q[0] - y) ** 2).mean() + ((q[1] - y) ** 2).mean())
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in critic.parameters())
+
+
+def test_polyak_tau_one_copies_tau_zero_keeps_and_half_averages():
+    torch.manual_seed(0)
+    source = QEnsemble(3, 2, hidden_sizes=(8,))
+    target = make_target(QEnsemble(3, 2, hidden_sizes=(8,)))
+    assert all(not p.requires_grad for p in target.parameters())
+    before = [p.clone() for p in target.parameters()]
+    polyak_update(target, source, 0.0)
+    assert all(torch.equal(a, b) for a, b in zip(target.parameters(), before))
+    polyak_update(target, source, 0.5)
+    for t, s, b in zip(target.parameters(), source.parameters(), before):
+        torch.testing.assert_close(t, 0.5 * (s + b))
+    polyak_update(target, source, 1.0)
+    assert all(torch.equal(t, s) for t, s in zip(target.parameters(), source.parameters()))
+    # a copy, not shared storage
+    next(source.parameters()).data.add_(1.0)
+    assert not torch.equal(next(target.parameters()), next(source.parameters()))
+    with pytest.raises(ValueError):
+        polyak_update(target, source, 1.5)
+
+
+def test_make_target_is_an_independent_frozen_copy():
+    actor = GaussianActor(3, 2, hidden_sizes=(8,))
+    target = make_target(actor)
+    obs = torch.randn(4, 3)
+    torch.testing.assert_close(target.mean_action(obs), actor.mean_action(obs))
+    assert all(p.requires_grad for p in actor.parameters())
+    assert not math.isnan(float(target.distribution(obs).entropy().sum()))
