@@ -26,6 +26,7 @@ venv: $(STAMP)
 
 repro: venv
 	$(BIN)/safer-lit notebooks run --budget $(BUDGET)
+	$(BIN)/safer-lit report
 
 test: venv
 	$(BIN)/python -m pytest

@@ -50,12 +50,12 @@ from tqdm.auto import tqdm
 from safer_lit import plots, tabular
 from safer_lit import theory as th
 from safer_lit.budgets import from_parameters
-from safer_lit.paths import build_dir, save_figure
+from safer_lit.paths import results_dir, save_figure
 
 budget = from_parameters(BUDGET, SEED)
 plots.set_style()
 pd.set_option("display.max_colwidth", 80)
-out_dir = build_dir(budget.name)
+out_dir = results_dir(budget.name)
 out_dir.mkdir(parents=True, exist_ok=True)
 started = time.perf_counter()
 print(f"budget {budget.name!r}: {budget.theory_instances} random instances, worlds {budget.seeds}")

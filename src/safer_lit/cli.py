@@ -4,6 +4,7 @@
     safer-lit notebooks list
     safer-lit tasks
     safer-lit budgets
+    safer-lit report
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ def _cmd_budgets(args) -> int:
     return 0
 
 
+def _cmd_report(args) -> int:
+    from .report import update_paper_repro
+
+    names = update_paper_repro()
+    print(f"paper_repro.md: regenerated {len(names)} section(s): {', '.join(names) or 'none'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="safer-lit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -87,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("tasks", help="print the task table").set_defaults(func=_cmd_tasks)
     sub.add_parser("budgets", help="print the budgets").set_defaults(func=_cmd_budgets)
+    sub.add_parser("report", help="regenerate the generated sections of paper_repro.md "
+                   "from results/").set_defaults(func=_cmd_report)
     return parser
 
 
