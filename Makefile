@@ -12,7 +12,7 @@ STAMP  := $(VENV)/.installed-from-lock
 export MPLBACKEND ?= Agg
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: venv repro test notebooks html lock bench clean
+.PHONY: venv peer-venv repro test notebooks html lock bench clean
 
 $(STAMP): environment.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -44,6 +44,15 @@ lock:
 	@test -x .venv-tools/bin/pip-compile || ($(PYTHON) -m venv .venv-tools && .venv-tools/bin/pip install --quiet pip-tools)
 	.venv-tools/bin/pip-compile --quiet --strip-extras --extra test --extra cluster \
 	    --no-emit-index-url --no-emit-find-links -o environment.lock pyproject.toml
+
+# The speed peer (FSRL's CVPO) in its own venv; benchmarks use it when present.
+PEER_STAMP := .venv-peer/.installed-from-lock
+$(PEER_STAMP): benchmarks/peer-requirements.lock
+	@test -x .venv-peer/bin/python || $(PYTHON) -m venv .venv-peer
+	@set -o pipefail; .venv-peer/bin/python -m pip install --quiet --no-deps -r benchmarks/peer-requirements.lock 2>&1 | { grep -v "is ignored: it is neither" || true; }
+	@touch $(PEER_STAMP)
+
+peer-venv: $(PEER_STAMP)
 
 bench: venv
 	@for script in benchmarks/[a-z]*.py; do echo "== $$script"; $(BIN)/python $$script || exit 1; done
