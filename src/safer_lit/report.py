@@ -49,6 +49,18 @@ def largest_budget_with(filename: str, results_root: Path | None = None) -> str 
     return None
 
 
+_NOT_RUN = "_Not run yet: run notebook {notebook} at the small or paper budget._"
+
+
+def _latest(filename: str, results_root: Path | None) -> tuple[str, pd.DataFrame] | None:
+    """``(budget, table)`` of the largest budget with ``results/<budget>/filename``, or ``None``."""
+    budget = largest_budget_with(filename, results_root)
+    if budget is None:
+        return None
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    return budget, pd.read_csv(root / budget / filename)
+
+
 def _markdown(df: pd.DataFrame, floatfmt: str = ".3g") -> str:
     def fmt(v):
         if isinstance(v, float):
@@ -69,11 +81,11 @@ def _command(budget: str, notebook: str) -> str:
 def theory_verdicts_section(results_root: Path | None = None) -> str:
     """The verdict table of notebook 03 (every inequality of Section 4.4, checked exactly)."""
     name = "03_theory_bounds_verdicts.csv"
-    budget = largest_budget_with(name, results_root)
-    if budget is None:
-        return "_Not run yet: run notebook 03_theory_bounds at the small or paper budget._"
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    df = pd.read_csv(root / budget / name).set_index("statement")
+    found = _latest(name, results_root)
+    if found is None:
+        return _NOT_RUN.format(notebook="03_theory_bounds")
+    budget, df = found
+    df = df.set_index("statement")
     verdict = ["holds" if v == 0 else "VIOLATED" for v in df["violated"]]
     df.insert(0, "verdict", verdict)
     return (f"Budget `{budget}`; result file `results/{budget}/{name}`, written by "
@@ -83,11 +95,10 @@ def theory_verdicts_section(results_root: Path | None = None) -> str:
 def theory_table7_section(results_root: Path | None = None) -> str:
     """Tabular analogue of Table 7: vanilla vs robust M-step under the exact MC adversary."""
     name = "03_theory_bounds_em_runs.csv"
-    budget = largest_budget_with(name, results_root)
-    if budget is None:
-        return "_Not run yet: run notebook 03_theory_bounds at the small or paper budget._"
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    runs = pd.read_csv(root / budget / name)
+    found = _latest(name, results_root)
+    if found is None:
+        return _NOT_RUN.format(notebook="03_theory_bounds")
+    budget, runs = found
     last = runs[runs.iteration == runs.iteration.max()].copy()
     last["v_c / kappa"] = last.v_c / last.kappa
     last["v_c_mc / kappa"] = last.v_c_mc / last.kappa
