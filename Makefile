@@ -55,7 +55,9 @@ $(PEER_STAMP): benchmarks/peer-requirements.lock
 peer-venv: $(PEER_STAMP)
 
 bench: venv
-	@for script in benchmarks/[a-z]*.py; do echo "== $$script"; $(BIN)/python $$script || exit 1; done
+	@# peer_*.py run inside .venv-peer; the suites call them themselves when it exists.
+	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*) continue;; esac; \
+	    echo "== $$script"; $(BIN)/python $$script || exit 1; done
 
 clean:
 	rm -rf build .pytest_cache
