@@ -1,0 +1,1060 @@
+r"""PPO-Lagrangian and its robust variants SA-PPOL and ADV-PPOL: the update's building blocks, Appendix B.2.2.
+
+The on-policy baselines of Tables 2 and 5 are all one learner, PPO-Lagrangian
+(PPOL), with a different input or an extra loss term:
+
+* **PPOL**: the clipped PPO objective, Eq. (69), with a cost term and a PID
+  Lagrange multiplier, Eq. (70).
+* **SA-PPOL** (Algorithm 4): PPOL plus $\beta\,D_{KL}(\pi(\cdot|s)\,\|\,\pi_\theta(\cdot|\tilde s))$,
+  with $\tilde s$ from the MAD attacker. **SA-PPOL(MC)**: the same, with $\tilde s$ from the MC attacker.
+* **ADV-PPOL** (Algorithm 5): PPOL trained on rollouts collected by $\pi_\theta \circ \nu_{MC}$.
+  The stored observations are the perturbed ones. There is no regulariser.
+
+This module holds the pieces. The rollout loop, the logging and the checkpoints
+live in the shared run machinery. The pieces are:
+
+* :class:`DiagonalGaussianActor`, the on-policy actor of B.3.2, and :class:`ValueCritic`, $(V_r, V_c)$.
+* :func:`gae`, Generalised Advantage Estimation, with termination and truncation handled separately.
+* :func:`ppo_surrogate` (Eq. 69), :func:`cost_surrogate` and :func:`ppol_loss` (Eq. 70).
+* :class:`PIDLagrangian`, the multiplier $\lambda$ of Stooke et al. (2020).
+* :func:`approx_kl` and :func:`kl_early_stop`, target-KL early stopping.
+* :func:`robustness_regulariser`, the SA-PPOL term (Algorithm 4, line 7), in KL or MSE form.
+* :class:`RolloutBuffer`, which stores T steps x E envs, runs GAE and yields seeded minibatches.
+* :class:`PPOConfig` and :func:`ppo_update`, one epoch's actor and critic iterations.
+
+Where the paper, the public code and this module differ
+-------------------------------------------------------
+"rsrl" is the authors' public code (``../shared/REFERENCE.md``). Facts about it
+that REFERENCE.md does not list were read from its source. They are marked
+"(rsrl source)".
+
+**The cost term of Eq. (70).** Eq. (70) reads
+$\ell_{ppol} = \frac{1}{1+\lambda}(\ell_{ppo} - \lambda A_c^{\pi_{\theta_k}}(s,a))$.
+Read literally, $A_c$ is a constant of the data: it has no gradient with respect to
+$\theta$, so the cost would never enter the update and $\lambda$ would only
+rescale the reward objective. The term that trains is the importance-weighted
+cost advantage $\frac{\pi_\theta(a|s)}{\pi_{\theta_k}(a|s)} A_c$. Its gradient at
+$\theta_k$ is the policy gradient of $J_c$. rsrl uses it, unclipped (rsrl source:
+the ratio times the cost advantage times the multiplier), and so does this module:
+``cost_surrogate="ratio"``. ``cost_surrogate="clipped"`` is the pessimistic clipped
+form $\max(rA_c, \mathrm{clip}(r)A_c)$. It is offered for experiments, and it is
+not the default. The loss minimised is $-\ell_{ppol}$, averaged over the batch.
+
+**Clip 0.2, not 0.02.** B.3.2 says "a clipping coefficient of 0.02". rsrl's PPO
+ratio clip is 0.2 (REFERENCE.md), the usual PPO value, and this module uses 0.2:
+``clip_ratio=0.2``. rsrl also clips the actor's *gradient norm* at 0.02 before
+every actor step (rsrl source). That is the likely origin
+of the paper's number, so ``max_grad_norm=0.02`` is the default too. Under Adam,
+a norm clip mostly rescales each step's gradient, so its effect on the update is small.
+
+**Advantage normalisation.** It is done once over the whole epoch's batch, not
+per minibatch. Reward advantages are standardised to mean 0 and std 1
+(``adv_r_norm="standardize"``, as in rsrl). Cost advantages are only *centred*
+(``adv_c_norm="center"``). rsrl leaves them raw (rsrl source). Centring changes
+no expected gradient:
+$\nabla_\theta \mathbb{E}_{a\sim\pi_{\theta_k}}[\tfrac{\pi_\theta}{\pi_{\theta_k}} b] = b\,\nabla_\theta 1 = 0$.
+It only lowers the variance. Not rescaling keeps the units that $\lambda$ trades
+against. Both modes are configurable.
+
+**PID Lagrangian.** The error is $e_k = \bar J_{c,k} - d$, where $\bar J_{c,k}$ is the mean
+episodic cost of the epoch's finished episodes and $d$ is the cost limit. The
+paper writes that the controller acts on $V_c^\pi$. rsrl feeds it the measured
+episode cost (REFERENCE.md), and so does this module. Then
+
+$$I_k = \max(0, I_{k-1} + e_k),\quad D_k = \max(0, \hat J_k - \hat J_{k-1}),\quad
+\lambda_k = \max\big(0,\ K_P \max(0, \hat e_k) + K_I I_k + K_D D_k\big).$$
+
+The integral is clamped at 0 from below (anti-windup) and has no upper cap. A long
+run of satisfied epochs therefore cannot bank a negative reserve that would
+delay the reaction to a later violation. The derivative is one-sided: a rising
+cost raises $\lambda$, a falling one does not lower it. $\hat e$ and $\hat J$ are
+exponential moving averages of $e$ and $J$ with rates ``ema_p`` and ``ema_d``, as
+in Stooke et al. (2020). The default is 0, no smoothing: the raw signals, as in rsrl.
+The derivative is 0 at the first update. rsrl starts from a previous error of 0,
+which gives a one-off kick of $K_D \max(0, e_0)$, at most 0.001 e_0 (rsrl source).
+
+**Iterations and minibatches.** One *iteration* is one gradient step on one
+minibatch of ``minibatch_size`` (Table 4: 300). Minibatches are drawn from
+shuffled passes over the batch. Each pass covers every sample exactly once, then
+a new permutation starts. The actor runs up to ``actor_iters`` steps (Table 4:
+80, 80, 80, 160) and stops early on the target KL. The critics run ``critic_iters``
+steps (80). ``minibatch_size=None`` makes every iteration a full-batch step,
+which is what rsrl does (rsrl source: actor and value updates on the whole
+epoch's data; its ``batch_size=300`` is the minibatch of the off-policy Q critics
+that the attackers use). Cost on this machine (1 thread, (256, 256) nets,
+Ball-Circle's 45,000 samples, 80 + 80 iterations with the regulariser): 0.8 s a
+call with minibatches of 300, against 112 s with full batches. With minibatches,
+80 actor steps see 24,000 samples, about half the epoch's batch.
+
+**Target KL.** Before each actor step, the KL between $\pi_{\theta_k}$ and the current
+$\pi_\theta$ is estimated on the step's minibatch. The step is skipped and the
+actor loop ends when the estimate exceeds ``1.5 * target_kl`` (REFERENCE.md). The
+estimator is $k_3 = \mathbb{E}[(r - 1) - \log r]$ with $r = \pi_\theta/\pi_{\theta_k}$.
+It is unbiased for $D_{KL}(\pi_{\theta_k}\|\pi_\theta)$, never negative, and has lower
+variance than $k_1 = \mathbb{E}[-\log r]$, which rsrl uses on its full batch.
+On a 300-sample minibatch $k_1$ can even be negative. ``kl_estimator="k1"`` is available.
+
+**The SA-PPOL regulariser.** Algorithm 4, line 7:
+$\tilde L_{KL} = D_{KL}(\pi(\cdot|s)\,\|\,\pi_\theta(\cdot|\tilde s))$, "no gradient from $\pi(s)$".
+Here $\pi(\cdot|s)$ is the *current* policy on the clean state with its gradient
+stopped, recomputed at every iteration, as in SA-PPO (Zhang et al., 2020a). The
+KL is the exact closed form between the two Gaussians (:func:`safer_lit.networks.kl_full`),
+and it is the default. rsrl's SA-PPOL uses an MSE instead (REFERENCE.md),
+$\|\mathrm{sg}[\mu_\theta(s)] - \mu_\theta(\tilde s)\|_2^2$, summed over action dimensions
+and averaged over states, with weight 1 (rsrl source). That form is
+``regulariser="mse"``. For the diagonal actor with a state-independent
+$\sigma$ (:class:`DiagonalGaussianActor`), the KL reduces to
+$\tfrac12 \sum_j (\mu_j(s) - \mu_j(\tilde s))^2 / \sigma_j^2$. It is the MSE
+weighted by $1/(2\sigma^2)$, so the two forms differ by a per-dimension scale that
+grows as the policy sharpens. The weight $\beta$ (Algorithm 4, line 9) is not
+given in the paper. It is ``beta=1.0``, rsrl's weight. The term is added after
+the division by $1 + \lambda$, as in Algorithm 4, line 9.
+The perturbed states are computed once per epoch, before the actor iterations
+(Algorithm 4, line 4). They are an input of :func:`ppo_update`.
+
+A measured caveat of the stop-gradient. The clean and the perturbed policy
+share θ. A step on $\mathrm{sg}[\pi(s)]$ moves $\pi_\theta(\cdot|s)$ almost as much
+as $\pi_\theta(\cdot|\tilde s)$, so the part of the step that shrinks the gap
+is only second order. In one test, the regulariser was optimised *alone* with
+Adam: the (256, 256) actor, 3,000 random 8-d states, $\tilde s = s \pm 0.05$,
+80 full-batch steps at lr 3e-4. With the stop-gradient the KL rose from
+4.3e-5 to 1.5e-3. With the gradient through both states it fell to 8.5e-7.
+Alongside the PPO loss the term is therefore a weak smoothness pressure.
+``regulariser_stop_gradient=False`` gives the two-sided form. The default
+keeps Algorithm 4.
+
+**Value targets.** The critics regress on the GAE λ-returns $A_t + V(s_t)$. rsrl
+regresses on the discounted reward-to-go, bootstrapped at cuts. That is the
+λ-return with λ = 1 and is ``value_target_lambda=1.0``.
+
+**The actor.** B.3.2: "Gaussian policies with mean vectors given as the outputs of
+neural networks, and with variances that are separate learnable parameters".
+:class:`DiagonalGaussianActor` is that actor. Its mean is squashed into the action
+box by a tanh. rsrl squashes with a scaled sigmoid, which is the same map up to a
+factor 2 in the pre-activation. Its log-std starts at -0.5 (rsrl source). Every
+function here takes any actor with ``distribution(obs)`` returning a
+:class:`~safer_lit.networks.CholeskyGaussian` and a ``mean_action(obs)``, so
+:class:`~safer_lit.networks.GaussianActor` works too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from safer_lit.networks import CholeskyGaussian, _check_sizes, _mlp, kl_full
+
+__all__ = ["DiagonalGaussianActor", "ValueCritic", "value_loss", "act_and_values",
+           "gae", "normalize_advantages", "ppo_surrogate", "cost_surrogate", "ppol_loss",
+           "PIDLagrangian", "approx_kl", "kl_early_stop", "robustness_regulariser",
+           "RolloutBuffer", "minibatch_indices", "PPOConfig", "make_optimizers", "ppo_update",
+           "ADV_NORMS", "COST_SURROGATES", "KL_ESTIMATORS", "REGULARISERS"]
+
+ADV_NORMS: tuple[str, ...] = ("none", "center", "standardize")
+"""Advantage normalisations over the epoch's batch (:func:`normalize_advantages`)."""
+COST_SURROGATES: tuple[str, ...] = ("ratio", "clipped")
+"""Forms of the cost term of Eq. (70) (:func:`cost_surrogate`)."""
+KL_ESTIMATORS: tuple[str, ...] = ("k3", "k1")
+"""Sample estimators of $D_{KL}(\\pi_{\\theta_k}\\|\\pi_\\theta)$ (:func:`approx_kl`)."""
+REGULARISERS: tuple[str, ...] = ("kl", "mse")
+"""Forms of the SA-PPOL robustness regulariser (:func:`robustness_regulariser`)."""
+
+
+# -----------------------------------------------------------------------------
+# Validation
+# -----------------------------------------------------------------------------
+
+def _is_number(x) -> bool:
+    return not isinstance(x, bool) and isinstance(x, (int, float, np.integer, np.floating))
+
+
+def _check_float(name: str, value, lo: float | None = None, hi: float | None = None, *,
+                 lo_open: bool = False, hi_open: bool = False) -> float:
+    if not _is_number(value) or not math.isfinite(float(value)):
+        raise ValueError(f"{name} must be a finite number; got {value!r}")
+    v = float(value)
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo}; got {value!r}")
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        raise ValueError(f"{name} must be {'<' if hi_open else '<='} {hi}; got {value!r}")
+    return v
+
+
+def _check_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}; got {value!r}")
+    return int(value)
+
+
+def _check_choice(name: str, value, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}; got {value!r}")
+    return value
+
+
+# -----------------------------------------------------------------------------
+# Actor and critics (B.3.2)
+# -----------------------------------------------------------------------------
+
+class DiagonalGaussianActor(nn.Module):
+    r"""$\pi_\theta(\cdot|s) = \mathcal{N}(\tanh(f_\theta(s)),\ \mathrm{diag}(\sigma^2))$, $\log\sigma$ learnable, state-independent.
+
+    This is the on-policy actor of B.3.2: the mean comes from a ReLU MLP (two
+    hidden layers of 256), and the variances are "separate learnable
+    parameters". ``distribution`` returns a :class:`~safer_lit.networks.CholeskyGaussian`
+    with a diagonal factor, so ``log_prob``, ``entropy``, :func:`~safer_lit.networks.kl_full`
+    and the attackers work unchanged. Sampled actions are not squashed. The
+    environment clips them to [-1, 1], and ``log_prob`` is the density of the
+    unsquashed Gaussian, so a rollout must store the *raw* sample.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int] = (256, 256),
+                 init_log_std: float = -0.5, log_std_bounds: tuple[float, float] = (-20.0, 2.0)):
+        super().__init__()
+        hidden = _check_sizes(obs_dim, act_dim, hidden_sizes)
+        lo, hi = (_check_float("log_std_bounds", b) for b in log_std_bounds)
+        init_log_std = _check_float("init_log_std", init_log_std)
+        if not lo < init_log_std < hi:
+            raise ValueError(f"need log_std_bounds[0] < init_log_std < log_std_bounds[1]; got "
+                             f"{log_std_bounds} and {init_log_std}")
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        self.log_std_bounds = (lo, hi)
+        self.trunk = _mlp((self.obs_dim, *hidden))
+        self.mean_head = nn.Linear(hidden[-1], self.act_dim)
+        self.log_std = nn.Parameter(torch.full((self.act_dim,), init_log_std))
+
+    def mean_action(self, obs: Tensor) -> Tensor:
+        r"""The deterministic action $\tanh(f_\theta(s)) \in [-1, 1]^{d_a}$, shape ``(B, d_a)``."""
+        return torch.tanh(self.mean_head(self.trunk(obs)))
+
+    def distribution(self, obs: Tensor) -> CholeskyGaussian:
+        r"""$\pi_\theta(\cdot|s)$ for ``obs`` of shape ``(B, d_s)``."""
+        mean = self.mean_action(obs)
+        std = self.log_std.clamp(*self.log_std_bounds).exp()
+        return CholeskyGaussian(mean, torch.diag_embed(std.expand_as(mean)))
+
+    forward = distribution
+
+    def act(self, obs, deterministic: bool = False,
+            generator: torch.Generator | None = None) -> np.ndarray:
+        """One action per observation for the environment loop (numpy in, numpy out)."""
+        x = torch.as_tensor(np.asarray(obs), dtype=self.log_std.dtype)
+        single = x.dim() == 1
+        x = x.reshape(1, -1) if single else x
+        with torch.no_grad():
+            a = self.mean_action(x) if deterministic else self.distribution(x).sample(1, generator)[:, 0]
+        a = a.numpy()
+        return a[0] if single else a
+
+
+class ValueCritic(nn.Module):
+    r"""The two state-value critics $V_r(s)$ and $V_c(s)$ of PPO-Lagrangian, as two separate MLPs.
+
+    Each net is ReLU MLP(s) -> scalar, with two hidden layers of 256 (B.3.2).
+    ``forward(obs)`` returns ``(v_r, v_c)``, each of shape ``(B,)``. The nets are separate
+    (no shared trunk), as in rsrl, so one Adam over both is the same as one Adam per critic.
+    """
+
+    def __init__(self, obs_dim: int, hidden_sizes: Sequence[int] = (256, 256)):
+        super().__init__()
+        hidden = _check_sizes(obs_dim, 1, hidden_sizes)
+        self.obs_dim = int(obs_dim)
+        self.v_r = nn.Sequential(_mlp((self.obs_dim, *hidden)), nn.Linear(hidden[-1], 1))
+        self.v_c = nn.Sequential(_mlp((self.obs_dim, *hidden)), nn.Linear(hidden[-1], 1))
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        return self.v_r(obs).squeeze(-1), self.v_c(obs).squeeze(-1)
+
+    def values(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """``(V_r, V_c)`` of numpy observations ``(..., d_s)`` as float64 numpy arrays, without gradient."""
+        param = self.v_r[-1].weight
+        x = torch.as_tensor(np.asarray(obs), dtype=param.dtype)
+        with torch.no_grad():
+            v_r, v_c = self(x.reshape(-1, self.obs_dim))
+        shape = x.shape[:-1]
+        return (v_r.reshape(shape).double().numpy(), v_c.reshape(shape).double().numpy())
+
+
+def value_loss(critic: ValueCritic, obs: Tensor, ret_r: Tensor, ret_c: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    r"""$\mathrm{MSE}(V_r, \hat R_r) + \mathrm{MSE}(V_c, \hat R_c)$. Returns ``(total, loss_r, loss_c)``."""
+    v_r, v_c = critic(obs)
+    loss_r = (v_r - ret_r.detach()).square().mean()
+    loss_c = (v_c - ret_c.detach()).square().mean()
+    return loss_r + loss_c, loss_r, loss_c
+
+
+def act_and_values(actor: nn.Module, critic: ValueCritic, obs,
+                   generator: torch.Generator | None = None) -> dict[str, np.ndarray]:
+    """One rollout step: a raw action sample, its log-density and ``(V_r, V_c)`` at ``obs`` ``(E, d_s)``.
+
+    Returns numpy arrays ``action (E, d_a)`` (unclipped; clip it for the env,
+    store it raw), ``logp (E,)``, ``v_r (E,)``, ``v_c (E,)``.
+    """
+    param = next(actor.parameters())
+    x = torch.as_tensor(np.asarray(obs), dtype=param.dtype).reshape(-1, critic.obs_dim)
+    with torch.no_grad():
+        dist = actor.distribution(x)
+        a = dist.sample(1, generator)[:, 0]
+        logp = dist.log_prob(a)
+        v_r, v_c = critic(x)
+    return {"action": a.numpy(), "logp": logp.double().numpy(),
+            "v_r": v_r.double().numpy(), "v_c": v_c.double().numpy()}
+
+
+# -----------------------------------------------------------------------------
+# GAE
+# -----------------------------------------------------------------------------
+
+def _as_float_array(name: str, x, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    if isinstance(x, Tensor):
+        x = x.detach().cpu().numpy()
+    a = np.asarray(x, dtype=np.float64)
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
+    return a
+
+
+def _as_bool_array(name: str, x, shape: tuple[int, ...]) -> np.ndarray:
+    if isinstance(x, Tensor):
+        x = x.detach().cpu().numpy()
+    a = np.asarray(x)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
+    return a.astype(bool)
+
+
+def gae(rewards, values, last_value, terminated, truncated, gamma: float = 0.995,
+        gae_lambda: float = 0.97, truncated_value=None) -> tuple[np.ndarray, np.ndarray]:
+    r"""Generalised Advantage Estimation (Schulman et al., 2016) over a rollout of T steps (x E envs).
+
+    $$\delta_t = f_t + \gamma\, V_{next,t} - V(s_t),\qquad
+      \hat A_t = \delta_t + \gamma\lambda\,(1 - \mathrm{cut}_t)\,\hat A_{t+1},\qquad
+      \hat R_t = \hat A_t + V(s_t),$$
+
+    where $f$ is the reward or the cost, and the state after step t decides $V_{next,t}$:
+
+    * **terminated** at t: $V_{next,t} = 0$. The episode ended in a terminal state, so no bootstrap.
+    * **truncated** at t (time limit): $V_{next,t}$ = ``truncated_value[t]``, the value of
+      the state the episode was cut at. The caller computes it from the final
+      observation, since the next stored observation is the reset one.
+    * otherwise: $V_{next,t} = V(s_{t+1})$ = ``values[t+1]``, or ``last_value`` at t = T - 1
+      (the rollout ends mid-episode, so bootstrap from the state after it).
+
+    $\mathrm{cut}_t$ = terminated or truncated. The λ-chain stops at an episode boundary.
+    A step that is both terminated and truncated counts as terminated.
+
+    Shapes: ``rewards``, ``values``, ``terminated``, ``truncated`` (and
+    ``truncated_value``, read only where ``truncated``) are ``(T,)`` or ``(T, E)``.
+    ``last_value`` is a scalar or ``(E,)``. It is read only for envs whose last step
+    is not a cut, so it may be NaN elsewhere. Returns ``(advantages, returns)``
+    as float64 arrays of the rewards' shape. ``returns`` are the critic's
+    regression targets (λ-returns).
+    """
+    gamma = _check_float("gamma", gamma, 0.0, 1.0)
+    gae_lambda = _check_float("gae_lambda", gae_lambda, 0.0, 1.0)
+    r = _as_float_array("rewards", rewards)
+    if r.ndim not in (1, 2) or r.shape[0] == 0:
+        raise ValueError(f"rewards must have shape (T,) or (T, E) with T >= 1; got {r.shape}")
+    shape = r.shape
+    v = _as_float_array("values", values, shape)
+    term = _as_bool_array("terminated", terminated, shape)
+    trunc = _as_bool_array("truncated", truncated, shape) & ~term
+    last = _as_float_array("last_value", last_value)
+    if last.shape not in ((), shape[1:]):
+        raise ValueError(f"last_value must be a scalar or have shape {shape[1:]}; got {last.shape}")
+    next_v = np.empty(shape)
+    next_v[:-1] = v[1:]
+    next_v[-1] = last
+    if trunc.any():
+        if truncated_value is None:
+            raise ValueError("a step is truncated: pass truncated_value, the value V(s_T) of the "
+                             "state each truncated episode was cut at")
+        next_v = np.where(trunc, _as_float_array("truncated_value", truncated_value, shape), next_v)
+    next_v = np.where(term, 0.0, next_v)
+    if not (np.isfinite(r).all() and np.isfinite(v).all() and np.isfinite(next_v).all()):
+        raise ValueError("rewards, values and every bootstrap value that is used must be finite")
+    delta = r + gamma * next_v - v
+    coef = (gamma * gae_lambda) * ~(term | trunc)
+    adv = np.empty(shape)
+    if r.ndim == 1:                          # plain floats: ~5x faster than 0-d numpy ops
+        running = 0.0
+        d_list, c_list = delta.tolist(), coef.tolist()
+        out = [0.0] * shape[0]
+        for t in range(shape[0] - 1, -1, -1):
+            running = d_list[t] + c_list[t] * running
+            out[t] = running
+        adv[:] = out
+    else:
+        running = np.zeros(shape[1:])
+        for t in range(shape[0] - 1, -1, -1):
+            running = delta[t] + coef[t] * running
+            adv[t] = running
+    return adv, adv + v
+
+
+def normalize_advantages(adv: Tensor, mode: str) -> Tensor:
+    """Normalise advantages over the whole batch: ``none``, ``center`` (minus the mean) or ``standardize``.
+
+    ``standardize`` divides by the population std plus 1e-8. See the module
+    docstring for why the cost advantages are only centred.
+    """
+    _check_choice("mode", mode, ADV_NORMS)
+    if mode == "none":
+        return adv
+    centred = adv - adv.mean()
+    if mode == "center":
+        return centred
+    return centred / (adv.std(unbiased=False) + 1e-8)
+
+
+# -----------------------------------------------------------------------------
+# Clipped PPO objective, Eq. (69), and the PPO-Lagrangian loss, Eq. (70)
+# -----------------------------------------------------------------------------
+
+def _check_clip(clip_ratio) -> float:
+    return _check_float("clip_ratio", clip_ratio, 0.0, 1.0, lo_open=True, hi_open=True)
+
+
+def ppo_surrogate(logp: Tensor, logp_old: Tensor, adv: Tensor, clip_ratio: float = 0.2) -> Tensor:
+    r"""Per-sample clipped objective of Eq. (69), to be *maximised*:
+
+    $$\ell_{ppo} = \min\big(r A,\ \mathrm{clip}(r, 1-\epsilon, 1+\epsilon) A\big),\qquad
+      r = \pi_\theta(a|s) / \pi_{\theta_k}(a|s) = \exp(\log\pi_\theta - \log\pi_{\theta_k}).$$
+
+    When r is outside $[1-\epsilon, 1+\epsilon]$ on the side that A favours
+    ($r > 1+\epsilon$ with $A > 0$, or $r < 1-\epsilon$ with $A < 0$), the clipped term is
+    the minimum and is constant in θ, so the sample gives no gradient.
+    """
+    clip_ratio = _check_clip(clip_ratio)
+    ratio = torch.exp(logp - logp_old)
+    return torch.min(ratio * adv, ratio.clamp(1.0 - clip_ratio, 1.0 + clip_ratio) * adv)
+
+
+def cost_surrogate(logp: Tensor, logp_old: Tensor, adv_c: Tensor, clip_ratio: float = 0.2,
+                   mode: str = "ratio") -> Tensor:
+    r"""Per-sample cost term of Eq. (70), to be *minimised*. See the module docstring.
+
+    ``ratio``: $r A_c$ (rsrl; the default). ``clipped``: $\max(r A_c, \mathrm{clip}(r) A_c)$,
+    the pessimistic form for a quantity being minimised. Eq. (70)'s literal $A_c$
+    is not offered: it has no gradient with respect to θ.
+    """
+    _check_choice("mode", mode, COST_SURROGATES)
+    ratio = torch.exp(logp - logp_old)
+    if mode == "ratio":
+        return ratio * adv_c
+    clip_ratio = _check_clip(clip_ratio)
+    return torch.max(ratio * adv_c, ratio.clamp(1.0 - clip_ratio, 1.0 + clip_ratio) * adv_c)
+
+
+def ppol_loss(logp: Tensor, logp_old: Tensor, adv_r: Tensor, adv_c: Tensor, lam: float,
+              clip_ratio: float = 0.2, cost_mode: str = "ratio") -> tuple[Tensor, dict[str, float]]:
+    r"""The PPO-Lagrangian loss, $-\ell_{ppol}$ of Eq. (70), averaged over the batch:
+
+    $$\mathcal{L} = -\frac{1}{1+\lambda}\Big(\overline{\ell_{ppo}} - \lambda\,\overline{r A_c}\Big).$$
+
+    ``lam`` is the multiplier λ, a constant here (no gradient flows into it).
+    Returns the loss and a dict of floats: ``surrogate_r`` (mean of Eq. 69),
+    ``surrogate_c`` (mean cost term) and ``clip_frac`` (the fraction of samples
+    with r outside the clip range).
+    """
+    lam = _check_float("lam", lam, 0.0)
+    clip_ratio = _check_clip(clip_ratio)
+    s_r = ppo_surrogate(logp, logp_old, adv_r, clip_ratio).mean()
+    s_c = cost_surrogate(logp, logp_old, adv_c, clip_ratio, cost_mode).mean()
+    loss = -(s_r - lam * s_c) / (1.0 + lam)
+    with torch.no_grad():
+        ratio = torch.exp(logp - logp_old)
+        clip_frac = ((ratio - 1.0).abs() > clip_ratio).float().mean()
+    return loss, {"surrogate_r": float(s_r.detach()), "surrogate_c": float(s_c.detach()),
+                  "clip_frac": float(clip_frac)}
+
+
+# -----------------------------------------------------------------------------
+# PID Lagrangian (Stooke et al., 2020)
+# -----------------------------------------------------------------------------
+
+class PIDLagrangian:
+    r"""The PID-controlled Lagrange multiplier λ of Eq. (70). See the module docstring for the equations.
+
+    Call :meth:`update` once per epoch with the epoch's episode costs (or their
+    mean). It returns the multiplier for that epoch's update. The gains default
+    to B.3.2: $K_P = 0.1$, $K_I = 0.003$, $K_D = 0.001$. The state consists of plain
+    Python floats (:meth:`state_dict`), so it fits a ``weights_only`` checkpoint.
+    """
+
+    _STATE_KEYS = ("integral", "p_signal", "d_signal", "lam", "updates")
+
+    def __init__(self, cost_limit: float, kp: float = 0.1, ki: float = 0.003, kd: float = 0.001,
+                 ema_p: float = 0.0, ema_d: float = 0.0):
+        self.cost_limit = _check_float("cost_limit", cost_limit, 0.0)
+        self.kp = _check_float("kp", kp, 0.0)
+        self.ki = _check_float("ki", ki, 0.0)
+        self.kd = _check_float("kd", kd, 0.0)
+        self.ema_p = _check_float("ema_p", ema_p, 0.0, 1.0, hi_open=True)
+        self.ema_d = _check_float("ema_d", ema_d, 0.0, 1.0, hi_open=True)
+        self.integral = 0.0                 # I_k, clamped at 0 from below
+        self.p_signal: float | None = None  # EMA of the error e (P term)
+        self.d_signal: float | None = None  # EMA of the cost J (D term)
+        self.lam = 0.0
+        self.updates = 0
+
+    @classmethod
+    def from_config(cls, config: PPOConfig, cost_limit: float) -> PIDLagrangian:
+        return cls(cost_limit, config.kp, config.ki, config.kd, config.pid_ema_p, config.pid_ema_d)
+
+    def update(self, episode_costs) -> float:
+        r"""One controller step with the epoch's episodic costs. Returns λ_k.
+
+        ``episode_costs``: a number (the mean episodic cost $\bar J_{c,k}$) or a
+        non-empty sequence of the epoch's finished episodes' costs (averaged).
+        """
+        costs = np.asarray(episode_costs, dtype=np.float64).reshape(-1)
+        if costs.size == 0 or not np.isfinite(costs).all():
+            raise ValueError("episode_costs must be a finite number or a non-empty sequence of "
+                             f"finite numbers; got {episode_costs!r}")
+        cost = float(costs.mean())
+        error = cost - self.cost_limit
+        self.integral = max(0.0, self.integral + error)
+        self.p_signal = error if self.p_signal is None else \
+            self.ema_p * self.p_signal + (1.0 - self.ema_p) * error
+        d_prev = self.d_signal
+        self.d_signal = cost if d_prev is None else self.ema_d * d_prev + (1.0 - self.ema_d) * cost
+        derivative = 0.0 if d_prev is None else max(0.0, self.d_signal - d_prev)
+        self.lam = max(0.0, self.kp * max(0.0, self.p_signal) + self.ki * self.integral
+                       + self.kd * derivative)
+        self.updates += 1
+        return self.lam
+
+    @property
+    def multiplier(self) -> float:
+        """The current λ (0 before the first update)."""
+        return self.lam
+
+    def state_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self._STATE_KEYS}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        missing = set(self._STATE_KEYS) - set(state)
+        if missing:
+            raise ValueError(f"PID state lacks {sorted(missing)}")
+        self.integral, self.lam = float(state["integral"]), float(state["lam"])
+        self.p_signal = None if state["p_signal"] is None else float(state["p_signal"])
+        self.d_signal = None if state["d_signal"] is None else float(state["d_signal"])
+        self.updates = int(state["updates"])
+
+
+# -----------------------------------------------------------------------------
+# Target-KL early stopping
+# -----------------------------------------------------------------------------
+
+def approx_kl(logp_old: Tensor, logp: Tensor, estimator: str = "k3") -> Tensor:
+    r"""Sample estimate of $D_{KL}(\pi_{\theta_k}\|\pi_\theta)$ from actions drawn by $\pi_{\theta_k}$.
+
+    With $\log r = \log\pi_\theta(a|s) - \log\pi_{\theta_k}(a|s)$: ``k1`` is
+    $\mathbb{E}[-\log r]$ (Spinning Up, rsrl). ``k3`` is $\mathbb{E}[(r - 1) - \log r]$,
+    which is never negative and has lower variance.
+    """
+    _check_choice("estimator", estimator, KL_ESTIMATORS)
+    with torch.no_grad():
+        log_ratio = logp - logp_old
+        if estimator == "k1":
+            return (-log_ratio).mean()
+        return (torch.expm1(log_ratio) - log_ratio).mean()
+
+
+def kl_early_stop(kl: float, target_kl: float | None = 0.01, factor: float = 1.5) -> bool:
+    """Whether to stop the actor iterations: ``kl > factor * target_kl`` (REFERENCE.md: 1.5 x 0.01).
+
+    ``target_kl=None`` disables early stopping.
+    """
+    if target_kl is None:
+        return False
+    target_kl = _check_float("target_kl", target_kl, 0.0, lo_open=True)
+    factor = _check_float("factor", factor, 0.0, lo_open=True)
+    return float(kl) > factor * target_kl
+
+
+# -----------------------------------------------------------------------------
+# SA-PPOL robustness regulariser (Algorithm 4, line 7)
+# -----------------------------------------------------------------------------
+
+def robustness_regulariser(actor: nn.Module, obs: Tensor, obs_perturbed: Tensor, kind: str = "kl",
+                           clean: CholeskyGaussian | None = None,
+                           stop_gradient: bool = True) -> Tensor:
+    r"""$\tilde L_{KL}$ of Algorithm 4, averaged over the batch, with no gradient through the clean state.
+
+    ``kl`` (default, the paper): $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)]\ \|\ \pi_\theta(\cdot|\tilde s))$,
+    the closed-form Gaussian KL. ``mse`` (rsrl):
+    $\|\mathrm{sg}[\mu_\theta(s)] - \mu_\theta(\tilde s)\|_2^2$, summed over action dimensions.
+    ``clean`` may pass $\pi_\theta(\cdot|s)$ if it is already computed. With
+    ``stop_gradient`` (the default, Algorithm 4) it is detached here either way.
+    ``stop_gradient=False`` lets the gradient flow through both states (see the
+    module docstring for a measurement). Both forms are 0 when $\tilde s = s$.
+    """
+    _check_choice("kind", kind, REGULARISERS)
+    if not isinstance(stop_gradient, bool):
+        raise TypeError(f"stop_gradient must be a bool; got {stop_gradient!r}")
+    if obs.shape != obs_perturbed.shape:
+        raise ValueError(f"obs and obs_perturbed must have the same shape; got {tuple(obs.shape)} "
+                         f"and {tuple(obs_perturbed.shape)}")
+    if stop_gradient:
+        if clean is None:
+            with torch.no_grad():
+                clean = actor.distribution(obs)
+        clean = clean.detach()
+    elif clean is None:
+        clean = actor.distribution(obs)
+    if kind == "kl":
+        return kl_full(clean, actor.distribution(obs_perturbed)).mean()
+    return (clean.mean - actor.mean_action(obs_perturbed)).square().sum(-1).mean()
+
+
+# -----------------------------------------------------------------------------
+# Rollout buffer and minibatches
+# -----------------------------------------------------------------------------
+
+def minibatch_indices(n: int, size: int, generator: torch.Generator | None = None) -> list[Tensor]:
+    """One shuffled pass over ``range(n)`` in minibatches of ``size``: every index exactly once.
+
+    The last minibatch holds the remainder when ``size`` does not divide ``n``.
+    The permutation comes from ``generator`` (torch's global RNG if ``None``).
+    """
+    n, size = _check_int("n", n), _check_int("size", size)
+    perm = torch.randperm(n, generator=generator)
+    return list(perm.split(size))
+
+
+def _minibatch_stream(n: int, size: int, generator: torch.Generator | None) -> Iterator[Tensor]:
+    """Endless minibatches: consecutive shuffled passes (a full batch is never shuffled)."""
+    if size >= n:
+        full = torch.arange(n)
+        while True:
+            yield full
+    while True:
+        yield from minibatch_indices(n, size, generator)
+
+
+class RolloutBuffer:
+    r"""On-policy storage for T steps x E envs, GAE for reward and cost, and seeded minibatches.
+
+    Per step, :meth:`store` takes, for every env: the observation the policy acted on
+    (for ADV-PPOL that is $\nu(s)$, Algorithm 5, line 3), the *raw* action sample,
+    its log-density, r, c, $V_r(s)$, $V_c(s)$, terminated, truncated, and, at a truncation, the
+    values of the state the episode was cut at. An optional extra observation
+    goes in the ``obs_perturbed`` slot (``store_perturbed=True``).
+    :meth:`finish` takes the values of the observations that follow the last stored step and
+    runs :func:`gae` for reward and cost. :meth:`get` returns flat tensors in
+    time-major order (index ``t * E + e``), and :meth:`minibatches` yields one
+    seeded shuffled pass.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, steps: int, n_envs: int = 1, *,
+                 gamma: float = 0.995, gae_lambda: float = 0.97,
+                 value_target_lambda: float | None = None, store_perturbed: bool = False,
+                 seed: int = 0):
+        self.obs_dim, self.act_dim = _check_int("obs_dim", obs_dim), _check_int("act_dim", act_dim)
+        self.steps, self.n_envs = _check_int("steps", steps), _check_int("n_envs", n_envs)
+        self.gamma = _check_float("gamma", gamma, 0.0, 1.0)
+        self.gae_lambda = _check_float("gae_lambda", gae_lambda, 0.0, 1.0)
+        self.value_target_lambda = None if value_target_lambda is None else \
+            _check_float("value_target_lambda", value_target_lambda, 0.0, 1.0)
+        if not isinstance(store_perturbed, bool):
+            raise TypeError(f"store_perturbed must be a bool; got {store_perturbed!r}")
+        self.store_perturbed = store_perturbed
+        self.generator = torch.Generator().manual_seed(_check_int("seed", seed, 0))
+        T, E = self.steps, self.n_envs
+        self.obs = np.zeros((T, E, self.obs_dim), np.float32)
+        self.act = np.zeros((T, E, self.act_dim), np.float32)
+        self.obs_perturbed = np.zeros((T, E, self.obs_dim), np.float32) if store_perturbed else None
+        for name in ("logp", "reward", "cost", "v_r", "v_c"):
+            setattr(self, name, np.zeros((T, E)))
+        self.final_v_r, self.final_v_c = np.full((T, E), np.nan), np.full((T, E), np.nan)
+        self.terminated, self.truncated = np.zeros((T, E), bool), np.zeros((T, E), bool)
+        self.reset()
+
+    @classmethod
+    def from_config(cls, config: PPOConfig, obs_dim: int, act_dim: int, steps: int,
+                    n_envs: int = 1, **kwargs) -> RolloutBuffer:
+        """A buffer with the config's ``gamma``, ``gae_lambda`` and ``value_target_lambda``."""
+        return cls(obs_dim, act_dim, steps, n_envs, gamma=config.gamma,
+                   gae_lambda=config.gae_lambda, value_target_lambda=config.value_target_lambda,
+                   **kwargs)
+
+    def reset(self) -> None:
+        """Empty the buffer for the next epoch (the minibatch generator keeps its state)."""
+        self.ptr = 0
+        self._result: dict[str, np.ndarray] | None = None
+        self.final_v_r.fill(np.nan)
+        self.final_v_c.fill(np.nan)
+
+    def __len__(self) -> int:
+        return self.ptr * self.n_envs
+
+    @property
+    def full(self) -> bool:
+        return self.ptr == self.steps
+
+    def _per_env(self, name: str, x, trailing: tuple[int, ...] = ()) -> np.ndarray:
+        if isinstance(x, Tensor):
+            x = x.detach().cpu().numpy()
+        a = np.asarray(x)
+        want = (self.n_envs, *trailing)
+        if a.shape != want:
+            if self.n_envs == 1 and a.shape == trailing:
+                a = a.reshape(want)
+            else:
+                raise ValueError(f"{name} must have shape {want}"
+                                 + (f" or {trailing}" if self.n_envs == 1 else "")
+                                 + f"; got {a.shape}")
+        return a
+
+    def store(self, obs, act, logp, reward, cost, v_r, v_c, terminated, truncated, *,
+              final_v_r=None, final_v_c=None, obs_perturbed=None) -> None:
+        """Append one step of every env. Shapes ``(E, ...)``, or unbatched when E = 1.
+
+        ``final_v_r`` / ``final_v_c``: $V_r$, $V_c$ of the state reached by a truncated
+        episode (its final observation, not the reset one), shape ``(E,)``. They are read only
+        where ``truncated`` and required if any env is truncated.
+        """
+        if self.ptr >= self.steps:
+            raise ValueError(f"the buffer is full ({self.steps} steps); call reset() first")
+        if self._result is not None:
+            raise ValueError("the buffer is finished; call reset() before storing a new rollout")
+        t = self.ptr
+        term = self._per_env("terminated", terminated).astype(bool)
+        trunc = self._per_env("truncated", truncated).astype(bool)
+        if (trunc & ~term).any():
+            if final_v_r is None or final_v_c is None:
+                raise ValueError("an env is truncated: pass final_v_r and final_v_c, the values of "
+                                 "the state its episode was cut at")
+            self.final_v_r[t] = self._per_env("final_v_r", final_v_r)
+            self.final_v_c[t] = self._per_env("final_v_c", final_v_c)
+        if self.store_perturbed:
+            if obs_perturbed is None:
+                raise ValueError("store_perturbed=True: pass obs_perturbed")
+            self.obs_perturbed[t] = self._per_env("obs_perturbed", obs_perturbed, (self.obs_dim,))
+        elif obs_perturbed is not None:
+            raise ValueError("obs_perturbed given, but the buffer was built with store_perturbed=False")
+        self.obs[t] = self._per_env("obs", obs, (self.obs_dim,))
+        self.act[t] = self._per_env("act", act, (self.act_dim,))
+        for name, value in (("logp", logp), ("reward", reward), ("cost", cost), ("v_r", v_r),
+                            ("v_c", v_c)):
+            getattr(self, name)[t] = self._per_env(name, value)
+        self.terminated[t], self.truncated[t] = term, trunc
+        self.ptr += 1
+
+    def finish(self, last_v_r, last_v_c) -> None:
+        """Run GAE for reward and cost over the stored steps.
+
+        ``last_v_r`` / ``last_v_c``: $V_r$, $V_c$ of the observation after the last stored step,
+        ``(E,)`` (or scalars for E = 1). They are used for envs whose last step is not a cut.
+        """
+        if self.ptr == 0:
+            raise ValueError("the buffer is empty")
+        n = self.ptr
+        sl = slice(0, n)
+        out: dict[str, np.ndarray] = {}
+        for key, f, v, fv, last in (("r", self.reward, self.v_r, self.final_v_r, last_v_r),
+                                    ("c", self.cost, self.v_c, self.final_v_c, last_v_c)):
+            last = self._per_env(f"last_v_{key}", last).astype(np.float64)
+            args = (f[sl], v[sl], last, self.terminated[sl], self.truncated[sl])
+            adv, ret = gae(*args, gamma=self.gamma, gae_lambda=self.gae_lambda,
+                           truncated_value=fv[sl])
+            if self.value_target_lambda is not None and self.value_target_lambda != self.gae_lambda:
+                ret = gae(*args, gamma=self.gamma, gae_lambda=self.value_target_lambda,
+                          truncated_value=fv[sl])[1]
+            out[f"adv_{key}"], out[f"ret_{key}"] = adv, ret
+        self._result = out
+
+    def get(self) -> dict[str, Tensor]:
+        """The finished rollout as flat float32 tensors, index ``t * E + e``.
+
+        Keys: ``obs, act, logp, adv_r, adv_c, ret_r, ret_c, v_r, v_c`` and
+        ``obs_perturbed`` if stored. The advantages are raw here. :func:`ppo_update`
+        normalises them over the batch.
+        """
+        if self._result is None:
+            raise ValueError("call finish(last_v_r, last_v_c) before get()")
+        n = self.ptr
+        flat = {"obs": self.obs[:n].reshape(-1, self.obs_dim),
+                "act": self.act[:n].reshape(-1, self.act_dim),
+                "logp": self.logp[:n].reshape(-1), "v_r": self.v_r[:n].reshape(-1),
+                "v_c": self.v_c[:n].reshape(-1)}
+        flat.update({k: v.reshape(-1) for k, v in self._result.items()})
+        if self.store_perturbed:
+            flat["obs_perturbed"] = self.obs_perturbed[:n].reshape(-1, self.obs_dim)
+        return {k: torch.as_tensor(np.ascontiguousarray(v), dtype=torch.float32)
+                for k, v in flat.items()}
+
+    def minibatches(self, size: int) -> list[Tensor]:
+        """One seeded shuffled pass over the stored samples in minibatches of ``size``.
+
+        See :func:`minibatch_indices`. Each call draws a new permutation.
+        """
+        if self.ptr == 0:
+            raise ValueError("the buffer is empty")
+        return minibatch_indices(len(self), size, self.generator)
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """The minibatch generator's state (checkpoints happen between epochs, when the buffer is empty)."""
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: Mapping[str, Tensor]) -> None:
+        self.generator.set_state(state["generator"])
+
+
+# -----------------------------------------------------------------------------
+# Config and the update
+# -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyperparameters of one PPO-Lagrangian update (the on-policy baselines of B.2.2 and B.3.2).
+
+    Defaults follow B.3.2 and REFERENCE.md. :meth:`from_preset` takes the
+    per-task values of Table 4 (left half). Run-level numbers (epochs, env steps per epoch,
+    horizon, cost limit, attack epsilon) belong to the run config and are read from
+    :mod:`safer_lit.presets` and :data:`safer_lit.envs.TASKS`.
+    """
+
+    clip_ratio: float = 0.2
+    """PPO ratio clip epsilon of Eq. (69) (REFERENCE.md: 0.2; B.3.2's "0.02" is read as the
+    gradient-norm clip, see ``max_grad_norm`` and the module docstring)."""
+    target_kl: float | None = 0.01
+    """Target KL of early stopping (B.3.2 delta_KL = 0.01); ``None`` disables it."""
+    kl_stop_factor: float = 1.5
+    """Stop the actor iterations when the estimated KL exceeds this times ``target_kl`` (REFERENCE.md)."""
+    kl_estimator: str = "k3"
+    """:data:`KL_ESTIMATORS`: ``k3`` (non-negative, low variance) or ``k1`` (rsrl)."""
+    actor_iters: int = 80
+    """Maximum actor gradient steps per epoch (Table 4 "actor optimization step": 80, 80, 80, 160)."""
+    critic_iters: int = 80
+    """Critic gradient steps per epoch (REFERENCE.md: 80)."""
+    minibatch_size: int | None = 300
+    """Samples per gradient step (Table 4 "minibatch size"); ``None`` = the full batch, as rsrl does."""
+    actor_lr: float = 3e-4
+    """Actor Adam learning rate (REFERENCE.md 3e-4; Table 4: 5e-4, 3e-4, 3e-4, 5e-4)."""
+    critic_lr: float = 1e-3
+    """Critic Adam learning rate (Table 4, REFERENCE.md: 1e-3)."""
+    gamma: float = 0.995
+    """Discount factor of GAE, for both reward and cost (B.3.2)."""
+    gae_lambda: float = 0.97
+    """GAE lambda of the advantages (B.3.2 lambda^GAE)."""
+    value_target_lambda: float | None = None
+    """Lambda of the critics' return targets; ``None`` = ``gae_lambda``; 1.0 = rsrl's reward-to-go."""
+    adv_r_norm: str = "standardize"
+    """:data:`ADV_NORMS`: normalisation of the reward advantages over the batch (rsrl: standardise)."""
+    adv_c_norm: str = "center"
+    """:data:`ADV_NORMS`: normalisation of the cost advantages over the batch (rsrl: none)."""
+    cost_surrogate: str = "ratio"
+    """:data:`COST_SURROGATES`: the cost term of Eq. (70), ``ratio`` (r A_c, rsrl) or ``clipped``."""
+    beta: float = 1.0
+    """Weight beta of the SA-PPOL regulariser, Algorithm 4 line 9 (not in the paper; rsrl: 1)."""
+    regulariser_stop_gradient: bool = True
+    """No gradient through pi(.|s) in the regulariser (Algorithm 4 line 7); ``False`` = two-sided."""
+    max_grad_norm: float | None = 0.02
+    """Actor gradient-norm clip per step (rsrl: 0.02); ``None`` = none. The critics are not clipped."""
+    kp: float = 0.1
+    """PID proportional gain K_P (B.3.2)."""
+    ki: float = 0.003
+    """PID integral gain K_I (B.3.2)."""
+    kd: float = 0.001
+    """PID derivative gain K_D (B.3.2)."""
+    pid_ema_p: float = 0.0
+    """EMA rate of the error in the P term (Stooke et al.); 0 = raw error, as rsrl."""
+    pid_ema_d: float = 0.0
+    """EMA rate of the cost in the D term (Stooke et al.); 0 = raw cost, as rsrl."""
+
+    def __post_init__(self):
+        _check_clip(self.clip_ratio)
+        if self.target_kl is not None:
+            _check_float("target_kl", self.target_kl, 0.0, lo_open=True)
+        _check_float("kl_stop_factor", self.kl_stop_factor, 0.0, lo_open=True)
+        _check_choice("kl_estimator", self.kl_estimator, KL_ESTIMATORS)
+        _check_int("actor_iters", self.actor_iters)
+        _check_int("critic_iters", self.critic_iters)
+        if self.minibatch_size is not None:
+            _check_int("minibatch_size", self.minibatch_size)
+        for name in ("actor_lr", "critic_lr"):
+            _check_float(name, getattr(self, name), 0.0, lo_open=True)
+        _check_float("gamma", self.gamma, 0.0, 1.0)
+        _check_float("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        if self.value_target_lambda is not None:
+            _check_float("value_target_lambda", self.value_target_lambda, 0.0, 1.0)
+        _check_choice("adv_r_norm", self.adv_r_norm, ADV_NORMS)
+        _check_choice("adv_c_norm", self.adv_c_norm, ADV_NORMS)
+        _check_choice("cost_surrogate", self.cost_surrogate, COST_SURROGATES)
+        _check_float("beta", self.beta, 0.0)
+        if not isinstance(self.regulariser_stop_gradient, bool):
+            raise ValueError(f"regulariser_stop_gradient must be a bool; got "
+                             f"{self.regulariser_stop_gradient!r}")
+        if self.max_grad_norm is not None:
+            _check_float("max_grad_norm", self.max_grad_norm, 0.0, lo_open=True)
+        for name in ("kp", "ki", "kd"):
+            _check_float(name, getattr(self, name), 0.0)
+        for name in ("pid_ema_p", "pid_ema_d"):
+            _check_float(name, getattr(self, name), 0.0, 1.0, hi_open=True)
+
+    @classmethod
+    def from_preset(cls, task: str, **overrides: Any) -> PPOConfig:
+        """The config for ``task``: Table 4, left half (``safer_lit.presets.on_policy``), then ``overrides``."""
+        from safer_lit import presets
+
+        p = presets.on_policy(task)
+        values = dict(actor_iters=p.actor_steps, minibatch_size=p.minibatch_size,
+                      actor_lr=p.actor_lr, critic_lr=p.critic_lr)
+        return cls(**{**values, **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def make_optimizers(actor: nn.Module, critic: nn.Module, config: PPOConfig
+                    ) -> dict[str, torch.optim.Optimizer]:
+    """Adam for the actor (``actor_lr``) and for both critics (``critic_lr``): ``{"actor", "critic"}``."""
+    return {"actor": torch.optim.Adam(actor.parameters(), lr=config.actor_lr),
+            "critic": torch.optim.Adam(critic.parameters(), lr=config.critic_lr)}
+
+
+_BATCH_KEYS = ("obs", "act", "logp", "adv_r", "adv_c", "ret_r", "ret_c")
+
+
+def _unpack_optimizers(optimizers) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
+    if isinstance(optimizers, Mapping):
+        if set(optimizers) != {"actor", "critic"}:
+            raise ValueError(f"optimizers must have the keys 'actor' and 'critic'; "
+                             f"got {sorted(optimizers)}")
+        return optimizers["actor"], optimizers["critic"]
+    if isinstance(optimizers, Sequence) and len(optimizers) == 2:
+        return optimizers[0], optimizers[1]
+    raise TypeError("optimizers must be {'actor': opt, 'critic': opt} or a pair (actor_opt, critic_opt)")
+
+
+def _mean(xs: list[float]) -> float:
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def ppo_update(actor: nn.Module, critic: ValueCritic, optimizers, batch, lagrangian_multiplier: float,
+               config: PPOConfig, perturbed_obs: Tensor | None = None, regulariser: str = "kl",
+               generator: torch.Generator | None = None) -> dict[str, float]:
+    r"""One epoch's update of PPO-Lagrangian (Eqs. 69-70), SA-PPOL (Algorithm 4) or ADV-PPOL (Algorithm 5).
+
+    Actor: up to ``config.actor_iters`` Adam steps on minibatches of
+    $-\ell_{ppol}$ (:func:`ppol_loss`), plus $\beta \tilde L_{KL}$ when ``perturbed_obs`` is given.
+    Before each step, the KL to the collecting policy is estimated on the step's
+    minibatch, and the loop ends when :func:`kl_early_stop` fires. Then critics:
+    ``config.critic_iters`` steps of :func:`value_loss` on minibatches.
+
+    ``batch``: a finished :class:`RolloutBuffer`, or a mapping with the keys of
+    :meth:`RolloutBuffer.get` (``obs, act, logp, adv_r, adv_c, ret_r, ret_c``),
+    flat over N samples. ``obs`` is what the policy acted on. For ADV-PPOL that is
+    $\nu(s)$, so the ratio and the critics use the perturbed states (Algorithm 5).
+    Advantages are normalised here, over the whole batch (``config.adv_r_norm``,
+    ``config.adv_c_norm``).
+
+    ``lagrangian_multiplier``: λ for this epoch (:meth:`PIDLagrangian.update`).
+    ``perturbed_obs``: $\tilde s$ aligned with ``obs``, shape ``(N, d_s)``, for SA-PPOL and
+    SA-PPOL(MC). ``None`` (PPOL, ADV-PPOL) turns the regulariser off.
+    ``regulariser``: ``kl`` (paper, default) or ``mse`` (rsrl). See :func:`robustness_regulariser`.
+    ``generator``: the minibatch shuffling generator. ``None`` uses the buffer's own
+    generator if ``batch`` is a buffer, else torch's global RNG.
+
+    Returns floats: ``loss_actor``, ``loss_ppol``, ``surrogate_r``, ``surrogate_c``,
+    ``regulariser`` (means over the steps taken, NaN if none), ``clip_frac``, ``entropy``,
+    ``approx_kl`` (the estimate at the last check: the one that stopped the loop,
+    or the one before the last step), ``approx_kl_final`` (the updated policy,
+    whole batch), ``actor_iters`` (steps taken), ``stopped_early`` (0 or 1),
+    ``loss_v_r``, ``loss_v_c`` (means over the critic steps) and ``multiplier``.
+    """
+    if not isinstance(config, PPOConfig):
+        raise TypeError(f"config must be a PPOConfig; got {type(config).__name__}")
+    lam = _check_float("lagrangian_multiplier", lagrangian_multiplier, 0.0)
+    _check_choice("regulariser", regulariser, REGULARISERS)
+    opt_actor, opt_critic = _unpack_optimizers(optimizers)
+    if isinstance(batch, RolloutBuffer):
+        generator = batch.generator if generator is None else generator
+        batch = batch.get()
+    if not isinstance(batch, Mapping):
+        raise TypeError(f"batch must be a RolloutBuffer or a mapping; got {type(batch).__name__}")
+    missing = [k for k in _BATCH_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"batch lacks {missing}; it needs {list(_BATCH_KEYS)}")
+    dtype = next(actor.parameters()).dtype
+    data = {k: torch.as_tensor(batch[k], dtype=dtype) for k in _BATCH_KEYS}
+    obs, act, logp_old = data["obs"], data["act"], data["logp"]
+    n = obs.shape[0]
+    if n == 0 or any(data[k].shape[0] != n for k in _BATCH_KEYS):
+        shapes = {k: tuple(v.shape) for k, v in data.items()}
+        raise ValueError(f"every batch entry needs the same number N >= 1 of samples; got {shapes}")
+    if perturbed_obs is not None:
+        perturbed_obs = torch.as_tensor(perturbed_obs, dtype=dtype)
+        if perturbed_obs.shape != obs.shape:
+            raise ValueError(f"perturbed_obs must have the shape of obs {tuple(obs.shape)}; "
+                             f"got {tuple(perturbed_obs.shape)}")
+    adv_r = normalize_advantages(data["adv_r"], config.adv_r_norm)
+    adv_c = normalize_advantages(data["adv_c"], config.adv_c_norm)
+    size = n if config.minibatch_size is None else min(config.minibatch_size, n)
+
+    # -- actor: Eq. (70) (+ beta * L_KL, Algorithm 4), target-KL early stopping -------------
+    stats: dict[str, list[float]] = {k: [] for k in ("loss_actor", "loss_ppol", "surrogate_r",
+                                                      "surrogate_c", "regulariser", "clip_frac",
+                                                      "entropy")}
+    stream = _minibatch_stream(n, size, generator)
+    steps_taken, stopped, kl = 0, False, 0.0
+    for _ in range(config.actor_iters):
+        idx = next(stream)
+        dist = actor.distribution(obs[idx])
+        logp = dist.log_prob(act[idx])
+        kl = float(approx_kl(logp_old[idx], logp, config.kl_estimator))
+        if kl_early_stop(kl, config.target_kl, config.kl_stop_factor):
+            stopped = True
+            break
+        loss_ppol, info = ppol_loss(logp, logp_old[idx], adv_r[idx], adv_c[idx], lam,
+                                    config.clip_ratio, config.cost_surrogate)
+        loss = loss_ppol
+        if perturbed_obs is not None:
+            reg = robustness_regulariser(actor, obs[idx], perturbed_obs[idx], regulariser, clean=dist,
+                                         stop_gradient=config.regulariser_stop_gradient)
+            loss = loss + config.beta * reg
+            stats["regulariser"].append(float(reg.detach()))
+        opt_actor.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(actor.parameters(), config.max_grad_norm)
+        opt_actor.step()
+        steps_taken += 1
+        stats["loss_actor"].append(float(loss.detach()))
+        stats["loss_ppol"].append(float(loss_ppol.detach()))
+        stats["entropy"].append(float(dist.entropy().mean().detach()))
+        for k in ("surrogate_r", "surrogate_c", "clip_frac"):
+            stats[k].append(info[k])
+    with torch.no_grad():
+        kl_final = float(approx_kl(logp_old, actor.distribution(obs).log_prob(act),
+                                   config.kl_estimator))
+
+    # -- critics: MSE to the return targets -------------------------------------------------
+    ret_r, ret_c = data["ret_r"], data["ret_c"]
+    loss_v_r, loss_v_c = [], []
+    stream = _minibatch_stream(n, size, generator)
+    for _ in range(config.critic_iters):
+        idx = next(stream)
+        loss, l_r, l_c = value_loss(critic, obs[idx], ret_r[idx], ret_c[idx])
+        opt_critic.zero_grad(set_to_none=True)
+        loss.backward()
+        opt_critic.step()
+        loss_v_r.append(float(l_r.detach()))
+        loss_v_c.append(float(l_c.detach()))
+
+    out = {k: _mean(v) for k, v in stats.items()}
+    out.update(approx_kl=kl, approx_kl_final=kl_final, actor_iters=float(steps_taken),
+               stopped_early=float(stopped), loss_v_r=_mean(loss_v_r), loss_v_c=_mean(loss_v_c),
+               multiplier=lam)
+    return out
