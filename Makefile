@@ -10,6 +10,11 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-from-lock
 export MPLBACKEND ?= Agg
+# Small matrices: one BLAS thread each. A multi-threaded OpenBLAS spins against
+# whatever else runs on a 2-core machine (measured: an E-step solve 0.9 ms -> 9.8 ms).
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
+export MKL_NUM_THREADS ?= 1
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
 .PHONY: venv peer-venv repro test notebooks html lock bench clean

@@ -67,3 +67,15 @@ def test_done_marker(tmp_path):
 def test_seed_everything_rejects(bad):
     with pytest.raises(ValueError):
         seed_everything(bad)
+
+
+def test_single_threaded_limits_and_restores():
+    from threadpoolctl import threadpool_info
+
+    from safer_lit.runs import single_threaded
+
+    before = torch.get_num_threads()
+    with single_threaded():
+        assert torch.get_num_threads() == 1
+        assert all(pool["num_threads"] == 1 for pool in threadpool_info())
+    assert torch.get_num_threads() == before

@@ -163,6 +163,9 @@ def parse_parameter(text: str) -> tuple[str, Any]:
 def _use_this_python_for_kernels() -> None:
     # The "python3" kernelspec runs `python` from PATH; put this interpreter's
     # folder first so the kernel imports the same safer_lit (e.g. .venv/bin).
+    # Kernels inherit the environment: one BLAS thread each (see runs.single_threaded).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     here = os.path.dirname(sys.executable)
     path = os.environ.get("PATH", "").split(os.pathsep)
     if not path or path[0] != here:

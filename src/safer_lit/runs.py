@@ -16,6 +16,7 @@ dropped on resume, so the log never has duplicated or orphaned epochs.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -27,7 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["seed_everything", "rng_state", "set_rng_state", "RunDir", "ConfigMismatch"]
+__all__ = ["seed_everything", "single_threaded", "rng_state", "set_rng_state", "RunDir",
+           "ConfigMismatch"]
 
 
 def seed_everything(seed: int) -> None:
@@ -37,6 +39,26 @@ def seed_everything(seed: int) -> None:
     random.seed(int(seed))
     np.random.seed(int(seed) % 2**32)
     torch.manual_seed(int(seed))
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run the block with torch and the BLAS libraries on one thread each.
+
+    Training and evaluation work on small matrices, where threads do not pay: a
+    multi-threaded OpenBLAS spins against whatever else runs on a 2-core machine
+    (an E-step solve went from 0.9 ms to 9.8 ms with the other core busy). One
+    thread also makes the numbers independent of the machine's core count.
+    """
+    from threadpoolctl import threadpool_limits
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def rng_state() -> dict[str, Any]:
