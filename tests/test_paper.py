@@ -1,0 +1,50 @@
+"""safer_lit.paper: the published tables, entered once, checked against the paper."""
+
+import pytest
+
+from safer_lit import paper
+from safer_lit.paths import repo_root
+
+PAPER_TXT = repo_root().parent / "shared" / "paper.txt"
+
+
+def test_table5_shape_and_failing_marks():
+    t = paper.table5()
+    assert len(t) == 4 * 7 * 8  # tasks x methods x (4 settings x reward/cost)
+    failing = set(map(tuple, t[t.failing][["task", "method"]].drop_duplicates().values))
+    assert failing == {("ball-circle", "adv-cvpo"), ("car-circle", "adv-cvpo")}
+
+
+@pytest.mark.parametrize("table,key,expected", [
+    ("table5", ("ball-circle", "cvpo-vanilla", "natural", "reward"), (622.47, 103.38)),
+    ("table5", ("ball-circle", "cvpo-vanilla", "mc", "cost"), (20.91, 13.31)),
+    ("table5", ("ball-circle", "safer", "natural", "reward"), (610.03, 29.19)),   # merged row
+    ("table5", ("ball-circle", "adv-cvpo", "mr", "cost"), (0.11, 0.65)),       # merged row
+    ("table5", ("car-circle", "adv-ppol", "average", "reward"), (306.81, 9.93)),
+    ("table5", ("drone-run", "sa-ppol", "mc", "reward"), (-72.72, 332.0)),
+    ("table5", ("ant-run", "safer", "average", "cost"), (0.83, 0.67)),
+    ("table8", ("ball-circle", "safer-without-vm", "average", "reward"), (165.19, 88.9)),
+    ("table8", ("car-circle", "safer-without-kl", "mc", "cost"), (48.43, 40.51)),
+    ("table8", ("ant-run", "safer", "natural", "reward"), (496.11, 60.67)),
+])
+def test_spot_values(table, key, expected):
+    assert paper.value(getattr(paper, table)(), *key) == expected
+
+
+def test_table2_is_table5_means():
+    # Table 2 (main text), Car-Circle CVPO-vanilla: 297.2 0.38 244.4 57.21 287.4 38.75 276.33 32.11
+    t = paper.table5()
+    row = [paper.value(t, "car-circle", "cvpo-vanilla", s, m)[0]
+           for s in paper.SETTINGS for m in ("reward", "cost")]
+    assert row == [297.2, 0.38, 244.4, 57.21, 287.4, 38.75, 276.33, 32.11]
+
+
+def test_unknown_key_names_choices():
+    with pytest.raises(KeyError, match="ball-circle"):
+        paper.value(paper.table5(), "ball-circel", "safer", "natural", "reward")
+
+
+@pytest.mark.skipif(not PAPER_TXT.exists(), reason="../shared/paper.txt is not beside the repo")
+@pytest.mark.parametrize("block", ["TABLE5_TEXT", "TABLE8_TEXT"])
+def test_blocks_are_verbatim_from_the_paper(block):
+    assert getattr(paper, block) in PAPER_TXT.read_text()
