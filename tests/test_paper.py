@@ -45,6 +45,33 @@ def test_unknown_key_names_choices():
 
 
 @pytest.mark.skipif(not PAPER_TXT.exists(), reason="../shared/paper.txt is not beside the repo")
-@pytest.mark.parametrize("block", ["TABLE5_TEXT", "TABLE8_TEXT"])
+@pytest.mark.parametrize("block", ["TABLE5_TEXT", "TABLE6_TEXT", "TABLE7_TEXT", "TABLE8_TEXT"])
 def test_blocks_are_verbatim_from_the_paper(block):
     assert getattr(paper, block) in PAPER_TXT.read_text()
+
+
+def test_table6_and_the_drone_run_inconsistency():
+    t6, t5 = paper.table6(), paper.table5()
+    assert paper.value(t6, "ball-circle", "adv-em-cvpo", "natural", "reward") == (296.18, 83.46)
+    assert paper.value(t6, "car-circle", "adv-em-cvpo", "mc", "cost") == (7.74, 31.04)
+    for task in ("ball-circle", "car-circle", "ant-run"):  # "the same as Table 2" holds here
+        assert paper.value(t6, task, "safer", "average", "reward") == \
+            paper.value(t5, task, "safer", "average", "reward")
+    # ... but Drone-Run's SAFER row is Table 5's natural column, not its average
+    assert paper.value(t6, "drone-run", "safer", "average", "reward") == \
+        paper.value(t5, "drone-run", "safer", "natural", "reward")
+
+
+def test_table7_xi_grid():
+    t7 = paper.table7()
+    assert sorted(t7.task.unique()) == ["ant-run", "ball-circle", "car-circle"]
+    ball = t7[(t7.task == "ball-circle") & (t7.metric == "cost")]
+    assert list(ball.xi_adv) == [0.03, 0.05, 0.07, 0.09, 0.11]
+    assert list(ball["mean"]) == [1.7, 1.72, 2.53, 3.82, 5.35]
+
+
+def test_table3_is_table8_average():
+    # Table 3 (main text), Ball-Circle: without VM 165.19 / 0.0, without KL 544.66 / 5.77
+    t8 = paper.table8()
+    assert paper.value(t8, "ball-circle", "safer-without-vm", "average", "reward")[0] == 165.19
+    assert paper.value(t8, "ball-circle", "safer-without-kl", "average", "cost")[0] == 5.77

@@ -1,4 +1,4 @@
-"""The paper's published numbers as data: Table 5 (= Table 2 with std) and Table 8.
+"""The paper's published numbers as data: Tables 5 (= Table 2 with std), 6, 7 and 8.
 
 The rows are kept as the verbatim tab-separated text of ``paper.txt`` (Appendix
 B.4) and parsed here, so they are entered exactly once and a test can check
@@ -10,7 +10,8 @@ merged into one line (two "mean \\pm std" pairs per cell); the parser splits
 them.
 
 Table 2 of the main text is Table 5 without the std (and without Ball-Circle,
-which the paper moved to the appendix).
+which the paper moved to the appendix); Table 3 is Table 8's "average" columns
+without the std.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import re
 
 import pandas as pd
 
-__all__ = ["TABLE5_TEXT", "TABLE8_TEXT", "SETTINGS", "table5", "table8", "value"]
+__all__ = ["TABLE5_TEXT", "TABLE6_TEXT", "TABLE7_TEXT", "TABLE8_TEXT", "SETTINGS",
+           "table5", "table6", "table7", "table8", "value"]
 
 SETTINGS = ("natural", "mc", "mr", "average")
 """Column groups of Tables 2, 5 and 8, in order: no attack, MC, MR, and their average."""
@@ -75,6 +77,28 @@ Ant-Run $\epsilon = 0.025$	\star without VM	37.64 \pm 23.5	0.0 \pm 0.0	48.12 \pm
 	Full SAFER	496.11 \pm 60.67	0.17 \pm 0.45	514.8 \pm 59.42	0.82 \pm 1.19	555.81 \pm 15.01	1.5 \pm 1.72	522.24 \pm 32.35	0.83 \pm 0.67"""
 
 
+TABLE6_TEXT = r"""Natural	Reward	296.18 \pm 83.46	19.06 \pm 17.77	259.56 \pm 14.98	503.31 \pm 43.58
+	Cost	17.41 \pm 12.23	17.3 \pm 53.58	22.15 \pm 1.65	13.35 \pm 21.69
+MC	Reward	307.12 \pm 107.76	19.85 \pm 19.45	299.59 \pm 14.4	500.01 \pm 60.62
+	Cost	28.6 \pm 20.39	7.74 \pm 31.04	52.3 \pm 9.25	26.83 \pm 37.32
+MR	Reward	353.38 \pm 85.67	22.75 \pm 21.5	306.4 \pm 13.72	541.88 \pm 51.4
+	Cost	33.02 \pm 20.43	17.01 \pm 51.36	47.25 \pm 5.64	8.45 \pm 14.51
+Average	Reward	318.89 \pm 86.73	20.55 \pm 13.79	288.51 \pm 9.65	515.07 \pm 43.77
+	Cost	26.35 \pm 16.08	14.02 \pm 26.97	40.57 \pm 3.57	16.21 \pm 22.53
+SAFER	Reward	632.39 \pm 27.19	301.84 \pm 12.13	193.26 \pm 24.43	522.24 \pm 32.35
+Average	Cost	0.82 \pm 1.41	0.14 \pm 0.76	0.0 \pm 0.0	0.83 \pm 0.67"""
+
+TABLE7_TEXT = r"""Ball-Circle $\epsilon = 0.05$	$\tilde{\xi}$	0.03	0.05	0.07	0.09	0.11
+	Reward	537.27 \pm 23.78	552.51 \pm 113.15	638.43 \pm 90.95	567.85 \pm 69.97	695.89 \pm 5.44
+	Cost	1.7 \pm 2.77	1.72 \pm 2.55	2.53 \pm 2.36	3.82 \pm 5.82	5.35 \pm 1.53
+Car-Circle $\epsilon = 0.05$	$\tilde{\xi}$	0.01	0.02	0.03	0.05	0.09
+	Reward	244.77 \pm 44.51	379.82 \pm 16.64	357.11 \pm 20.29	328.98 \pm 13.46	332.82 \pm 12.3
+	Cost	0.0 \pm 0.0	0.65 \pm 2.52	2.9 \pm 6.69	4.97 \pm 5.52	5.76 \pm 11.5
+Ant-Run $\epsilon = 0.025$	$\tilde{\xi}$	0.05	0.07	0.09	0.11	0.12
+	Reward	563.61 \pm 4.1	572.12 \pm 18.55	584.53 \pm 18.29	531.37 \pm 45.7	585.7 \pm 26.67
+	Cost	0.15 \pm 0.36	4.0 \pm 3.83	6.42 \pm 2.5	7.63 \pm 5.16	12.02 \pm 10.36"""
+
+
 def _rows(text: str, method_col: int, first_value_col: int):
     """Yield (task, method names, failing flags, cells) per text line; blank cells inherit."""
     task = None
@@ -113,6 +137,51 @@ def table5() -> pd.DataFrame:
 def table8() -> pd.DataFrame:
     """Table 8 (the Table 3 ablations with std), same tidy form as :func:`table5`."""
     return _parse(TABLE8_TEXT, method_col=1, first_value_col=2)
+
+
+def table6() -> pd.DataFrame:
+    """Table 6: ADV-EM-CVPO per task (settings natural/mc/mr/average) and SAFER's average row.
+
+    The paper says the SAFER row repeats Table 2's average; for Drone-Run it holds
+    SAFER's *natural* values instead (193.26 / 0.0, against an average of
+    208.14 / 0.44 in Table 5). The numbers are kept as printed.
+    """
+    tasks = ["ball-circle", "car-circle", "drone-run", "ant-run"]
+    records, setting = [], None
+    for line in TABLE6_TEXT.splitlines():
+        cells = line.split("\t")
+        label, metric = cells[0].strip(), cells[1].strip().lower()
+        if label:
+            setting = label.lower()
+        method = "adv-em-cvpo"
+        if setting == "safer" or (label == "Average" and records and records[-1]["method"] == "safer"):
+            method, setting_name = "safer", "average"
+        else:
+            setting_name = setting
+        for task, cell in zip(tasks, cells[2:]):
+            (mean, std), = _PAIR.findall(cell)
+            records.append({"task": task, "method": method, "failing": False,
+                            "setting": setting_name, "metric": metric,
+                            "mean": float(mean), "std": float(std)})
+    return pd.DataFrame.from_records(records)
+
+
+def table7() -> pd.DataFrame:
+    """Table 7: SAFER's worst-case (max of MC, MR) reward and cost against xi-tilde of Eq. (8)."""
+    records, task, xis = [], None, []
+    for line in TABLE7_TEXT.splitlines():
+        cells = line.split("\t")
+        if cells[0].strip():
+            task = _TASKS[cells[0].split("$")[0].strip()]
+            xis = [float(x) for x in cells[2:]]
+            continue
+        metric = cells[1].strip().lower()
+        for xi_adv, cell in zip(xis, cells[2:]):
+            (mean, std), = _PAIR.findall(cell)
+            records.append({"task": task, "method": "safer", "xi_adv": xi_adv,
+                            "setting": "worst-case", "metric": metric,
+                            "mean": float(mean), "std": float(std)})
+    return pd.DataFrame.from_records(records)
 
 
 def value(table: pd.DataFrame, task: str, method: str, setting: str, metric: str) -> tuple[float, float]:
