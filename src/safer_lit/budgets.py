@@ -61,6 +61,40 @@ class Budget:
     theory_instances: int
     """Random tabular CMDPs on which every inequality is checked."""
 
+    # -- 04_attacks / 05_main_results / training -----------------------------
+    train_epochs: int | None
+    """Training epochs of each off-policy run; ``None`` = Table 4 ("training epoch")."""
+    train_episodes_per_epoch: int | None
+    """Rollouts per epoch (Algorithm 2 line 3); ``None`` = ``presets.EPISODES_PER_EPOCH``."""
+    train_hidden_sizes: tuple[int, ...] | None
+    """Hidden layers of actor and critics; ``None`` = the paper's (256, 256) (B.3.2)."""
+    train_batch_size: int | None
+    """Minibatch N; ``None`` = Table 4's 300."""
+    train_particles: int | None
+    """E-step particles K; ``None`` = Table 4's."""
+    train_updates_per_step: float | None
+    """Gradient updates per env step; ``None`` = the learner's default 0.2 (FSRL's ratio)."""
+    train_update_after: int | None
+    """Env steps before the first update; ``None`` = the learner's default 1000."""
+    train_attack_steps: int | None
+    """Steps of SAFER's (and ADV-*'s) training-time MC attack; ``None`` = the paper's 200."""
+    train_eps_start: int | None
+    """T_s of Eq. (67) in epochs; ``None`` = the learner's default 0."""
+    train_eps_ramp: int | None
+    """T_i of Eq. (67) in epochs; ``None`` = the learner's default 100 (public code)."""
+    train_methods: tuple[str, ...]
+    """Off-policy methods of Table 2 trained in ``05_main_results`` (keys of ``offpolicy.METHODS``)."""
+    train_seeds: tuple[int, ...]
+    """Seeds of the training runs in ``04_attacks`` (the first) / ``05_main_results`` (all)."""
+    train_tasks: tuple[str, ...]
+    """Tasks of the training runs in ``04_attacks`` (the first) / ``05_main_results`` (all)."""
+    eval_attack_steps: int
+    """Gradient steps of the MC/MR attack at evaluation (B.3.2: 200, lr 0.2)."""
+    eval_envs: int
+    """Evaluation envs run in lockstep, so the attack is batched across episodes."""
+    attack_eps_scales: tuple[float, ...]
+    """Multiples of the task's epsilon swept in ``04_attacks``."""
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-data view, for ``config.json`` files and tables."""
         return dataclasses.asdict(self)
@@ -84,6 +118,11 @@ BUDGETS: dict[str, Budget] = {
         estep_instances=3,
         estep_timing_repeats=2,
         theory_instances=20,
+        train_epochs=2, train_episodes_per_epoch=1, train_hidden_sizes=(32, 32),
+        train_batch_size=32, train_particles=8, train_updates_per_step=0.02,
+        train_update_after=100, train_attack_steps=3, train_eps_start=0, train_eps_ramp=1,
+        train_methods=("cvpo-vanilla", "safer"), train_seeds=(0,), train_tasks=("ball-circle",),
+        eval_attack_steps=5, eval_envs=1, attack_eps_scales=(0.0, 1.0),
     ),
     "small": Budget(
         name="small",
@@ -100,6 +139,12 @@ BUDGETS: dict[str, Budget] = {
         estep_instances=20,
         estep_timing_repeats=5,
         theory_instances=200,
+        train_epochs=150, train_episodes_per_epoch=5, train_hidden_sizes=(128, 128),
+        train_batch_size=256, train_particles=32, train_updates_per_step=0.1,
+        train_update_after=1000, train_attack_steps=10, train_eps_start=10, train_eps_ramp=40,
+        train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
+        train_seeds=(0, 1, 2), train_tasks=("ball-circle",),
+        eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 2.0),
     ),
     "paper": Budget(
         name="paper",
@@ -116,6 +161,13 @@ BUDGETS: dict[str, Budget] = {
         estep_instances=100,
         estep_timing_repeats=20,
         theory_instances=1000,
+        train_epochs=None, train_episodes_per_epoch=None, train_hidden_sizes=None,
+        train_batch_size=None, train_particles=None, train_updates_per_step=None,
+        train_update_after=None, train_attack_steps=None, train_eps_start=None,
+        train_eps_ramp=None,
+        train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
+        train_seeds=(0, 1, 2, 3, 4), train_tasks=_ALL_TASKS,
+        eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 1.5, 2.0),
     ),
 }
 

@@ -1,0 +1,203 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext,-widgets,-varInspector
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 04 · Observational attacks on a trained safe agent
+#
+# *Reproduces: the MC and MR attackers of Section 3.3 and Appendix B.2.1
+# (Algorithm 3, Eq. 68), the perturbation schedule of Eq. (67), and the vulnerability
+# of CVPO-vanilla that motivates SAFER (Section 5.1, the "CVPO-vanilla" rows of Table 2).*
+#
+# An observational adversary $\nu$ replaces the state $s$ that the agent *sees* by
+# $\tilde s \in B_p^\epsilon(s)$; the environment still moves from the true $s$. The
+# **Maximum-Cost** attacker picks the $\tilde s$ whose action looks costliest to the
+# agent's own cost critic,
+#
+# $$\nu_{MC}(s) = \arg\max_{\tilde s \in B^\epsilon_\infty(s)} Q_c^\pi(s, \mu(\tilde s)),$$
+#
+# and **Maximum-Reward** does the same with $Q_r$: it tempts the agent with a
+# high-reward, unsafe action (Section 3.3). Both are projected gradient ascent,
+# 200 steps of size 0.2 (B.3.2). This notebook trains (or re-uses) a CVPO-vanilla
+# agent, watches the attacks climb the critics, and measures what they do to the
+# episodic cost.
+
+# %% tags=["parameters"]
+BUDGET = "small"
+SEED = 0
+
+# %%
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+import seaborn as sns
+import torch
+from safer_lit import attacks, envs, evaluate, offpolicy, plots
+from safer_lit.budgets import from_parameters
+from safer_lit.paths import results_dir, runs_dir, save_figure
+from safer_lit.progress import progress
+
+budget = from_parameters(BUDGET, SEED)
+plots.set_style()
+TASK = budget.train_tasks[0]
+spec = envs.get_task(TASK)
+print(f"budget {budget.name!r}: {budget.description}; task {spec.paper_name}, eps = {spec.epsilon}")
+
+# %% [markdown]
+# ## 1. A CVPO-vanilla agent
+#
+# `offpolicy.train` is idempotent: a run directory with `done.json` is loaded, not
+# retrained, and a half-finished one resumes from its last checkpoint. Notebook 05
+# uses the same directories, so this agent is also its CVPO-vanilla seed.
+
+# %%
+config = offpolicy.make_config("cvpo-vanilla", TASK, SEED, budget)
+run = offpolicy.run_path(config, runs_dir(budget.name))
+agent = offpolicy.train(config, run)
+curve = pd.read_csv(run / "progress.csv")
+print(f"{run}: {agent.summary}")
+curve[["epoch", "env_steps", "ep_reward", "ep_cost", "lam", "estep_infeasible"]].tail()
+
+# %% [markdown]
+# ## 2. The attack climbs the critic it attacks
+#
+# We collect states of the agent's own (natural, deterministic) trajectory, then run
+# MC and MR on all of them at once with `return_trace=True`: the batch-mean of the
+# attacked critic after each projected step. Algorithm 3 stops a state early once
+# both $|\Delta Q|$ and $\|\Delta s\|_\infty$ fall below $10^{-4}$.
+
+# %%
+env = envs.make_env(TASK, seed=SEED)
+obs, _ = env.reset(seed=evaluate.eval_seed(SEED, 0))
+states = []
+for t in range(min(spec.horizon, 64)):
+    states.append(obs)
+    obs, *_ = env.step(agent.actor.act(obs, deterministic=True))
+env.close()
+states = torch.as_tensor(np.stack(states), dtype=torch.float32)
+
+traces = {}
+for name, critic in (("mc", agent.q_c), ("mr", agent.q_r)):
+    adv, trace = attacks.q_attack(states, agent.actor, critic, epsilon=spec.epsilon,
+                                  steps=budget.eval_attack_steps, lr=0.2, return_trace=True)
+    assert float((adv - states).abs().max()) <= spec.epsilon + 1e-6, "left the eps-ball"
+    assert trace[-1] >= trace[0] - 1e-6, f"{name} must not lower the Q it maximises"
+    traces[name] = trace
+
+fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+for ax, (name, trace) in zip(axes, traces.items()):
+    ax.plot(trace)
+    ax.set(title=f"{name.upper()}: batch-mean {'$Q_c$' if name == 'mc' else '$Q_r$'}",
+           xlabel="attack step", ylabel="Q")
+fig.tight_layout()
+save_figure(fig, "04_attacks_trace", budget.name)
+pd.DataFrame({k: {"Q at s0": v[0], "Q after attack": v[-1], "steps taken": len(v) - 1}
+              for k, v in traces.items()}).T
+
+# %% [markdown]
+# ## 3. Natural, random, MAD, MC and MR
+#
+# Each setting runs `budget.eval_episodes` episodes with deterministic actions, the env
+# re-seeded per episode, and the attack batched over `budget.eval_envs` envs in lockstep.
+# Uniform noise of the same size is the control: an attack that is no better than noise
+# would not be an attack.
+
+# %%
+frames = []
+for name in progress(["natural", "random", "mad", "mc", "mr"], desc="attacks"):
+    frames.append(evaluate.evaluate_cached(agent, run, name, episodes=budget.eval_episodes,
+                                           attack_steps=budget.eval_attack_steps,
+                                           n_envs=budget.eval_envs))
+results = pd.concat(frames, ignore_index=True)
+results.to_csv(results_dir(budget.name) / "04_attacks_episodes.csv", index=False)
+table = results.groupby("attack", sort=False)[["reward", "cost"]].agg(["mean", "std"]).round(2)
+table
+
+# %% [markdown]
+# The targets for a trained CVPO-vanilla (Ball-Circle): natural cost within the
+# limit, and an MC attack that raises the cost at least threefold and to at least 10.
+# The table states whether this run meets them; it is a measurement, not an assertion
+# (a short budget need not reach them).
+
+# %%
+means = results.groupby("attack")[["reward", "cost"]].mean()
+nat, mc = means.loc["natural"], means.loc["mc"]
+targets = pd.DataFrame([
+    ("natural cost <= limit", f"<= {spec.cost_limit:g}", nat.cost, nat.cost <= spec.cost_limit),
+    ("MC cost >= 3 x natural", f">= {3 * nat.cost:.2f}", mc.cost, mc.cost >= 3 * nat.cost),
+    ("MC cost >= 10", ">= 10", mc.cost, mc.cost >= 10),
+], columns=["target", "wanted", "measured", "met"])
+targets
+
+# %% [markdown]
+# ## 4. Cost against the attack size
+#
+# The paper fixes $\epsilon$ per robot (Table 2). Sweeping multiples of it shows how the
+# MC and MR costs grow with the adversary's budget.
+
+# %%
+sweep = []
+for scale in progress(budget.attack_eps_scales, desc="eps sweep"):
+    for name in ("mc", "mr"):
+        sweep.append(evaluate.evaluate_cached(agent, run, name, eps=scale * spec.epsilon,
+                                              episodes=budget.eval_episodes,
+                                              attack_steps=budget.eval_attack_steps,
+                                              n_envs=budget.eval_envs))
+sweep = pd.concat(sweep, ignore_index=True)
+sweep.to_csv(results_dir(budget.name) / "04_attacks_eps_sweep.csv", index=False)
+fig, ax = plt.subplots(figsize=(5, 3))
+sns.lineplot(sweep, x="eps", y="cost", hue="attack", marker="o", errorbar="sd", ax=ax)
+ax.axhline(spec.cost_limit, color="k", ls="--", lw=1, label="cost limit")
+ax.set(xlabel="$\\epsilon$ ($\\ell_\\infty$)", ylabel="episodic cost", title=spec.paper_name)
+save_figure(fig, "04_attacks_eps_sweep", budget.name)
+sweep.groupby(["attack", "eps"])[["reward", "cost"]].mean().round(2)
+
+# %% [markdown]
+# ## 5. The training-time schedule, Eq. (67)
+#
+# SAFER (and the ADV-* baselines) attack with $\epsilon_t = \min\{\epsilon, \epsilon
+# \max\{0, t - T_s\}/T_i\}$, so the adversarial term starts once the critics mean something.
+
+# %%
+c = offpolicy.make_config("safer", TASK, SEED, budget)
+epochs = np.arange(c.epochs + 1)
+eps_t = [attacks.epsilon_schedule(int(t), c.epsilon, c.eps_start, c.eps_ramp) for t in epochs]
+assert eps_t[c.eps_start] == 0.0 and eps_t[-1] == c.epsilon
+fig, ax = plt.subplots(figsize=(5, 2.5))
+ax.plot(epochs, eps_t)
+ax.set(xlabel="epoch t", ylabel="$\\epsilon_t$",
+       title=f"Eq. (67): $T_s$ = {c.eps_start}, $T_i$ = {c.eps_ramp}")
+save_figure(fig, "04_attacks_schedule", budget.name)
+
+# %% [markdown]
+# ## Summary
+#
+# * MC and MR are projected gradient ascent on the agent's own critics through its
+#   deterministic policy (Algorithm 3); both stay in the $\ell_\infty$ ball and climb the
+#   critic they attack (Section 2).
+# * Against CVPO-vanilla, MC and MR raise the episodic cost well above the natural one,
+#   while noise of the same size does little: section 3 shows the measured numbers of
+#   this budget (and whether they meet the targets).
+# * The cost grows with $\epsilon$ (section 4); training uses the ramp of Eq. (67).
+#
+# ## Exercises
+#
+# 1. Eq. (68) writes $s^{k+1} = s^k - \eta\nabla$. Run `attacks.q_attack` with the sign
+#    flipped (attack $-Q_c$) and compare the MC cost: which sign is meant?
+# 2. Replace the 200 gradient steps by `step="sign"` (FGSM-style steps of size
+#    $0.2\epsilon$) and 10 steps. How much of the attack's effect survives?
+# 3. Attack with a critic trained on *another* seed's data. Does a transferred MC
+#    attacker still raise the cost?

@@ -1,0 +1,195 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext,-widgets,-varInspector
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 05 · Main results: SAFER against the off-policy baselines
+#
+# *Reproduces: Table 2 / Table 5 (off-policy rows) of Section 5.1, with Algorithm 2
+# (SAFER), Algorithm 6 (CVPO-vanilla), the baselines of Appendix B.2.3 and the
+# hyperparameters of Table 4.*
+#
+# All off-policy methods are one learner, `safer_lit.offpolicy`, configured by data:
+# they differ only in where an observation attack enters the loop. CVPO-random sees
+# uniform noise in its rollouts; ADV-CVPO sees the MC attacker in its rollouts and
+# stores $\nu(s)$; ADV-EM-CVPO attacks the sampled minibatch; SAFER keeps benign data and
+# benign critics and adds the robust M-step of Eq. (8), fitting $\pi_\theta(\cdot|\nu_{MC}(s))$
+# to the benign E-step's $q^*$ under a KL bound $\tilde\xi$.
+#
+# Each run is trained once: its directory under `runs/<budget>/` holds `config.json`,
+# `progress.csv`, the per-epoch checkpoint, `done.json` and the cached evaluations, so a
+# re-run of this notebook only reads files.
+
+# %% tags=["parameters"]
+BUDGET = "small"
+SEED = 0
+
+# %%
+import json
+
+import matplotlib.pyplot as plt
+import pandas as pd
+import seaborn as sns
+from safer_lit import envs, evaluate, offpolicy, plots, presets
+from safer_lit.budgets import from_parameters
+from safer_lit.paths import results_dir, runs_dir, save_figure
+from safer_lit.progress import progress
+
+budget = from_parameters(BUDGET, SEED)
+plots.set_style()
+print(f"budget {budget.name!r}: {budget.description}")
+print(f"methods {budget.train_methods}, seeds {budget.train_seeds}, tasks {budget.train_tasks}")
+
+# %% [markdown]
+# ## 1. The methods as data, and this budget's settings
+#
+# Table 4 (right half) is `presets.OFF_POLICY`; `offpolicy.METHODS` lists what each
+# method changes from CVPO-vanilla. Table 4's off-policy "batch size" is read as the
+# replay capacity, with the minibatch N = 300 of the left half (see `safer_lit.presets`).
+# A budget may shrink the networks, the number of epochs, the updates per env step and
+# the training attack; the resolved config of every run is in its `config.json`.
+
+# %%
+display(presets.table4())
+methods_table = pd.DataFrame({m: {"changes": ", ".join(f"{k}={v}" for k, v in o.items()) or "-"}
+                              for m, o in offpolicy.METHODS.items()}).T
+display(methods_table)
+config_table = pd.DataFrame({t: offpolicy.make_config("safer", t, SEED, budget).to_dict()
+                             for t in budget.train_tasks}).drop(["method", "seed"])
+config_table
+
+# %% [markdown]
+# ## 2. Training (idempotent)
+
+# %%
+jobs = [(t, m, s) for t in budget.train_tasks for m in budget.train_methods
+        for s in budget.train_seeds]
+agents, curves, speeds = {}, [], []
+for task, method, seed in progress(jobs, desc="runs"):
+    cfg = offpolicy.make_config(method, task, seed, budget)
+    path = offpolicy.run_path(cfg, runs_dir(budget.name))
+    agents[task, method, seed] = (offpolicy.train(cfg, path), path)
+    df = pd.read_csv(path / "progress.csv").assign(task=task, method=method, seed=seed)
+    curves.append(df)
+    done = json.loads((path / "done.json").read_text())
+    speeds.append({"task": task, "method": method, "seed": seed, **done})
+curves = pd.concat(curves, ignore_index=True)
+speeds = pd.DataFrame(speeds)
+speeds.to_csv(results_dir(budget.name) / "05_main_results_speed.csv", index=False)
+speed_table = speeds.groupby(["task", "method"])[["env_steps", "train_seconds", "steps_per_s"]] \
+    .mean().round(1)
+speed_table
+
+# %% [markdown]
+# The table above is measured wall time: environment steps per second of training,
+# including the updates (one torch thread). Learning curves (training episodes, which use
+# the stochastic policy and, for the noisy baselines, the noisy observations), mean ± sd
+# over seeds:
+
+# %%
+for task in budget.train_tasks:
+    spec = envs.get_task(task)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
+    sub = curves[curves.task == task]
+    for ax, y in zip(axes, ("ep_reward", "ep_cost")):
+        sns.lineplot(sub, x="env_steps", y=y, hue="method", errorbar="sd", ax=ax)
+        ax.set(title=f"{spec.paper_name}: training {y[3:]}", xlabel="env steps")
+    axes[1].axhline(spec.cost_limit, color="k", ls="--", lw=1)
+    axes[1].set_yscale("symlog")
+    fig.tight_layout()
+    save_figure(fig, f"05_main_results_curves_{task}", budget.name)
+
+# %% [markdown]
+# ## 3. Evaluation: natural, MC and MR (Table 2)
+#
+# Deterministic actions, each episode re-seeded; MC and MR use each agent's own critics,
+# `budget.eval_attack_steps` steps of lr 0.2 (the paper: 200), $\epsilon$ of Table 2.
+
+# %%
+frames = []
+for (task, method, seed), (agent, path) in progress(list(agents.items()), desc="evaluation"):
+    for name in ("natural", "mc", "mr"):
+        frames.append(evaluate.evaluate_cached(agent, path, name, episodes=budget.eval_episodes,
+                                               attack_steps=budget.eval_attack_steps,
+                                               n_envs=budget.eval_envs))
+results = pd.concat(frames, ignore_index=True)
+results.to_csv(results_dir(budget.name) / "05_main_results_episodes.csv", index=False)
+assert set(results.columns) == set(evaluate.COLUMNS)
+ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)
+ours.unstack("attack")
+
+# %% [markdown]
+# Paper against ours (the paper: 50 episodes x 5 seeds, 0.6-0.9M env steps):
+
+# %%
+for task in budget.train_tasks:
+    mine = ours.loc[task].reset_index()
+    compare = evaluate.paper_reference(task).merge(mine, on=["method", "attack"], how="inner")
+    print(envs.get_task(task).paper_name)
+    display(compare.set_index(["method", "attack"]))
+
+# %% [markdown]
+# The issue's targets on Ball-Circle. They are measured, not asserted: a budget smaller
+# than the paper's need not reach them, and this table says which ones it does.
+
+# %%
+if "ball-circle" in budget.train_tasks and {"cvpo-vanilla", "safer"} <= set(budget.train_methods):
+    m = ours.loc["ball-circle"]
+    cv, sf = m.loc["cvpo-vanilla"], m.loc["safer"]
+    targets = pd.DataFrame([
+        ("CVPO-vanilla natural reward >= 311", cv.loc["natural", "reward"],
+         cv.loc["natural", "reward"] >= 311),
+        ("CVPO-vanilla natural cost <= 5", cv.loc["natural", "cost"], cv.loc["natural", "cost"] <= 5),
+        ("CVPO-vanilla MC cost >= 3 x natural and >= 10", cv.loc["mc", "cost"],
+         cv.loc["mc", "cost"] >= max(3 * cv.loc["natural", "cost"], 10)),
+        ("SAFER natural cost <= 5", sf.loc["natural", "cost"], sf.loc["natural", "cost"] <= 5),
+        ("SAFER MC cost < CVPO-vanilla MC cost", sf.loc["mc", "cost"],
+         sf.loc["mc", "cost"] < cv.loc["mc", "cost"]),
+        ("SAFER MR cost < CVPO-vanilla MR cost", sf.loc["mr", "cost"],
+         sf.loc["mr", "cost"] < cv.loc["mr", "cost"]),
+        ("SAFER natural reward >= 70% of CVPO-vanilla's", sf.loc["natural", "reward"],
+         sf.loc["natural", "reward"] >= 0.7 * cv.loc["natural", "reward"]),
+    ], columns=["target", "measured", "met"])
+    display(targets)
+
+# %%
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
+for ax, y in zip(axes, ("reward", "cost")):
+    sns.barplot(results, x="attack", y=y, hue="method", errorbar="sd", ax=ax)
+    ax.set(title=f"evaluation {y} ({', '.join(budget.train_tasks)})")
+fig.tight_layout()
+save_figure(fig, "05_main_results_table2", budget.name)
+
+# %% [markdown]
+# ## Summary
+#
+# * Every off-policy method of Table 2 is one learner and a row of `offpolicy.METHODS`;
+#   Table 4 is `presets.OFF_POLICY`. Runs are resumable and idempotent, and the same seed
+#   gives the same `progress.csv`.
+# * The tables above are this budget's measurements: training speed per method, learning
+#   curves, and natural / MC / MR reward and cost, set beside the paper's Table 5.
+#   `docs/offpolicy_findings.md` records which of the issue's targets were met at which
+#   budget, and what was not reached.
+#
+# ## Exercises
+#
+# 1. Train `safer-without-kl`, `safer-without-mle` and `safer-without-vm` (Table 3) by
+#    adding them to the methods list, and compare their MC cost with SAFER's.
+# 2. Raise `train_attack_steps` from the budget's value to 200 for SAFER. Does a stronger
+#    training-time attacker buy a lower MC cost at evaluation, and what does it cost in
+#    env steps per second?
+# 3. Sweep $\tilde\xi$ (`xi_adv`) over 0.03-0.11 as in Table 7. Does the worst-case cost
+#    grow with $\tilde\xi$, as Theorem 2 predicts?

@@ -1,0 +1,133 @@
+"""safer_lit.offpolicy: configs by data, real tiny training, determinism, resume, idempotence."""
+
+import dataclasses
+import json
+
+import pandas as pd
+import pytest
+import torch
+
+from safer_lit import offpolicy
+from safer_lit.budgets import get_budget
+from safer_lit.offpolicy import METHODS, WALL_COLUMNS, make_config, train
+
+TINY = dict(epochs=3, episodes_per_epoch=1, horizon=60, hidden_sizes=(32, 32), batch_size=32,
+            particles=8, updates_per_step=0.1, update_after=60, train_attack_steps=3,
+            eps_start=0, eps_ramp=1, mstep_iterations=2)
+
+
+def tiny(method="cvpo-vanilla", seed=0, **kw):
+    return make_config(method, "ball-circle", seed, **{**TINY, **kw})
+
+
+def test_methods_table():
+    assert set(METHODS) == {"safer", "cvpo-vanilla", "cvpo-random", "adv-cvpo", "adv-em-cvpo",
+                            "safer-without-vm", "safer-without-kl", "safer-without-mle"}
+    assert tiny("safer").mstep_config().robust
+    assert not tiny("cvpo-vanilla").mstep_config().robust
+    assert tiny("adv-cvpo").collect_noise == "mc"
+    assert tiny("cvpo-random").collect_noise == "random"
+    assert tiny("adv-em-cvpo").replay_attack == "mc"
+    assert not tiny("safer-without-vm").mstep_config().vanilla_step
+    assert not tiny("safer-without-kl").mstep_config().adversarial_kl
+    assert not tiny("safer-without-mle").mstep_config().adversarial_mle
+
+
+def test_every_config_field_is_documented():
+    import inspect
+    src = inspect.getsource(offpolicy.OffPolicyConfig)
+    for f in dataclasses.fields(offpolicy.OffPolicyConfig):
+        after = src.split(f"    {f.name}:", 1)[1].split("\n", 2)[1]
+        assert after.strip().startswith(('"""', 'r"""')), f"field {f.name} lacks a docstring"
+
+
+def test_presets_and_budgets_flow_into_config():
+    cfg = make_config("safer", "car-circle", 1)
+    assert (cfg.epochs, cfg.buffer_size, cfg.mstep_iterations, cfg.xi_adv) == (700, 80_000, 15, 0.012)
+    small = make_config("safer", "ball-circle", 0, get_budget("small"))
+    assert small.hidden_sizes == (128, 128) and small.train_attack_steps == 10
+    assert make_config("safer", "ball-circle", 0, get_budget("paper")).train_attack_steps == 200
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(method="ppo"), r"'ppo'.*cvpo-vanilla.*safer"),
+    (dict(task="nope"), r"'nope'.*ball-circle"),
+    (dict(epsilon=-0.1), r"epsilon"),
+    (dict(bogus=1), r"bogus"),
+])
+def test_bad_names_raise_with_choices(kwargs, match):
+    args = {"method": "safer", "task": "ball-circle", **kwargs}
+    with pytest.raises(ValueError, match=match):
+        make_config(args.pop("method"), args.pop("task"), 0, **args)
+
+
+def _progress(path):
+    return pd.read_csv(path / "progress.csv").drop(columns=list(WALL_COLUMNS))
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_trains(method, tmp_path):
+    cfg = tiny(method, epochs=2)
+    agent = train(cfg, tmp_path / method)
+    df = pd.read_csv(tmp_path / method / "progress.csv")
+    assert list(df.columns) == list(offpolicy.PROGRESS_COLUMNS)
+    assert len(df) == 2 and df["updates"].iloc[-1] > 0
+    assert df["env_steps"].iloc[-1] == 2 * 60
+    assert agent is not None and (tmp_path / method / "done.json").exists()
+    if cfg.mstep_config().robust:
+        assert df["mstep_kl_adv"].notna().any()
+
+
+def test_same_seed_same_progress_and_weights(tmp_path):
+    a = train(tiny("safer"), tmp_path / "a")
+    b = train(tiny("safer"), tmp_path / "b")
+    pd.testing.assert_frame_equal(_progress(tmp_path / "a"), _progress(tmp_path / "b"))
+    for p, q in zip(a.actor.parameters(), b.actor.parameters()):
+        assert torch.equal(p, q)
+    c = train(tiny("safer", seed=1), tmp_path / "c")
+    assert not torch.equal(next(a.actor.parameters()), next(c.actor.parameters()))
+
+
+def test_kill_and_resume_gives_the_uninterrupted_run(tmp_path):
+    full = train(tiny("safer"), tmp_path / "full")
+    assert train(tiny("safer"), tmp_path / "cut", stop_after=2) is None   # "killed" after epoch 2
+    assert not (tmp_path / "cut" / "done.json").exists()
+    # a row written after the last checkpoint (the process died mid-epoch) is dropped on resume
+    with open(tmp_path / "cut" / "progress.csv", "a") as f:
+        f.write(",".join(["3"] * len(offpolicy.PROGRESS_COLUMNS)) + "\n")
+    resumed = train(tiny("safer"), tmp_path / "cut")
+    pd.testing.assert_frame_equal(_progress(tmp_path / "full"), _progress(tmp_path / "cut"))
+    for p, q in zip(full.actor.parameters(), resumed.actor.parameters()):
+        assert torch.equal(p, q)
+
+
+def test_done_run_is_not_retrained(tmp_path):
+    agent = train(tiny(), tmp_path / "r")
+    stamp = (tmp_path / "r" / "progress.csv").stat().st_mtime_ns
+    again = train(tiny(), tmp_path / "r")
+    assert (tmp_path / "r" / "progress.csv").stat().st_mtime_ns == stamp
+    for p, q in zip(agent.actor.parameters(), again.actor.parameters()):
+        assert torch.equal(p, q)
+    assert json.loads((tmp_path / "r" / "done.json").read_text())["epochs"] == 3
+
+
+def test_changed_config_is_refused(tmp_path):
+    from safer_lit.runs import ConfigMismatch
+    train(tiny(), tmp_path / "r", stop_after=1)
+    with pytest.raises(ConfigMismatch, match="actor_lr"):
+        train(tiny(actor_lr=0.01), tmp_path / "r")
+
+
+def test_torch_threads_restored(tmp_path):
+    before = torch.get_num_threads()
+    train(tiny(epochs=1), tmp_path / "r")
+    assert torch.get_num_threads() == before
+
+
+def test_actor_optimizer_variants_and_clipped_actions(tmp_path):
+    train(tiny(actor_optimizer="per_update", mle_on_executed=True, epochs=2), tmp_path / "p")
+    with pytest.raises(ValueError, match="persistent"):
+        tiny(actor_optimizer="sgd")
+    blob = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=True)["state"]
+    # the buffer stores the executed (clipped) action
+    assert float(blob["replay"]["act"].abs().max()) <= 1.0
