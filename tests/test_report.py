@@ -60,3 +60,28 @@ def test_update_paper_repro_rewrites_known_sections(tmp_path):
 
 def test_missing_results_say_not_run(tmp_path):
     assert "Not run yet" in report.theory_verdicts_section(tmp_path)
+
+
+def test_offpolicy_section_rules_on_known_numbers(tmp_path):
+    def write(method, attack, rewards, costs, seed=0):
+        d = tmp_path / "live" / "small" / "ball-circle" / method / f"seed{seed}" / "eval"
+        d.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame({"method": method, "task": "ball-circle", "seed": seed, "attack": attack,
+                      "eps": 0.05, "episode": range(len(rewards)), "reward": rewards,
+                      "cost": costs}).to_csv(d / f"{attack}_eps0.05_n2_k200_srun.csv", index=False)
+
+    write("cvpo-vanilla", "natural", [400, 500], [0, 2])    # mean 450, cost 1
+    write("cvpo-vanilla", "mc", [400, 400], [20, 30])       # 25 >= max(3, 10)
+    write("cvpo-vanilla", "mr", [400, 400], [10, 10])
+    write("safer", "natural", [300, 330], [0, 0])           # 315 = 70% of 450
+    write("safer", "mc", [300, 300], [4, 6])
+    write("safer", "mr", [300, 300], [12, 12])              # not below CVPO's 10
+    (tmp_path / "live" / "small" / "ball-circle" / "safer" / "seed0" / "checkpoint.pt").write_text("x")
+    assert report.sync_runs("small", tmp_path / "live", tmp_path / "results") == 6
+    assert not list((tmp_path / "results").rglob("checkpoint.pt"))
+    text = report.offpolicy_ball_circle_section(tmp_path / "results")
+    assert "| cvpo-vanilla | 0 | natural | 450.0 ± 70.7 | 1.00 ± 1.41 | 622.47 | 0 |" in text
+    assert "| CVPO-vanilla natural reward >= 311 (half the paper's 622) and cost <= 5 | met |" in text
+    assert "| CVPO-vanilla MC cost >= 3x its natural cost and >= 10 | met |" in text
+    assert "| SAFER MC and MR cost below CVPO-vanilla's | NOT met |" in text
+    assert "| SAFER natural reward >= 70% of CVPO-vanilla's | met | 70% |" in text
