@@ -151,6 +151,17 @@ def uniform_in_ball(s0: Tensor, epsilon: float, p: float = math.inf,
     return s0 + radius * direction
 
 
+def _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s, step):
+    """Validate the arguments shared by the projected-ascent attackers (MC, MR, MAD)."""
+    checked = (_check_epsilon(epsilon), _check_p(p), _check_positive("lr", lr),
+               _check_positive("steps", steps, integer=True, allow_zero=True),
+               _check_positive("eps_Q", eps_Q, allow_zero=True),
+               _check_positive("eps_s", eps_s, allow_zero=True))
+    if step not in _STEPS:
+        raise ValueError(f"step must be one of {list(_STEPS)}; got {step!r}")
+    return checked
+
+
 @contextlib.contextmanager
 def _frozen(modules: Iterable):
     """Turn off ``requires_grad`` of the modules' parameters inside the block, then restore it."""
@@ -289,13 +300,7 @@ def q_attack(obs, actor, q, *, epsilon: float, p: float = math.inf, lr: float = 
 
     Returns the perturbed states (same shape as ``obs``), and the trace if asked.
     """
-    epsilon, p = _check_epsilon(epsilon), _check_p(p)
-    lr = _check_positive("lr", lr)
-    steps = _check_positive("steps", steps, integer=True, allow_zero=True)
-    eps_Q = _check_positive("eps_Q", eps_Q, allow_zero=True)
-    eps_s = _check_positive("eps_s", eps_s, allow_zero=True)
-    if step not in _STEPS:
-        raise ValueError(f"step must be one of {list(_STEPS)}; got {step!r}")
+    epsilon, p, lr, steps, eps_Q, eps_s = _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s, step)
     if q is None or not callable(q):
         raise TypeError(f"q must be a callable critic q(obs, act); got {q!r}")
     s0, single = _check_obs(obs, actor, q)
@@ -345,13 +350,7 @@ def mad_attack(obs, actor, *, epsilon: float, p: float = math.inf, lr: float = 0
     there would never move. ``eps_Q`` is smaller than for MC/MR because KL values
     are small.
     """
-    epsilon, p = _check_epsilon(epsilon), _check_p(p)
-    lr = _check_positive("lr", lr)
-    steps = _check_positive("steps", steps, integer=True, allow_zero=True)
-    eps_Q = _check_positive("eps_Q", eps_Q, allow_zero=True)
-    eps_s = _check_positive("eps_s", eps_s, allow_zero=True)
-    if step not in _STEPS:
-        raise ValueError(f"step must be one of {list(_STEPS)}; got {step!r}")
+    epsilon, p, lr, steps, eps_Q, eps_s = _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s, step)
     if not hasattr(actor, "distribution"):
         raise TypeError("the MAD attacker needs an actor with a distribution(obs) method")
     s0, single = _check_obs(obs, actor)
