@@ -63,8 +63,11 @@ def reference_loss(cfg, m, actor, old, states, actions, weights, perturbed):
             ref = mvn(n.mean.detach(), n.scale_tril.detach()) if cfg.stop_gradient \
                 else mvn(o.mean, o.scale_tril)
             loss = loss + float(m.beta_tilde) * kl_divergence(ref, mvn(a.mean, a.scale_tril)).mean()
-        if cfg.adversarial_mle:
+        if cfg.adversarial_mle and cfg.adversarial_mle_form == "full":
             loss = loss - expected_log_lik(mvn(a.mean, a.scale_tril), actions, weights)
+        elif cfg.adversarial_mle:   # decoupled: mean under the old covariance, and vice versa
+            loss = loss - expected_log_lik(mvn(a.mean, o.scale_tril), actions, weights) \
+                - expected_log_lik(mvn(o.mean, a.scale_tril), actions, weights)
     return loss
 
 
@@ -74,6 +77,7 @@ CONFIGS = {
     "safer": MStepConfig.safer(),
     "safer-full-kl": MStepConfig.safer(vanilla_kl="full"),
     "safer-stop-gradient": MStepConfig.safer(stop_gradient=True),
+    "safer-full-adversarial-mle": MStepConfig.safer(adversarial_mle_form="full"),
     **{name: MStepConfig.ablation(name) for name in ABLATIONS if name != "full"},
 }
 
@@ -309,3 +313,36 @@ def test_numpy_weights_from_the_e_step_are_accepted():
     with pytest.raises(TypeError):
         MStep().update(b, old, torch.optim.SGD(b.parameters(), lr=1e-2), states, actions,
                        weights.tolist())
+
+
+def test_adversarial_mle_form_is_validated():
+    with pytest.raises(ValueError, match=r"adversarial_mle_form.*'decoupled', 'full'.*'both'"):
+        MStepConfig.safer(adversarial_mle_form="both")
+
+
+def test_decoupled_adversarial_mle_cannot_buy_likelihood_with_a_wider_covariance():
+    """The failure the decoupled form fixes, checked at a known optimum: with the mean at
+    nu(s) off the particles' centre by d, the full adversarial MLE is maximised by the
+    weighted scatter around the *shifted* mean (which contains d d^T), the decoupled one
+    by the scatter around the benign mean, which does not grow with d."""
+    from safer_lit.networks import CholeskyGaussian
+    torch.manual_seed(0)
+    n, k = 4, 64
+    m0 = torch.randn(n, D_A, dtype=torch.float64)
+    actions = m0[:, None] + 0.3 * torch.randn(n, k, D_A, dtype=torch.float64)
+    weights = torch.softmax(torch.randn(n, k, dtype=torch.float64), -1)
+    old = CholeskyGaussian(m0, 0.3 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1))
+    m1 = m0 + torch.tensor([2.0, -1.0], dtype=torch.float64)      # the attack moved the mean
+
+    def scatter(centre):
+        x = actions - centre[:, None]
+        return torch.einsum("nk,nki,nkj->nij", weights, x, x)
+
+    for form, centre in (("full", m1), ("decoupled", m0)):
+        m = MStep(MStepConfig.safer(adversarial_mle_form=form))
+        L = torch.linalg.cholesky(scatter(centre)).requires_grad_(True)
+        value = m._adversarial_mle(old, CholeskyGaussian(m1, L), actions, weights)
+        (grad,) = torch.autograd.grad(value, L)
+        assert float(grad.abs().max()) < 1e-8, (form, grad)      # the optimum
+    full_opt, decoupled_opt = scatter(m1), scatter(m0)
+    assert bool((torch.linalg.det(full_opt) > 10 * torch.linalg.det(decoupled_opt)).all())

@@ -48,6 +48,18 @@ Which KL each M-step uses, and why
   threshold, and Theorem 2 bounds the cost through this one KL. Its job is
   smoothing, for which a shift in mean and a change in covariance between
   $\pi(\cdot|s)$ and $\pi(\cdot|\nu(s))$ both count.
+* The **adversarial MLE** is decoupled the same way by default
+  (``adversarial_mle_form="decoupled"``):
+  $\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s)) + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$.
+  Measured reason (issue 5, Ball-Circle, ``small``): with the literal
+  $\log\pi_\theta(a|\nu(s))$ the policy's std grew to a median of 4-6 and a 90th
+  percentile of 120-330 over replay states (CVPO-vanilla: median 0.08). The
+  attack moves $\mu_\theta(\nu(s))$ away from the particles drawn around
+  $\mu_i(s)$, and the full likelihood's cheapest way to cover that gap is a wider
+  covariance. A wider covariance also shrinks the adversarial KL, so $\tilde\beta$
+  stayed at 0 and nothing pushed back. Decoupled, the mismatch in the mean can only
+  be reduced by moving the mean, which is the smoothing Eq. (8) asks for, and the
+  covariance term fits the particles around the benign mean.
 * ``stop_gradient=True`` is the variant in Appendix B.1. It replaces the adversarial KL by
   $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)] \| \pi_\theta(\cdot|\nu(s)))$, so the
   gradient flows only through the corrupted path.
@@ -92,6 +104,9 @@ ABLATIONS: tuple[str, ...] = ("full", "without_vm", "without_kl", "without_mle")
 VANILLA_KL: tuple[str, ...] = ("decoupled", "full")
 """Choices of :attr:`MStepConfig.vanilla_kl`."""
 
+ADVERSARIAL_MLE: tuple[str, ...] = ("decoupled", "full")
+"""Choices of :attr:`MStepConfig.adversarial_mle_form`."""
+
 
 @dataclass(frozen=True)
 class MStepConfig:
@@ -135,6 +150,11 @@ class MStepConfig:
     """Include the adversarial MLE $\\mathbb{E}_{q^*}\\log\\pi_\\theta(a|\\nu(s))$ of Eq. (8); ``False`` in "without MLE"."""
     adversarial_kl: bool = False
     """Include the $\\tilde\\xi$ constraint of Eq. (8); ``False`` in "without KL"."""
+    adversarial_mle_form: str = "decoupled"
+    """How the adversarial MLE of Eq. (8) is written: ``"decoupled"`` (mean at $\\nu(s)$
+    fitted under the old covariance at s, covariance at $\\nu(s)$ under the old mean at s,
+    as the vanilla term) or ``"full"`` ($\\log\\pi_\\theta(a|\\nu(s))$ literally). See the module
+    docstring for why the default is decoupled."""
     stop_gradient: bool = False
     """Adversarial KL against ``sg[pi_theta(.|s)]`` instead of $\\pi_{\\theta_i}(\\cdot|s)$ (Appendix B.1)."""
     max_grad_norm: float | None = None
@@ -147,6 +167,9 @@ class MStepConfig:
             raise ValueError(f"iterations must be a positive int; got {self.iterations!r}")
         if self.vanilla_kl not in VANILLA_KL:
             raise ValueError(f"vanilla_kl must be one of {list(VANILLA_KL)}; got {self.vanilla_kl!r}")
+        if self.adversarial_mle_form not in ADVERSARIAL_MLE:
+            raise ValueError(f"adversarial_mle_form must be one of {list(ADVERSARIAL_MLE)}; "
+                             f"got {self.adversarial_mle_form!r}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if f.name.startswith(("xi", "lr_beta", "beta")):
@@ -248,6 +271,16 @@ class MStep:
         r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
         value = getattr(self, name) - lr * (bound - float(kl.detach()))
         setattr(self, name, value.clamp(0.0, cap))
+
+    def _adversarial_mle(self, old: CholeskyGaussian, new_adv: CholeskyGaussian,
+                         actions: Tensor, weights: Tensor) -> Tensor:
+        r"""$\mathbb{E}_{q^*}\log\pi_\theta(a|\nu(s))$ of Eq. (8), full or decoupled."""
+        if self.config.adversarial_mle_form == "full":
+            return weighted_log_likelihood(new_adv, actions, weights)
+        return (weighted_log_likelihood(CholeskyGaussian(new_adv.mean, old.scale_tril),
+                                        actions, weights)
+                + weighted_log_likelihood(CholeskyGaussian(old.mean, new_adv.scale_tril),
+                                          actions, weights))
 
     def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
                states: Tensor, actions: Tensor, weights: Tensor,
@@ -352,7 +385,7 @@ class MStep:
                              cfg.beta_tilde_max)
                 loss = loss + float(self.beta_tilde) * k_adv
             if cfg.adversarial_mle:
-                mle_adv = weighted_log_likelihood(new_adv, actions, weights)
+                mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
                 loss = loss - mle_adv
                 mle_adv_value = float(mle_adv.detach())
             optimizer.zero_grad(set_to_none=True)
