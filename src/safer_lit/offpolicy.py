@@ -85,7 +85,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -96,11 +96,12 @@ from safer_lit import presets
 from safer_lit.attacks import epsilon_schedule, mc_attack, random_attack
 from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
-from safer_lit.mstep import MStep, MStepConfig
-from safer_lit.networks import GaussianActor, QEnsemble, critic_loss, make_target, polyak_update, \
-    td_target
+from safer_lit.mstep import ADVERSARIAL_MLE, MStep, MStepConfig
+from safer_lit import training
+from safer_lit.networks import GaussianActor, QEnsemble, make_target, polyak_update
 from safer_lit.replay import ReplayBuffer
-from safer_lit.runs import RunDir, rng_state, seed_everything, set_rng_state, single_threaded
+from safer_lit.runs import rng_state, seed_everything, set_rng_state
+from safer_lit.training import Agent, replay_state, td_step
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
            "ACTOR_OPTIMIZERS",
@@ -170,6 +171,9 @@ class OffPolicyConfig:
     """Covariance bound of the decoupled KL (public CVPO code)."""
     xi_adv: float = 0.05
     r"""$\tilde\xi$ of Eq. (8) (Table 4)."""
+    adversarial_mle_form: str = "decoupled"
+    """Form of the adversarial MLE of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_MLE``; the
+    literal ``"full"`` form made SAFER's std explode, see ``safer_lit.mstep``)."""
     actor_lr: float = 0.002
     """alpha_theta of Eq. (66) (Table 4)."""
     max_grad_norm: float | None = None
@@ -224,7 +228,8 @@ class OffPolicyConfig:
         if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
             raise ValueError(f"updates_per_step must be > 0; got {self.updates_per_step!r}")
         for name, choices in (("collect_noise", COLLECT_NOISE), ("replay_attack", REPLAY_ATTACK),
-                              ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS)):
+                              ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS),
+                              ("adversarial_mle_form", ADVERSARIAL_MLE)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
@@ -241,9 +246,10 @@ class OffPolicyConfig:
     def mstep_config(self) -> MStepConfig:
         common = dict(iterations=self.mstep_iterations, xi_mean=self.xi, xi_cov=self.xi_cov,
                       xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm)
-        if self.mstep == "vanilla":
+        if self.mstep == "vanilla":     # no adversarial term: adversarial_mle_form is unused
             return MStepConfig.cvpo(**common)
-        return MStepConfig.ablation(self.mstep, **common)
+        return MStepConfig.ablation(self.mstep, adversarial_mle_form=self.adversarial_mle_form,
+                                    **common)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -309,21 +315,6 @@ PROGRESS_COLUMNS: tuple[str, ...] = (
 """Columns of ``progress.csv``, one row per epoch."""
 WALL_COLUMNS: tuple[str, ...] = ("wall_time", "steps_per_s")
 """The columns that depend on the machine's speed (ignored by the determinism tests)."""
-
-
-@dataclass
-class Agent:
-    """A trained policy with its own critics: what evaluation and the attackers need."""
-
-    actor: GaussianActor
-    q_r: QEnsemble
-    q_c: QEnsemble
-    config: OffPolicyConfig
-    summary: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def method(self) -> str:
-        return self.config.method
 
 
 class OffPolicyLearner:
@@ -404,16 +395,10 @@ class OffPolicyLearner:
         # critics, Eqs. (58)-(60)
         with torch.no_grad():
             a_next = self.actor.distribution(obs_next).sample(1, self.gen)[:, 0].clamp(-1.0, 1.0)
-        y_r = td_target(self.q_r_target, rew, done, obs_next, a_next, c.gamma)
-        y_c = td_target(self.q_c_target, cost, done, obs_next, a_next, c.gamma)
-        out = {}
-        for name, critic, opt, y in (("q_r", self.q_r, self.opt_q_r, y_r),
-                                     ("q_c", self.q_c, self.opt_q_c, y_c)):
-            loss = critic_loss(critic, obs, act, y)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            out[f"loss_{name}"] = float(loss.detach())
+        out = {f"loss_{name}": td_step(getattr(self, name), getattr(self, f"{name}_target"),
+                                       getattr(self, f"opt_{name}"), obs, act, signal, done,
+                                       obs_next, a_next, c.gamma)
+               for name, signal in (("q_r", rew), ("q_c", cost))}
         # E-step, Eqs. (4)-(6), on the target critics; pi_theta_i <- pi_theta (line 22)
         self.actor_old.load_state_dict(self.actor.state_dict())
         particles = self.actor_old.sample(obs, c.particles, self.gen)        # (N, K, d_a)
@@ -475,8 +460,7 @@ class OffPolicyLearner:
 
     # -- checkpoints --------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        replay = {k: (torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v)
-                  for k, v in self.buffer.state_dict().items()}
+        replay = replay_state(self.buffer)
         return {
             "actor": self.actor.state_dict(), "actor_old": self.actor_old.state_dict(),
             "q_r": self.q_r.state_dict(), "q_c": self.q_c.state_dict(),
@@ -502,6 +486,10 @@ class OffPolicyLearner:
         self.epoch, self.env_steps = int(k["epoch"]), int(k["env_steps"])
         self.episodes, self.updates = int(k["episodes"]), int(k["updates"])
         self.cum_cost = float(k["cum_cost"])
+
+    def counters(self) -> dict[str, Any]:
+        """The numbers ``done.json`` records besides epochs, env steps and wall time."""
+        return {"updates": self.updates, "cum_cost": self.cum_cost}
 
     def agent(self, summary: dict[str, Any] | None = None) -> Agent:
         return Agent(self.actor, self.q_r, self.q_c, self.config, summary or {})
@@ -532,63 +520,19 @@ def train(config: OffPolicyConfig, run_dir: str | Path, *, stop_after: int | Non
 
     Every epoch appends a row to ``progress.csv`` (:data:`PROGRESS_COLUMNS`) and
     writes the checkpoint; torch runs on ``config.torch_threads`` threads (with 1, BLAS too).
+    The run machinery is :func:`safer_lit.training.train`, shared with the on-policy learner.
     """
-    run = RunDir(run_dir, config.to_dict())
-    if run.done:
-        return load_agent(run_dir)
-    if config.torch_threads == 1:      # torch and BLAS on one thread (runs.single_threaded)
-        with single_threaded():
-            return _train(config, run, stop_after, on_epoch, progress_desc)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)
-    try:
-        return _train(config, run, stop_after, on_epoch, progress_desc)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _train(config, run, stop_after, on_epoch, progress_desc):
-    from safer_lit.progress import progress
-
-    learner = OffPolicyLearner(config)
-    try:
-        loaded = run.load_checkpoint()
-        if loaded is not None:
-            learner.load_state_dict(loaded[1])
-        end = config.epochs if stop_after is None else min(config.epochs, stop_after)
-        bar = progress(range(learner.epoch, end), desc=progress_desc or
-                       f"{config.method} {config.task} seed {config.seed}",
-                       initial=learner.epoch, total=config.epochs)
-        for _ in bar:
-            row = learner.run_epoch()
-            run.log(row)
-            run.save_checkpoint(learner.state_dict(), learner.epoch)
-            if on_epoch is not None:
-                on_epoch(row)
-        if learner.epoch < config.epochs:
-            return None
-        df = run.progress()
-        summary = {"epochs": learner.epoch, "env_steps": learner.env_steps,
-                   "updates": learner.updates, "cum_cost": learner.cum_cost,
-                   "train_seconds": float(df["wall_time"].sum()),
-                   "steps_per_s": float(learner.env_steps / df["wall_time"].sum())}
-        run.mark_done(summary)
-        return learner.agent(summary)
-    finally:
-        learner.close()
+    if not isinstance(config, OffPolicyConfig):
+        raise TypeError(f"config must be an OffPolicyConfig; got {type(config).__name__}")
+    return training.train(config, run_dir, OffPolicyLearner, load_agent, stop_after=stop_after,
+                          on_epoch=on_epoch, progress_desc=progress_desc)
 
 
 def load_agent(run_dir: str | Path) -> Agent:
     """The agent of the last checkpoint in ``run_dir`` (the final one once the run is done)."""
-    import json
-
-    run_dir = Path(run_dir)
-    config = json.loads((run_dir / RunDir.CONFIG).read_text())
-    config["hidden_sizes"] = tuple(config["hidden_sizes"])
-    config = OffPolicyConfig(**config)
+    values, state, summary = training.read_run(run_dir)
+    config = training.config_from_dict(OffPolicyConfig, values)
     spec = get_task(config.task)
-    blob = torch.load(run_dir / RunDir.CHECKPOINT, weights_only=True)
-    state = blob["state"]
     actor = GaussianActor(spec.obs_dim, spec.act_dim, config.hidden_sizes)
     q_r = QEnsemble(spec.obs_dim, spec.act_dim, config.hidden_sizes, n_members=2)
     q_c = QEnsemble(spec.obs_dim, spec.act_dim, config.hidden_sizes, n_members=1)
@@ -597,6 +541,4 @@ def load_agent(run_dir: str | Path) -> Agent:
     q_c.load_state_dict(state["q_c"])
     for m in (actor, q_r, q_c):
         m.eval()
-    done = run_dir / RunDir.DONE
-    summary = json.loads(done.read_text()) if done.exists() else {}
     return Agent(actor, q_r, q_c, config, summary)

@@ -1,0 +1,192 @@
+r"""The run machinery every learner shares: train, resume, log, load. No algorithm lives here.
+
+An off-policy run (:mod:`safer_lit.offpolicy`) and an on-policy run
+(:mod:`safer_lit.agents`) have the same life:
+
+1. :class:`~safer_lit.runs.RunDir` writes ``config.json``, or checks it against an
+   existing one (a resume never silently changes a run);
+2. a run with ``done.json`` is not retrained: its final agent is loaded;
+3. otherwise the learner is built, restored from ``checkpoint.pt`` if there is one,
+   and runs epochs: each epoch appends one row to ``progress.csv`` and writes the
+   checkpoint atomically, with a progress bar (:mod:`safer_lit.progress`);
+4. after the last epoch, ``done.json`` gets a summary: the learner's counters,
+   the training wall time and env steps per second.
+
+Torch (and, with one thread, BLAS) runs on ``config.torch_threads`` threads
+(:func:`safer_lit.runs.single_threaded`). :func:`train` does steps 1-4 for any
+object with the small :class:`Learner` interface, and :func:`read_run` is the
+shared half of every ``load_agent``. :class:`Agent` is what both learners return,
+the input of :mod:`safer_lit.evaluate` and of the attackers.
+
+Two small helpers serve both learners' Q critics: :func:`td_step` (one Adam step
+on the TD error of Eqs. 58-60) and :func:`replay_state` (a replay buffer's state
+as tensors, for ``weights_only`` checkpoints).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from safer_lit.networks import critic_loss, td_target
+from safer_lit.runs import RunDir, single_threaded
+
+__all__ = ["Agent", "Learner", "train", "read_run", "config_from_dict", "td_step",
+           "replay_state"]
+
+
+@dataclass
+class Agent:
+    """A trained policy with its own critics: what evaluation and the attackers need.
+
+    ``actor`` has ``mean_action`` and ``distribution`` (a
+    :class:`~safer_lit.networks.GaussianActor` or a
+    :class:`~safer_lit.ppo.DiagonalGaussianActor`); ``q_r`` (2 members, min) and ``q_c``
+    are :class:`~safer_lit.networks.QEnsemble` critics of that policy; ``config`` is
+    the run's config (it has ``method``, ``task`` and ``seed``).
+    """
+
+    actor: nn.Module
+    q_r: nn.Module
+    q_c: nn.Module
+    config: Any
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        return self.config.method
+
+
+class Learner(Protocol):
+    """What :func:`train` needs of a learner: counters, one epoch, a checkpoint, an agent."""
+
+    config: Any
+    """Has ``method``, ``task``, ``seed``, ``epochs`` and ``torch_threads``."""
+    epoch: int
+    """Epochs completed."""
+    env_steps: int
+    """Env steps taken so far."""
+
+    def run_epoch(self) -> dict[str, Any]:
+        """Run one epoch; return its ``progress.csv`` row (with a ``wall_time`` column)."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resume needs, ``weights_only``-safe."""
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+
+    def counters(self) -> dict[str, Any]:
+        """Extra numbers for ``done.json`` (besides epochs, env steps and wall time)."""
+
+    def agent(self, summary: dict[str, Any] | None = None) -> Agent:
+        """The trained :class:`Agent`."""
+
+    def close(self) -> None:
+        """Release the envs."""
+
+
+def train(config: Any, run_dir: str | Path, make_learner: Callable[[Any], Learner],
+          load_agent: Callable[[str | Path], Agent], *, stop_after: int | None = None,
+          on_epoch: Callable[[dict[str, Any]], None] | None = None,
+          progress_desc: str | None = None) -> Agent | None:
+    """Train (or resume, or just load) the run of ``config`` in ``run_dir``; return its :class:`Agent`.
+
+    * A directory with ``done.json`` is not retrained: ``load_agent(run_dir)`` is returned.
+    * A directory with a checkpoint resumes from it (the config must match).
+    * ``stop_after``: return ``None`` after that many epochs in total, without
+      marking the run done (as if killed after that epoch's checkpoint); a later
+      call resumes. For tests and for time-sliced runs.
+    * ``on_epoch(row)`` is called after each epoch's row and checkpoint are written.
+
+    ``make_learner(config)`` builds a fresh :class:`Learner`.
+    """
+    run = RunDir(run_dir, config.to_dict())
+    if run.done:
+        return load_agent(run_dir)
+    if config.torch_threads == 1:      # torch and BLAS on one thread (runs.single_threaded)
+        with single_threaded():
+            return _train(config, run, make_learner, stop_after, on_epoch, progress_desc)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return _train(config, run, make_learner, stop_after, on_epoch, progress_desc)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(config, run, make_learner, stop_after, on_epoch, progress_desc):
+    from safer_lit.progress import progress
+
+    learner = make_learner(config)
+    try:
+        loaded = run.load_checkpoint()
+        if loaded is not None:
+            learner.load_state_dict(loaded[1])
+        end = config.epochs if stop_after is None else min(config.epochs, stop_after)
+        bar = progress(range(learner.epoch, end), desc=progress_desc or
+                       f"{config.method} {config.task} seed {config.seed}",
+                       initial=learner.epoch, total=config.epochs)
+        for _ in bar:
+            row = learner.run_epoch()
+            run.log(row)
+            run.save_checkpoint(learner.state_dict(), learner.epoch)
+            if on_epoch is not None:
+                on_epoch(row)
+        if learner.epoch < config.epochs:
+            return None
+        seconds = float(run.progress()["wall_time"].sum())
+        summary = {"epochs": learner.epoch, "env_steps": learner.env_steps, **learner.counters(),
+                   "train_seconds": seconds, "steps_per_s": float(learner.env_steps / seconds)}
+        run.mark_done(summary)
+        return learner.agent(summary)
+    finally:
+        learner.close()
+
+
+def config_from_dict(cls: type, values: dict[str, Any]) -> Any:
+    """Rebuild a config dataclass from its ``config.json`` (JSON lists back to tuples)."""
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+def read_run(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """``(config dict, checkpoint state, done summary)`` of a run directory.
+
+    The checkpoint is the last one written (the final one once the run is done),
+    loaded with ``weights_only=True``. The summary is ``{}`` for an unfinished run.
+    """
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / RunDir.CONFIG).read_text())
+    state = torch.load(run_dir / RunDir.CHECKPOINT, weights_only=True)["state"]
+    done = run_dir / RunDir.DONE
+    summary = json.loads(done.read_text()) if done.exists() else {}
+    return config, state, summary
+
+
+def td_step(critic: nn.Module, target: nn.Module, optimizer: torch.optim.Optimizer,
+            obs: torch.Tensor, act: torch.Tensor, signal: torch.Tensor, done: torch.Tensor,
+            obs_next: torch.Tensor, act_next: torch.Tensor, gamma: float) -> float:
+    r"""One Adam step of a Q critic on its TD error, Eqs. (58)-(60); returns the loss.
+
+    ``signal`` is the reward (Eq. 58) or the cost (Eq. 59); the target
+    $y = f + \gamma(1-d)\,Q'(s', a')$ uses the *target* critic at the caller's next
+    actions (:func:`safer_lit.networks.td_target`).
+    """
+    y = td_target(target, signal, done, obs_next, act_next, gamma)
+    loss = critic_loss(critic, obs, act, y)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+def replay_state(buffer) -> dict[str, Any]:
+    """A :class:`~safer_lit.replay.ReplayBuffer`'s state with numpy arrays as tensors (``weights_only``)."""
+    return {k: (torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v)
+            for k, v in buffer.state_dict().items()}
