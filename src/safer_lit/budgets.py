@@ -95,6 +95,31 @@ class Budget:
     attack_eps_scales: tuple[float, ...]
     """Multiples of the task's epsilon swept in ``04_attacks``."""
 
+    # -- 07_training_cost: the on-policy baselines (safer_lit.agents) ---------
+    onpolicy_methods: tuple[str, ...]
+    """On-policy methods trained in ``07_training_cost`` (keys of ``agents.METHODS``)."""
+    onpolicy_epochs: int | None
+    """Training epochs of each on-policy run; ``None`` = Table 4 ("training epoch")."""
+    onpolicy_steps_per_epoch: int | None
+    """Env steps per epoch over all envs; ``None`` = Table 4's "batch size" (45,000 on Ball-Circle)."""
+    onpolicy_n_envs: int | None
+    """Envs in lockstep during rollouts; ``None`` = the learner's default 10."""
+    onpolicy_hidden_sizes: tuple[int, ...] | None
+    """Hidden layers of the actor, value and Q critics; ``None`` = the paper's (256, 256)."""
+    onpolicy_actor_iters: int | None
+    """Actor steps per epoch (before target-KL stopping); ``None`` = Table 4's."""
+    onpolicy_critic_iters: int | None
+    """Value-critic steps per epoch; ``None`` = 80 (public code)."""
+    onpolicy_q_updates_per_step: float | None
+    """TD steps of the Q critics per env step; ``None`` = the learner's default 0.02."""
+    onpolicy_mad_steps: int | None
+    """Steps of SA-PPOL's MAD attack; ``None`` = 60 (public code). The MC attack's steps are
+    ``train_attack_steps``, shared with the off-policy runs."""
+    onpolicy_eps_start: int | None
+    """T_s of Eq. (67) for the on-policy runs; ``None`` = 0."""
+    onpolicy_eps_ramp: int | None
+    """T_i of Eq. (67) for the on-policy runs; ``None`` = 100 (public code)."""
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-data view, for ``config.json`` files and tables."""
         return dataclasses.asdict(self)
@@ -123,6 +148,10 @@ BUDGETS: dict[str, Budget] = {
         train_update_after=100, train_attack_steps=3, train_eps_start=0, train_eps_ramp=1,
         train_methods=("cvpo-vanilla", "safer"), train_seeds=(0,), train_tasks=("ball-circle",),
         eval_attack_steps=5, eval_envs=1, attack_eps_scales=(0.0, 1.0),
+        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"), onpolicy_epochs=2,
+        onpolicy_steps_per_epoch=400, onpolicy_n_envs=2, onpolicy_hidden_sizes=(32, 32),
+        onpolicy_actor_iters=5, onpolicy_critic_iters=5, onpolicy_q_updates_per_step=0.02,
+        onpolicy_mad_steps=5, onpolicy_eps_start=0, onpolicy_eps_ramp=1,
     ),
     "small": Budget(
         name="small",
@@ -145,6 +174,10 @@ BUDGETS: dict[str, Budget] = {
         train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
         train_seeds=(0, 1, 2), train_tasks=("ball-circle",),
         eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 2.0),
+        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"), onpolicy_epochs=100,
+        onpolicy_steps_per_epoch=10_000, onpolicy_n_envs=10, onpolicy_hidden_sizes=(128, 128),
+        onpolicy_actor_iters=80, onpolicy_critic_iters=80, onpolicy_q_updates_per_step=0.02,
+        onpolicy_mad_steps=20, onpolicy_eps_start=10, onpolicy_eps_ramp=40,
     ),
     "paper": Budget(
         name="paper",
@@ -168,6 +201,10 @@ BUDGETS: dict[str, Budget] = {
         train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
         train_seeds=(0, 1, 2, 3, 4), train_tasks=_ALL_TASKS,
         eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 1.5, 2.0),
+        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"), onpolicy_epochs=None,
+        onpolicy_steps_per_epoch=None, onpolicy_n_envs=None, onpolicy_hidden_sizes=None,
+        onpolicy_actor_iters=None, onpolicy_critic_iters=None, onpolicy_q_updates_per_step=None,
+        onpolicy_mad_steps=None, onpolicy_eps_start=None, onpolicy_eps_ramp=None,
     ),
 }
 

@@ -101,7 +101,7 @@ from safer_lit import training
 from safer_lit.networks import GaussianActor, QEnsemble, make_target, polyak_update
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
-from safer_lit.training import Agent, replay_state, td_step
+from safer_lit.training import Agent, replay_state, run_path, td_step
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
            "ACTOR_OPTIMIZERS",
@@ -502,11 +502,6 @@ class OffPolicyLearner:
 # Entry points
 # -----------------------------------------------------------------------------
 
-def run_path(config: OffPolicyConfig, root: str | Path) -> Path:
-    """``<root>/<task>/<method>/seed<k>``, the run directory of ``config`` under ``root``."""
-    return Path(root) / config.task / config.method / f"seed{config.seed}"
-
-
 def train(config: OffPolicyConfig, run_dir: str | Path, *, stop_after: int | None = None,
           on_epoch: Callable[[dict[str, Any]], None] | None = None, progress_desc: str | None = None
           ) -> Agent | None:
@@ -530,15 +525,9 @@ def train(config: OffPolicyConfig, run_dir: str | Path, *, stop_after: int | Non
 
 def load_agent(run_dir: str | Path) -> Agent:
     """The agent of the last checkpoint in ``run_dir`` (the final one once the run is done)."""
-    values, state, summary = training.read_run(run_dir)
-    config = training.config_from_dict(OffPolicyConfig, values)
+    return training.load_agent(run_dir, OffPolicyConfig, _make_actor, lambda c: c.hidden_sizes)
+
+
+def _make_actor(config: OffPolicyConfig) -> GaussianActor:
     spec = get_task(config.task)
-    actor = GaussianActor(spec.obs_dim, spec.act_dim, config.hidden_sizes)
-    q_r = QEnsemble(spec.obs_dim, spec.act_dim, config.hidden_sizes, n_members=2)
-    q_c = QEnsemble(spec.obs_dim, spec.act_dim, config.hidden_sizes, n_members=1)
-    actor.load_state_dict(state["actor"])
-    q_r.load_state_dict(state["q_r"])
-    q_c.load_state_dict(state["q_c"])
-    for m in (actor, q_r, q_c):
-        m.eval()
-    return Agent(actor, q_r, q_c, config, summary)
+    return GaussianActor(spec.obs_dim, spec.act_dim, config.hidden_sizes)

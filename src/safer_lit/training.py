@@ -34,10 +34,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from safer_lit.networks import critic_loss, td_target
+from safer_lit.envs import get_task
+from safer_lit.networks import QEnsemble, critic_loss, td_target
 from safer_lit.runs import RunDir, single_threaded
 
-__all__ = ["Agent", "Learner", "train", "read_run", "config_from_dict", "td_step",
+__all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent", "td_step",
            "replay_state"]
 
 
@@ -90,6 +91,11 @@ class Learner(Protocol):
 
     def close(self) -> None:
         """Release the envs."""
+
+
+def run_path(config: Any, root: str | Path) -> Path:
+    """``<root>/<task>/<method>/seed<k>``, the run directory of ``config`` under ``root``."""
+    return Path(root) / config.task / config.method / f"seed{config.seed}"
 
 
 def train(config: Any, run_dir: str | Path, make_learner: Callable[[Any], Learner],
@@ -167,6 +173,27 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[
     done = run_dir / RunDir.DONE
     summary = json.loads(done.read_text()) if done.exists() else {}
     return config, state, summary
+
+
+def load_agent(run_dir: str | Path, config_cls: type, make_actor: Callable[[Any], nn.Module],
+               q_hidden_sizes: Callable[[Any], tuple[int, ...]]) -> Agent:
+    """The :class:`Agent` of the last checkpoint in ``run_dir``, networks in eval mode.
+
+    ``config_cls`` rebuilds the config from ``config.json``; ``make_actor(config)``
+    builds the actor and ``q_hidden_sizes(config)`` sizes Q_r (2 members) and Q_c (1),
+    whose weights are the checkpoint's ``actor``, ``q_r`` and ``q_c``.
+    """
+    values, state, summary = read_run(run_dir)
+    config = config_from_dict(config_cls, values)
+    spec = get_task(config.task)
+    hidden = q_hidden_sizes(config)
+    actor = make_actor(config)
+    q_r = QEnsemble(spec.obs_dim, spec.act_dim, hidden, n_members=2)
+    q_c = QEnsemble(spec.obs_dim, spec.act_dim, hidden, n_members=1)
+    for module, name in ((actor, "actor"), (q_r, "q_r"), (q_c, "q_c")):
+        module.load_state_dict(state[name])
+        module.eval()
+    return Agent(actor, q_r, q_c, config, summary)
 
 
 def td_step(critic: nn.Module, target: nn.Module, optimizer: torch.optim.Optimizer,
