@@ -80,8 +80,99 @@ def test_offpolicy_section_rules_on_known_numbers(tmp_path):
     assert report.sync_runs("small", tmp_path / "live", tmp_path / "results") == 6
     assert not list((tmp_path / "results").rglob("checkpoint.pt"))
     text = report.offpolicy_ball_circle_section(tmp_path / "results")
-    assert "| cvpo-vanilla | 0 | natural | 450.0 ± 70.7 | 1.00 ± 1.41 | 622.47 | 0 |" in text
+    assert "{'cvpo-vanilla': 1, 'safer': 1}" in text
     assert "| CVPO-vanilla natural reward >= 311 (half the paper's 622) and cost <= 5 | met |" in text
     assert "| CVPO-vanilla MC cost >= 3x its natural cost and >= 10 | met |" in text
     assert "| SAFER MC and MR cost below CVPO-vanilla's | NOT met |" in text
     assert "| SAFER natural reward >= 70% of CVPO-vanilla's | met | 70% |" in text
+
+
+def _episodes(method, setting, rewards, costs, seed=0, task="ball-circle"):
+    return pd.DataFrame({"method": method, "task": task, "seed": seed, "attack": setting,
+                         "eps": 0.05, "episode": range(len(rewards)), "reward": rewards,
+                         "cost": costs})
+
+
+def _synthetic_table2_frame():
+    rows = []
+    for seed in (0, 1):
+        rows += [_episodes("cvpo-vanilla", "natural", [500, 500], [0, 0], seed),
+                 _episodes("cvpo-vanilla", "mc", [400, 400], [30, 30], seed),
+                 _episodes("cvpo-vanilla", "mr", [400, 400], [20, 20], seed),
+                 _episodes("safer", "natural", [450, 450], [1, 1], seed),
+                 _episodes("safer", "mc", [420, 420], [2, 4], seed),    # mean 3, std over 4 eps
+                 _episodes("safer", "mr", [410, 410], [3, 3], seed),
+                 _episodes("adv-cvpo", "natural", [40, 40], [0, 0], seed),  # 40 < 10% of 500
+                 _episodes("adv-cvpo", "mc", [10, 10], [0, 0], seed),
+                 _episodes("adv-cvpo", "mr", [10, 10], [0, 0], seed),
+                 _episodes("cvpo-random", "natural", [480, 480], [0, 0], seed),
+                 _episodes("cvpo-random", "mc", [470, 470], [2, 4], seed),  # ties SAFER's MC cost
+                 _episodes("cvpo-random", "mr", [460, 460], [9, 9], seed)]
+    return pd.concat(rows, ignore_index=True)
+
+
+def test_table2_statistics_marks_and_failing_rule():
+    t = report.table2(_synthetic_table2_frame()).set_index(["method", "setting"])
+    assert t.loc[("safer", "mc"), "cost"] == 3.0
+    assert t.loc[("safer", "mc"), "cost_std"] == pytest.approx(pd.Series([2, 4, 2, 4]).std())
+    assert t.loc[("safer", "mc"), "seeds"] == 2 and t.loc[("safer", "mc"), "episodes"] == 4
+    # average pairs the three settings per (seed, episode): cost (1 + 2 + 3)/3, (1 + 4 + 3)/3
+    assert t.loc[("safer", "average"), "cost"] == pytest.approx((2 + 8 / 3) / 2)
+    assert t.loc[("safer", "average"), "reward"] == pytest.approx((450 + 420 + 410) / 3)
+    # ADV-CVPO: 40 < 0.1 * 500, so failing, and its zero cost is not shaded
+    assert t.loc[("adv-cvpo", "natural"), "failing"] == True  # noqa: E712
+    assert not t.loc[("adv-cvpo", "mc"), "shaded"]
+    assert t.loc[("safer", "natural"), "failing"] == False  # noqa: E712
+    # MC: safer and cvpo-random tie at cost 3; both shaded, cvpo-vanilla (30) not
+    assert t.loc[("safer", "mc"), "shaded"] and t.loc[("cvpo-random", "mc"), "shaded"]
+    assert not t.loc[("cvpo-vanilla", "mc"), "shaded"]
+    # natural: costs 0 (cvpo-vanilla 500, cvpo-random 480) beat safer's 1; tie broken by reward
+    assert t.loc[("cvpo-vanilla", "natural"), "shaded"] and t.loc[("cvpo-random", "natural"), "shaded"]
+    assert not t.loc[("safer", "natural"), "shaded"]
+    # MR: safer 3, cvpo-random 9 shaded; cvpo-vanilla 20 not
+    assert [m for (m, s), r in t.iterrows() if s == "mr" and r.shaded] == ["cvpo-random", "safer"]
+
+
+def test_table2_tie_is_broken_by_reward():
+    df = pd.concat([_episodes("cvpo-vanilla", "natural", [500], [0]),
+                    _episodes("a", "natural", [100], [0]), _episodes("b", "natural", [300], [0])])
+    t = report.table2(df).set_index("method")
+    assert t.shaded.to_dict() == {"a": False, "b": True, "cvpo-vanilla": True}
+
+
+def test_table2_without_cvpo_vanilla_marks_nobody_failing():
+    t = report.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
+                                 _episodes("ppol", "natural", [900], [0])]))
+    assert t.failing.isna().all()
+
+
+def test_table2_rejects_mixed_tasks():
+    with pytest.raises(ValueError, match="one task"):
+        report.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
+                                 _episodes("safer", "natural", [1], [0], task="car-circle")]))
+
+
+def test_table2_claims_follow_their_rules():
+    t = report.table2(_synthetic_table2_frame())
+    claims = {c: v for c, _, v in report.table2_claims(t, "ball-circle", "small")}
+    assert claims["CVPO-vanilla is vulnerable to MC/MR attacks"] == "reproduced"   # 30 >= 10
+    assert claims["SAFER is safe and robust under attacks"] == "reproduced"        # <= 5, shaded
+    assert claims["ADV-CVPO (on-policy adversarial training, off-policy) fails"] == "reproduced"
+    assert claims["ADV-PPOL stays safe under attacks"] == "not run at this budget"
+    worse = _synthetic_table2_frame()
+    worse.loc[(worse.method == "safer") & (worse.attack == "mr"), "cost"] = 12.0
+    claims = {c: v for c, _, v in report.table2_claims(report.table2(worse), "ball-circle", "small")}
+    assert claims["SAFER is safe and robust under attacks"] == "not reproduced"
+
+
+def test_table2_section_from_run_files(tmp_path):
+    df = _synthetic_table2_frame()
+    for (method, seed, attack), rows in df.groupby(["method", "seed", "attack"]):
+        d = tmp_path / "small" / "runs" / "ball-circle" / method / f"seed{seed}" / "eval"
+        d.mkdir(parents=True, exist_ok=True)
+        rows.to_csv(d / f"{attack}_eps0.05_n2_k200_srun.csv", index=False)
+    text = report.table2_section("ball-circle", tmp_path)
+    assert "Budget `small`" in text
+    assert "| adv-cvpo ★ | natural |" in text
+    assert "| safer | mc | 2 | 4 | 420.0 ± 0.0 | **3.0 ± 1.2** | 625.9 ± 26.3 | 0.5 ± 1.4 |" in text
+    assert "Not run yet" in report.table2_section("car-circle", tmp_path)
