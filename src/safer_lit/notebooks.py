@@ -24,7 +24,7 @@ from typing import Any, Iterable
 from .budgets import get_budget
 from .paths import build_dir, notebooks_dir
 
-__all__ = ["NotebookResult", "discover", "parameters_of", "run_notebooks"]
+__all__ = ["NotebookResult", "discover", "index", "parameters_of", "run_notebooks"]
 
 
 @dataclass
@@ -47,6 +47,31 @@ def discover(directory: Path | None = None) -> dict[str, Path]:
     directory = Path(directory) if directory is not None else notebooks_dir()
     found = sorted(p for p in directory.glob("[0-9][0-9]_*.py"))
     return {p.stem: p for p in found}
+
+
+def index(directory: Path | None = None) -> list[dict[str, str]]:
+    """The reading order: each notebook's name, title and what it reproduces.
+
+    Read from the notebook's title cell (``# NN · Title``) and its ``*Reproduces: ...*``
+    line, so the index cannot drift from the notebooks themselves. A notebook without
+    either raises ``ValueError`` (every notebook must say what it reproduces).
+    """
+    import re
+
+    rows = []
+    for name, path in discover(directory).items():
+        text = path.read_text()
+        title = re.search(r"^# # \d\d · (.+)$", text, flags=re.M)
+        found = re.search(r"^# \*Reproduces:(.+?)\*\s*$", text, flags=re.M | re.S)
+        if title is None or found is None:
+            raise ValueError(f"notebook {name} lacks a '# NN · Title' cell or a "
+                             f"'*Reproduces: ...*' line")
+        reproduces = " ".join(line.lstrip("#").strip() for line in found.group(1).splitlines())
+        # the paper is cited in full once, in the index's own title cell
+        reproduces = re.sub(r" of Liu et al\., \"[^\"]+\" \(ICML 2023\)", "", reproduces)
+        rows.append({"notebook": name, "title": title.group(1).strip(),
+                     "reproduces": reproduces.strip()})
+    return rows
 
 
 def _read(path: Path):

@@ -1,0 +1,124 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext,-widgets,-varInspector
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 00 · Index: how to read and run this reproduction
+#
+# *Reproduces: nothing by itself; it is the map of the reproduction of Liu et al.,
+# "Towards Robust and Safe Reinforcement Learning with Benign Off-policy Data" (ICML 2023).*
+#
+# safer-lit re-derives the paper's method (SAFER: a constrained E-step and a robust
+# M-step trained on benign off-policy data), re-implements its baselines, checks its
+# theory exactly on small worlds, and sets every number it measures beside the
+# paper's in `paper_repro.md`. The code lives in `src/safer_lit/`; the notebooks
+# import it and explain it, and define nothing of their own.
+
+# %% tags=["parameters"]
+BUDGET = "small"
+SEED = 0
+
+# %%
+import pandas as pd
+from safer_lit import budgets, notebooks
+from safer_lit.budgets import from_parameters
+
+budget = from_parameters(BUDGET, SEED)
+pd.set_option("display.max_colwidth", 120)
+
+# %% [markdown]
+# ## 1. Reading order
+#
+# Read the notebooks in order: each builds on the previous ones. The table is read
+# from the notebooks' own title cells (`notebooks.index`), so it cannot drift from them.
+
+# %%
+order = pd.DataFrame(notebooks.index()).set_index("notebook")
+assert order.index[0] == "00_index", "the index must come first"
+order
+
+# %% [markdown]
+# ## 2. Budgets
+#
+# Every notebook takes one parameter that matters, `BUDGET`. It sets every size:
+# environment steps, seeds, evaluation episodes, the number of random worlds in the
+# theory checks. `smoke` runs in seconds per notebook (CI runs it on every change);
+# `small` is the default, sized for a 2-core laptop; `paper` is the paper's protocol
+# (Table 4, 5 seeds, 50 evaluation episodes), for a cluster. The table shows a few of
+# each budget's fields; `safer-lit budgets` prints them all.
+
+# %%
+fields = ["description", "seeds", "tasks", "eval_episodes", "train_epochs", "train_seeds",
+          "train_methods", "theory_instances"]
+table = pd.DataFrame({name: budgets.get_budget(name).to_dict() for name in budgets.BUDGET_NAMES})
+table.loc[fields]
+
+# %% [markdown]
+# ## 3. How to run everything
+#
+# From a fresh clone, two commands (each builds `.venv` from `environment.lock`):
+#
+# ```bash
+# make repro          # every notebook at the default budget, then paper_repro.md and figures/
+# make test           # the test suite (what CI runs)
+# ```
+#
+# One notebook, or another budget, with the CLI (it checks the budget, the notebook
+# names and the types of parameters before any kernel starts):
+#
+# ```bash
+# .venv/bin/safer-lit notebooks list
+# .venv/bin/safer-lit notebooks run --budget smoke --only 02_estep_dual
+# .venv/bin/safer-lit notebooks run --budget small --param SEED=1
+# ```
+#
+# or with papermill directly, on the paired `.ipynb` (`make notebooks` writes them):
+#
+# ```bash
+# .venv/bin/papermill notebooks/03_theory_bounds.ipynb out.ipynb -p BUDGET smoke
+# ```
+#
+# Training runs are jobs of a sweep: each trains into its own run directory
+# (`runs/<budget>/<task>/<method>/seed<k>/`: config, progress log, checkpoint) and is
+# evaluated there; a finished job is skipped and an interrupted one resumes. On one
+# machine, or on a Dask cluster (for example `dask-jobqueue` on SLURM) with no change
+# to the code:
+#
+# ```bash
+# .venv/bin/safer-lit sweep --budget small --plan          # jobs and CPU-hours, runs nothing
+# .venv/bin/safer-lit sweep --budget small --workers 2
+# .venv/bin/safer-lit sweep --budget paper --scheduler tcp://scheduler:8786
+# .venv/bin/safer-lit report                               # paper_repro.md from results/
+# ```
+#
+# `make html` exports the executed notebooks to HTML (with figures), and a student
+# version without the exercises' solutions.
+
+# %% [markdown]
+# ## Summary
+#
+# * Notebooks 01-03 are the method and its theory: the CMDP, the E-step and its dual,
+#   and the bounds of Section 4.4 checked exactly.
+# * Notebooks 04-07 are the experiments: attacks, the main table, the training cost,
+#   and the ablations, each at the chosen budget.
+# * `paper_repro.md` collects the verdicts, each from a rule in `safer_lit.report`.
+#
+# ## Exercises
+#
+# 1. Run `safer-lit budgets` and find the field that sets how many random CMDPs
+#    notebook 03 checks at each budget. How long does notebook 03 take at `small`?
+# 2. Which notebook would you change to add a fifth task, and which module holds the
+#    task's facts (horizon, attack size)?
