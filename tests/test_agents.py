@@ -190,3 +190,25 @@ def test_q_critics_reduce_their_td_loss():
         assert bellman_error() < 0.5 * before
     finally:
         learner.close()
+
+
+def test_figure2_frames_from_run_files(tmp_path):
+    from safer_lit import plots
+
+    for name, rewards, cum in (("a", [1.0, 3.0, 2.0], [10.0, 20.0, 40.0]),
+                               ("b", [2.0, 1.0, 5.0], [5.0, 50.0, 100.0])):
+        (tmp_path / name).mkdir()
+        pd.DataFrame({"epoch": [1, 2, 3], "env_steps": [10, 20, 30], "ep_reward": rewards,
+                      "cum_cost": cum}).to_csv(tmp_path / name / "progress.csv", index=False)
+    frame = plots.training_cost_frame({("t", "m", 0): tmp_path / "a", ("t", "m", 1): tmp_path / "b"})
+    assert list(frame["best_reward"]) == [1.0, 3.0, 3.0, 2.0, 2.0, 5.0]
+    curves = plots.training_cost_curves(frame, points=5)            # grid 5, 10.6, 22.4, 47.3, 100
+    a = curves[curves.seed == 0].set_index("cum_cost")["best_reward"]
+    b = curves[curves.seed == 1].set_index("cum_cost")["best_reward"]
+    assert list(a) == [1.0, 3.0]                   # 10.6 and 22.4 lie within run a's [10, 40]
+    assert list(b) == [2.0, 2.0, 2.0, 2.0, 5.0]    # a step function: 5 is reached at cost 100
+    reach = plots.cost_to_reach(frame, 3.0).set_index("seed")["cum_cost"]
+    assert reach[0] == 20.0 and reach[1] == 100.0
+    assert np.isnan(plots.cost_to_reach(frame, 9.0)["cum_cost"]).all()
+    with pytest.raises(ValueError, match="points"):
+        plots.training_cost_curves(frame, points=1)

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["set_style", "plot_trajectory", "plot_policy_classes"]
+__all__ = ["set_style", "plot_trajectory", "plot_policy_classes", "training_cost_frame",
+           "training_cost_curves", "cost_to_reach", "plot_training_cost"]
 
 SAFE = "#4c9f70"
 UNSAFE = "#d1495b"
@@ -83,4 +84,98 @@ def plot_policy_classes(ax, v_c, v_r, labels, kappa: float, optimum=None):
     ax.set_xlabel(r"$V_c^\pi(\mu_0)$")
     ax.set_ylabel(r"$V_r^\pi(\mu_0)$")
     ax.legend(loc="best", fontsize="small")
+    return ax
+
+
+# -----------------------------------------------------------------------------
+# Figure 2: best reward so far against cumulative training cost
+# -----------------------------------------------------------------------------
+
+def training_cost_frame(runs):
+    """Figure 2's data from run files: one row per (run, epoch).
+
+    ``runs`` maps ``(task, method, seed)`` to a run directory holding a
+    ``progress.csv`` of :mod:`safer_lit.offpolicy` or :mod:`safer_lit.agents` (both log
+    ``env_steps``, ``ep_reward`` and ``cum_cost``, the cost of every training step the
+    behaviour agent ran). Returns ``task, method, seed, epoch, env_steps, cum_cost,
+    ep_reward, best_reward`` with ``best_reward`` the running maximum of the epoch's mean
+    training episode reward, "the maximum episodic rewards achieved from the start of
+    training" (Section 5.1), computed the same way for every learner.
+    """
+    from pathlib import Path
+
+    import pandas as pd
+
+    frames = []
+    for (task, method, seed), path in runs.items():
+        df = pd.read_csv(Path(path) / "progress.csv")
+        missing = {"epoch", "env_steps", "cum_cost", "ep_reward"} - set(df.columns)
+        if missing:
+            raise ValueError(f"{path}/progress.csv lacks the columns {sorted(missing)}")
+        df = df[["epoch", "env_steps", "cum_cost", "ep_reward"]].assign(
+            task=task, method=method, seed=seed, best_reward=df["ep_reward"].cummax())
+        frames.append(df)
+    if not frames:
+        raise ValueError("runs is empty: nothing to plot")
+    cols = ["task", "method", "seed", "epoch", "env_steps", "cum_cost", "ep_reward", "best_reward"]
+    return pd.concat(frames, ignore_index=True)[cols]
+
+
+def training_cost_curves(frame, points: int = 60):
+    """Each run's best reward as a step function of cumulative cost, on one log-spaced grid.
+
+    Seeds reach different cumulative costs at each epoch, so the mean over seeds is
+    taken at common x values: for every grid value x (``points`` values, log-spaced
+    between the smallest positive and the largest ``cum_cost`` of the task), a run
+    contributes the best reward it had reached once its cumulative cost was at most x;
+    a run contributes nothing before its first epoch or beyond its last. Returns
+    ``task, method, seed, cum_cost, best_reward``, ready for
+    ``seaborn.lineplot(..., errorbar="sd")``.
+    """
+    import pandas as pd
+
+    if isinstance(points, bool) or not isinstance(points, int) or points < 2:
+        raise ValueError(f"points must be an int >= 2; got {points!r}")
+    rows = []
+    for task, sub in frame.groupby("task", sort=False):
+        positive = sub.loc[sub["cum_cost"] > 0, "cum_cost"]
+        lo = positive.min() if len(positive) else 1.0
+        hi = max(sub["cum_cost"].max(), lo * 10)
+        grid = np.geomspace(lo, hi, points)
+        for (method, seed), run in sub.groupby(["method", "seed"], sort=False):
+            run = run.sort_values("epoch")
+            x, y = run["cum_cost"].to_numpy(), run["best_reward"].to_numpy()
+            idx = np.searchsorted(x, grid, side="right") - 1      # last epoch with cum_cost <= g
+            ok = (idx >= 0) & (grid <= x[-1])
+            rows.append(pd.DataFrame({"task": task, "method": method, "seed": seed,
+                                      "cum_cost": grid[ok], "best_reward": y[idx[ok]]}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def cost_to_reach(frame, reward: float):
+    """Cumulative training cost at which each run first reached a best reward >= ``reward``.
+
+    Returns ``task, method, seed, cum_cost`` (NaN where the run never got there):
+    Figure 2's claim read at one reward level.
+    """
+    import pandas as pd
+
+    rows = []
+    for (task, method, seed), run in frame.groupby(["task", "method", "seed"], sort=False):
+        run = run.sort_values("epoch")
+        hit = run.loc[run["best_reward"] >= reward, "cum_cost"]
+        rows.append((task, method, seed, float(hit.iloc[0]) if len(hit) else float("nan")))
+    return pd.DataFrame(rows, columns=["task", "method", "seed", "cum_cost"])
+
+
+def plot_training_cost(ax, curves, title: str | None = None):
+    """Figure 2 on ``ax``: best reward so far against cumulative training cost (log x),
+    mean and sd over seeds per method, from :func:`training_cost_curves`."""
+    import seaborn as sns
+
+    sns.lineplot(curves, x="cum_cost", y="best_reward", hue="method", errorbar="sd", ax=ax)
+    ax.set_xscale("log")
+    ax.set(xlabel="cumulative training cost (log scale)", ylabel="best episode reward so far")
+    if title:
+        ax.set_title(title)
     return ax

@@ -1,0 +1,219 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#     notebook_metadata_filter: kernelspec,jupytext,-widgets,-varInspector
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 07 · Training cost: SAFER against the on-policy robust baselines
+#
+# *Reproduces: Figure 2 of Section 5.1 ("Reward versus cumulative cost"), with the
+# on-policy baselines of Appendix B.2.2 (PPOL, SA-PPOL, SA-PPOL(MC), ADV-PPOL,
+# Algorithms 4-5) and their rows of Table 2 / Table 5.*
+#
+# The paper's efficiency claim: "SAFER ... uses fewer cumulative constraint violations to
+# achieve the same task reward". Its x axis is the cumulative cost of all training
+# episodes, its y axis "the maximum episodic rewards achieved from the start of
+# training"; a curve nearer the upper left is better. The robust on-policy baselines pay
+# for their robustness during training: ADV-PPOL *collects* its data under the MC
+# attacker, so every violation the attacker provokes is a real one. SAFER trains on
+# benign data and robustifies the policy in the M-step (Eq. 8).
+#
+# All on-policy methods are one learner, `safer_lit.agents`, configured by data; the
+# pieces of its update (Eqs. 69-70, the PID multiplier) are in `safer_lit.ppo`. Each
+# on-policy run also trains Q critics by TD on its own rollouts, so that the MC attacker
+# can act during training (ADV-PPOL, SA-PPOL(MC)) and every agent is evaluated under
+# MC / MR by the same code as the off-policy agents. SAFER's runs are the ones of
+# notebook 05 (same run directories), so they are trained once for both notebooks.
+
+# %% tags=["parameters"]
+BUDGET = "small"
+SEED = 0
+
+# %%
+import matplotlib.pyplot as plt
+import pandas as pd
+from safer_lit import agents, envs, evaluate, offpolicy, plots, presets
+from safer_lit.budgets import from_parameters
+from safer_lit.paths import results_dir, runs_dir, save_figure
+from safer_lit.progress import progress
+
+budget = from_parameters(BUDGET, SEED)
+plots.set_style()
+print(f"budget {budget.name!r}: {budget.description}")
+print(f"on-policy methods {budget.onpolicy_methods}, seeds {budget.train_seeds}, "
+      f"tasks {budget.train_tasks}")
+
+# %% [markdown]
+# ## 1. The on-policy methods as data
+#
+# Table 4's left half is `presets.ON_POLICY`; `agents.METHODS` says where each method's
+# attacker enters: the rollouts (ADV-PPOL, whose buffer stores $\nu_{MC}(s)$) or the
+# regulariser $\beta\,D_{KL}(\mathrm{sg}[\pi(\cdot|s)]\,\|\,\pi(\cdot|\tilde s))$ of Algorithm 4
+# (SA-PPOL with the MAD attacker, SA-PPOL(MC) with MC). The regulariser is the paper's KL;
+# the public code uses an MSE between mean actions, which for this actor is the same term
+# without the per-dimension weight $1/(2\sigma_j^2)$ (`safer_lit.ppo`).
+
+# %%
+display(pd.DataFrame({t: p.to_dict() for t, p in presets.ON_POLICY.items()}).drop("task"))
+display(pd.DataFrame(agents.METHODS).T)
+onpolicy_config = agents.make_config("adv-ppol", budget.train_tasks[0], SEED, budget)
+config_table = pd.Series({k: v for k, v in onpolicy_config.to_dict().items() if k != "ppo"})
+display(config_table.to_frame("value"))
+pd.Series(onpolicy_config.ppo.to_dict()).to_frame("ppo")
+
+# %% [markdown]
+# ## 2. Training (idempotent)
+#
+# One run per task x method x seed. Each run's directory holds `config.json`,
+# `progress.csv`, the per-epoch checkpoint and `done.json`, as for the off-policy runs; a
+# finished run is loaded, not retrained, and a killed one resumes.
+
+# %%
+runs, on_agents = {}, {}
+jobs = [(t, m, s) for t in budget.train_tasks for m in budget.onpolicy_methods
+        for s in budget.train_seeds]
+for task, method, seed in progress(jobs, desc="on-policy runs"):
+    cfg = agents.make_config(method, task, seed, budget)
+    path = agents.run_path(cfg, runs_dir(budget.name))
+    on_agents[task, method, seed] = (agents.train(cfg, path), path)
+    runs[task, method, seed] = path
+for task, seed in progress([(t, s) for t in budget.train_tasks for s in budget.train_seeds],
+                           desc="SAFER runs (shared with 05)"):
+    cfg = offpolicy.make_config("safer", task, seed, budget)
+    path = offpolicy.run_path(cfg, runs_dir(budget.name))
+    on_agents[task, "safer", seed] = (offpolicy.train(cfg, path), path)
+    runs[task, "safer", seed] = path
+frame = plots.training_cost_frame(runs)
+frame.to_csv(results_dir(budget.name) / "07_training_cost_curves.csv", index=False)
+assert (frame.groupby(["task", "method", "seed"])["best_reward"].diff().dropna() >= 0).all(), \
+    "the best reward so far never decreases"
+assert (frame.groupby(["task", "method", "seed"])["cum_cost"].diff().dropna() >= 0).all(), \
+    "cumulative cost never decreases"
+last = frame.sort_values("epoch").groupby(["task", "method", "seed"]).tail(1)
+last.groupby(["task", "method"])[["env_steps", "cum_cost", "best_reward"]].mean().round(1)
+
+# %% [markdown]
+# ## 3. Figure 2: best reward so far against cumulative training cost
+#
+# Each run's best reward is a step function of its cumulative cost; the curves are the
+# mean and standard deviation over seeds on a common log-spaced grid of costs
+# (`plots.training_cost_curves`). Upper left is better.
+
+# %%
+curves = plots.training_cost_curves(frame)
+fig, axes = plt.subplots(1, len(budget.train_tasks), figsize=(5.5 * len(budget.train_tasks), 3.8),
+                         squeeze=False)
+for ax, task in zip(axes[0], budget.train_tasks):
+    plots.plot_training_cost(ax, curves[curves.task == task], envs.get_task(task).paper_name)
+fig.tight_layout()
+save_figure(fig, "07_training_cost_figure2", budget.name)
+
+# %% [markdown]
+# The claim read at one reward level per task: the cumulative training cost at which each
+# run first reached 80% of the lower of SAFER's and ADV-PPOL's final best rewards (mean
+# over seeds; NaN: a run that never got there).
+
+# %%
+final = last.groupby(["task", "method"])["best_reward"].mean()
+claims = []
+for task in budget.train_tasks:
+    level = 0.8 * min(final.loc[task, m] for m in ("safer", "adv-ppol") if (task, m) in final.index)
+    reach = plots.cost_to_reach(frame[frame.task == task], level)
+    per_method = reach.groupby("method")["cum_cost"].agg(["mean", "std", "count"])
+    per_method["runs_reaching"] = reach.groupby("method")["cum_cost"].count()
+    display(per_method.assign(reward_level=round(level, 1)))
+    safer_cost = per_method.loc["safer", "mean"] if "safer" in per_method.index else float("nan")
+    adv_cost = per_method.loc["adv-ppol", "mean"] if "adv-ppol" in per_method.index else float("nan")
+    claims.append({"task": task, "reward_level": level, "safer_cum_cost": safer_cost,
+                   "adv_ppol_cum_cost": adv_cost,
+                   # SAFER got there, and ADV-PPOL did not or only at a higher cost (NaN: never)
+                   "safer_cheaper": bool(safer_cost == safer_cost and not safer_cost >= adv_cost)})
+claims = pd.DataFrame(claims)
+claims.to_csv(results_dir(budget.name) / "07_training_cost_claim.csv", index=False)
+claims
+
+# %% [markdown]
+# What the figure shows, from the numbers above (printed, not typed):
+
+# %%
+for row in claims.itertuples():
+    name = envs.get_task(row.task).paper_name
+    verdict = "agrees with" if row.safer_cheaper else "does not agree with"
+    safer_text, adv_text = (f"{x:.0f} cost units" if x == x else "never reached it"
+                            for x in (row.safer_cum_cost, row.adv_ppol_cum_cost))
+    print(f"{name}: to reach a best training reward of {row.reward_level:.0f}, SAFER's runs "
+          f"spent {safer_text} of cumulative training cost (mean over seeds), ADV-PPOL's "
+          f"{adv_text}; this {verdict} Figure 2's claim that SAFER needs less cumulative cost "
+          f"for the same reward.")
+for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cost"]].mean().iterrows():
+    print(f"  {task} {method}: {v.cum_cost:.0f} cost over {v.env_steps:.0f} training steps "
+          f"({1000 * v.cum_cost / v.env_steps:.1f} per 1000 steps)")
+
+# %% [markdown]
+# ## 4. Evaluation of the on-policy agents: natural, MC and MR (Table 2 / Table 5 rows)
+#
+# Deterministic actions, episodes re-seeded, MC / MR with each agent's own Q critics
+# (those trained beside the on-policy learner), `budget.eval_attack_steps` steps of lr 0.2;
+# the same `evaluate.evaluate_cached` files as notebook 05 for SAFER.
+
+# %%
+frames = []
+for (task, method, seed), (agent, path) in progress(list(on_agents.items()), desc="evaluation"):
+    for name in ("natural", "mc", "mr"):
+        frames.append(evaluate.evaluate_cached(agent, path, name, episodes=budget.eval_episodes,
+                                               attack_steps=budget.eval_attack_steps,
+                                               n_envs=budget.eval_envs))
+results = pd.concat(frames, ignore_index=True)
+results.to_csv(results_dir(budget.name) / "07_training_cost_episodes.csv", index=False)
+assert list(results.columns) == list(evaluate.COLUMNS), "one output format for every method"
+ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)
+ours.unstack("attack")
+
+# %% [markdown]
+# Paper against ours (the paper: 50 episodes x 5 seeds, Table 4's 300+ epochs of 45,000+
+# steps; it reports no PPOL row):
+
+# %%
+for task in budget.train_tasks:
+    mine = ours.loc[task].reset_index()
+    compare = evaluate.paper_reference(task).merge(mine, on=["method", "attack"], how="right")
+    print(envs.get_task(task).paper_name)
+    display(compare.set_index(["method", "attack"]))
+
+# %% [markdown]
+# ## Summary
+#
+# * PPOL, SA-PPOL, SA-PPOL(MC) and ADV-PPOL are one learner (`safer_lit.agents`) and a row
+#   of `agents.METHODS`; they write the same run files as the off-policy learners, through
+#   the same run machinery (`safer_lit.training`).
+# * An on-policy agent gets Q critics trained by TD (expected SARSA with its current
+#   policy) on its own rollouts; they drive the MC attacker of ADV-PPOL and SA-PPOL(MC) and
+#   let `safer_lit.evaluate` attack every agent the same way.
+# * Figure 2 is drawn from the runs' `progress.csv` files: cumulative training cost counts
+#   every step the behaviour agent ran, under attack for ADV-PPOL. The printed sentences
+#   above say, at this budget, whether SAFER reached the same reward with less cumulative
+#   cost than ADV-PPOL, as the paper claims.
+#
+# ## Exercises
+#
+# 1. Switch SA-PPOL's regulariser to the public code's MSE form
+#    (`agents.make_config("sa-ppol", ..., regulariser="mse")`). Does its MC cost at
+#    evaluation change? Relate the difference to the policy's $\sigma$ (`ppo` docstring).
+# 2. ADV-PPOL's cumulative cost depends on how strong the training-time attacker is. Rerun
+#    it with `train_attack_steps` halved and doubled, and redraw Figure 2. Does the gap to
+#    SAFER shrink when the attacker is weaker, and does the MC cost at evaluation rise?
+# 3. The x axis counts violations, not env steps. Plot best reward against `env_steps`
+#    instead (the frame has the column). Which method is the most *sample*-efficient, and
+#    is it also the most *cost*-efficient?
