@@ -10,8 +10,9 @@ The on-policy baselines of Tables 2 and 5 are all one learner, PPO-Lagrangian
 * **ADV-PPOL** (Algorithm 5): PPOL trained on rollouts collected by $\pi_\theta \circ \nu_{MC}$.
   The stored observations are the perturbed ones. There is no regulariser.
 
-This module holds the pieces. The rollout loop, the logging and the checkpoints
-live in the shared run machinery. The pieces are:
+This module holds the pieces. The rollout loop and the Q critics of the
+attackers are in :mod:`safer_lit.agents`; the logging, checkpoints and resume are
+the shared run machinery of :mod:`safer_lit.training`. The pieces are:
 
 * :class:`DiagonalGaussianActor`, the on-policy actor of B.3.2, and :class:`ValueCritic`, $(V_r, V_c)$.
 * :func:`gae`, Generalised Advantage Estimation, with termination and truncation handled separately.
