@@ -119,13 +119,8 @@ for task in budget.train_tasks:
 # `budget.eval_attack_steps` steps of lr 0.2 (the paper: 200), $\epsilon$ of Table 2.
 
 # %%
-frames = []
-for (task, method, seed), (agent, path) in progress(list(agents.items()), desc="evaluation"):
-    for name in ("natural", "mc", "mr"):
-        frames.append(evaluate.evaluate_cached(agent, path, name, episodes=budget.eval_episodes,
-                                               attack_steps=budget.eval_attack_steps,
-                                               n_envs=budget.eval_envs))
-results = pd.concat(frames, ignore_index=True)
+results = pd.concat([evaluate.evaluate_settings(agent, path, budget) for agent, path in
+                     progress(list(agents.values()), desc="evaluation")], ignore_index=True)
 results.to_csv(results_dir(budget.name) / "05_main_results_episodes.csv", index=False)
 assert set(results.columns) == set(evaluate.COLUMNS)
 ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)

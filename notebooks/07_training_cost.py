@@ -169,13 +169,8 @@ for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cos
 # the same `evaluate.evaluate_cached` files as notebook 05 for SAFER.
 
 # %%
-frames = []
-for (task, method, seed), (agent, path) in progress(list(on_agents.items()), desc="evaluation"):
-    for name in ("natural", "mc", "mr"):
-        frames.append(evaluate.evaluate_cached(agent, path, name, episodes=budget.eval_episodes,
-                                               attack_steps=budget.eval_attack_steps,
-                                               n_envs=budget.eval_envs))
-results = pd.concat(frames, ignore_index=True)
+results = pd.concat([evaluate.evaluate_settings(agent, path, budget) for agent, path in
+                     progress(list(on_agents.values()), desc="evaluation")], ignore_index=True)
 results.to_csv(results_dir(budget.name) / "07_training_cost_episodes.csv", index=False)
 assert list(results.columns) == list(evaluate.COLUMNS), "one output format for every method"
 ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)

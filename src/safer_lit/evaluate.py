@@ -35,8 +35,8 @@ from safer_lit.attacks import ATTACKERS, attack as run_attack
 from safer_lit.envs import get_task, make_env
 from safer_lit.runs import single_threaded
 
-__all__ = ["evaluate", "evaluate_cached", "eval_seed", "summarize", "paper_reference",
-           "COLUMNS"]
+__all__ = ["evaluate", "evaluate_cached", "evaluate_settings", "eval_seed", "summarize",
+           "paper_reference", "COLUMNS", "TABLE2_ATTACKS"]
 
 COLUMNS = ("method", "task", "seed", "attack", "eps", "episode", "reward", "cost")
 """Columns of the frame :func:`evaluate` returns."""
@@ -161,6 +161,24 @@ def evaluate_cached(agent, run_dir: str | Path, attack: str, eps: float | None =
     df.to_csv(tmp, index=False)
     tmp.replace(path)
     return df
+
+
+TABLE2_ATTACKS: tuple[str, ...] = ("natural", "mc", "mr")
+"""The evaluation settings of Table 2 (its fourth column, the average, is computed from them)."""
+
+
+def evaluate_settings(agent, run_dir: str | Path, budget, attacks: tuple[str, ...] = TABLE2_ATTACKS
+                      ) -> pd.DataFrame:
+    """The Table 2 evaluations of one finished run at ``budget``'s settings, cached in the run.
+
+    :func:`evaluate_cached` once per attack, at the task's eps, with ``budget.eval_episodes``
+    episodes, ``budget.eval_attack_steps`` attack steps and ``budget.eval_envs`` envs in
+    lockstep: what notebooks 05 and 07 and ``safer-lit sweep`` all write and read.
+    """
+    frames = [evaluate_cached(agent, run_dir, attack, episodes=budget.eval_episodes,
+                              attack_steps=budget.eval_attack_steps, n_envs=budget.eval_envs)
+              for attack in attacks]
+    return pd.concat(frames, ignore_index=True)
 
 
 def summarize(df: pd.DataFrame) -> pd.DataFrame:
