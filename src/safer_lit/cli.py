@@ -5,6 +5,9 @@
     safer-lit tasks
     safer-lit budgets
     safer-lit report
+    safer-lit sweep [--budget B] [--grid main|table2|table3|table7] [--tasks T ...]
+                    [--methods M ...] [--seeds K ...] [--set FIELD=VALUE ...]
+                    [--workers N | --scheduler tcp://HOST:PORT] [--plan]
 """
 
 from __future__ import annotations
@@ -76,6 +79,41 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    import os
+
+    from . import sweep
+    from .notebooks import parse_parameter
+    from .paths import runs_dir
+
+    try:
+        overrides = dict(parse_parameter(p) for p in args.set)
+        jobs = sweep.grid(args.grid, args.budget, tasks=args.tasks, methods=args.methods,
+                          seeds=args.seeds, overrides=overrides)
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers must be >= 1; got {args.workers}")
+    except (ValueError, TypeError) as err:
+        print(f"safer-lit: error: {err}", file=sys.stderr)
+        return 2
+    missing = sweep.missing_table2_methods() if args.grid == "table2" and not args.methods else []
+    if missing:
+        print(f"note: Table 2 methods not available yet (no module provides them): "
+              f"{', '.join(missing)}")
+    workers = args.workers or os.cpu_count() or 1
+    if args.plan:
+        print(f"sweep plan: grid {args.grid!r} at budget {args.budget!r}")
+        print(sweep.format_plan(sweep.plan(jobs), workers=workers))
+        return 0
+    where = args.scheduler or f"a local pool of {workers} process(es)"
+    print(f"sweep: {len(jobs)} jobs of grid {args.grid!r} at budget {args.budget!r} on {where}")
+    summary_path = args.summary or runs_dir(args.budget) / "sweep_summary.json"
+    summary = sweep.run_sweep(jobs, workers=workers, scheduler=args.scheduler,
+                              summary_path=summary_path)
+    print(summary.text())
+    print(f"summary: {summary_path}")
+    return 1 if summary.failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="safer-lit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -98,6 +136,28 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("budgets", help="print the budgets").set_defaults(func=_cmd_budgets)
     sub.add_parser("report", help="regenerate the generated sections of paper_repro.md "
                    "from results/").set_defaults(func=_cmd_report)
+
+    sw = sub.add_parser("sweep", help="train and evaluate a grid of runs (local pool or Dask)",
+                        description="Train and evaluate (natural, MC, MR) every job of a grid "
+                        "into runs/<budget>/; finished jobs are skipped, failed ones recorded.")
+    sw.add_argument("--budget", type=_budget, default=DEFAULT_BUDGET,
+                    help=f"one of {', '.join(BUDGET_NAMES)} (default {DEFAULT_BUDGET})")
+    sw.add_argument("--grid", default="main", help="main (notebook 05), table2, table3 "
+                    "(ablations) or table7 (xi_adv); default main")
+    sw.add_argument("--tasks", nargs="+", metavar="TASK", help="replace the grid's tasks")
+    sw.add_argument("--methods", nargs="+", metavar="METHOD", help="replace the grid's methods")
+    sw.add_argument("--seeds", nargs="+", type=int, metavar="K", help="replace the grid's seeds")
+    sw.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override for every job, e.g. epochs=10 (repeatable; gives the "
+                    "runs their own folder <method>+FIELD=VALUE)")
+    sw.add_argument("--workers", type=int, help="local worker processes (default: the cores)")
+    sw.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run on a Dask scheduler, e.g. tcp://host:8786, instead of locally")
+    sw.add_argument("--summary", metavar="PATH",
+                    help="where to write the JSON summary (default runs/<budget>/sweep_summary.json)")
+    sw.add_argument("--plan", action="store_true",
+                    help="print the job count and estimated CPU-hours; run nothing")
+    sw.set_defaults(func=_cmd_sweep)
     return parser
 
 

@@ -1,0 +1,734 @@
+r"""Sweeps: a grid of runs over task x method x seed at a budget, each trained and then
+evaluated (``natural``, ``mc``, ``mr``) into its own run directory, on a local process
+pool or on a Dask cluster.
+
+A **job** (:class:`Job`) is ``(task, method, seed, budget, overrides)``. ``overrides`` are
+config fields set on top of the method's Table 4 preset and the budget, e.g.
+``{"xi_adv": 0.03}`` for a Table 7 run. One job does exactly what notebook 05 does for
+one run, so the notebooks and reports read the same files:
+
+1. ``cfg = make_config(method, task, seed, budget, **overrides)`` of the method's module
+   (``safer_lit.offpolicy``, or ``safer_lit.agents`` for the on-policy methods once it
+   exists: :data:`METHOD_MODULES` is searched in order, imported lazily);
+2. ``train(cfg, path)``: idempotent (``done.json`` -> load) and resumable (checkpoint);
+3. ``evaluate_cached(agent, path, s, episodes=budget.eval_episodes,
+   attack_steps=budget.eval_attack_steps, n_envs=budget.eval_envs)`` for each setting
+   ``s`` of :data:`SETTINGS`, cached as ``<path>/eval/<s>_eps..._n..._k..._srun.csv``.
+
+Run directories
+---------------
+A job without overrides lives where the module's ``run_path`` puts it,
+``runs/<budget>/<task>/<method>/seed<k>/`` (notebook 05's directory). A job with
+overrides gets its own method folder, the method name followed by ``+field=value`` for
+each override in field order: SAFER with ``xi_adv=0.03`` is
+``runs/<budget>/ball-circle/safer+xi_adv=0.03/seed0/`` (:attr:`Job.label`). The
+``method`` column of its evaluation CSVs still says ``safer``; its ``config.json``
+holds ``xi_adv``. An override equal to the value the preset and budget already give is
+dropped (:meth:`Job.canonical`), so Table 7's ``xi_adv=0.05`` on Ball-Circle (Table 4's
+value) *is* the main SAFER run and is not trained twice.
+
+Idempotence and failures
+------------------------
+A job whose directory has ``done.json`` and its three evaluation files is finished and
+skipped without starting a worker (a stale ``failed.json`` there is removed). Anything
+else is (re)run: training resumes from its checkpoint and finished evaluations are read
+back. A job that raises writes
+``<path>/failed.json`` (the job, the error, the traceback, host and pid) and the sweep
+goes on; a later successful run of the job deletes it. A worker that dies (a crashed
+process of the local pool) fails the jobs it took down the same way. The sweep's
+summary (:class:`SweepSummary`, written to ``runs/<budget>/sweep_summary.json`` by
+the CLI) counts done, skipped and failed jobs; ``safer-lit sweep`` exits with 1 when
+any failed.
+
+Executors
+---------
+* **Local** (default): a :class:`concurrent.futures.ProcessPoolExecutor` with
+  ``workers`` processes (``spawn``, so no torch state is forked).
+* **Dask distributed**: ``scheduler="tcp://host:port"`` (or a ``client``). Each job is
+  one task; run every worker with one thread (``dask worker --nthreads 1``, or
+  ``SLURMCluster(cores=1, processes=1)`` of dask-jobqueue). A worker that dies is
+  restarted by its nanny and its job is resubmitted by the scheduler; the job
+  resumes from its checkpoint. The run directories must be on a file system the
+  workers share; they get the absolute path the client resolved
+  (:func:`safer_lit.paths.runs_dir`, so ``SAFER_LIT_RUNS`` is read on the client).
+
+Each job runs with one torch and BLAS thread (:func:`safer_lit.runs.single_threaded`)
+and without per-epoch progress bars; the sweep shows one bar over jobs.
+
+Grids
+-----
+:data:`GRIDS`: ``main`` is notebook 05's grid (the budget's ``train_methods``); ``table2``
+every method of the paper's Table 2 that is registered; ``table3`` SAFER and its
+ablations (Tables 3 / 8); ``table7`` SAFER at each $\tilde\xi$ (``xi_adv``) of the
+paper's Table 7 for its task. Tasks and seeds are the budget's ``train_tasks`` and
+``train_seeds`` (for ``table3`` / ``table7``: those of them the paper's table has);
+any axis can be replaced.
+
+Plans
+-----
+:func:`plan` counts the jobs and estimates CPU-hours without running anything:
+training env steps over a steps-per-second rate, plus evaluation. The rate is
+measured where possible, from the ``done.json`` (``steps_per_s``) of finished runs in
+``runs/`` and ``results/*/runs/``: first a run of the same method, task and
+speed-relevant fields (:data:`SPEED_FIELDS`), then the same method and fields on
+another task, then any run of the method with its seconds per step scaled by the ratio
+of ``updates_per_step`` (the module docstring of ``safer_lit.offpolicy``: that ratio
+sets the wall time). Without any run of the method, :data:`DEFAULT_STEPS_PER_S` is
+used (scaled the same way). Network size and the training-attack steps are not modelled, so for the
+``paper`` budget (256x256 networks, 200-step training attacks) the estimate is a
+lower bound. Evaluation uses :data:`EVAL_STEPS_PER_S`.
+
+Usage::
+
+    safer-lit sweep --budget small --plan
+    safer-lit sweep --budget small --workers 2
+    safer-lit sweep --budget small --grid table7 --tasks ball-circle car-circle
+    safer-lit sweep --budget paper --scheduler tcp://scheduler-host:8786
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import math
+import multiprocessing
+import os
+import re
+import socket
+import time
+import traceback
+import uuid
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Callable
+
+from safer_lit.budgets import BUDGET_NAMES, get_budget
+from safer_lit.progress import progress
+
+__all__ = ["Job", "JobResult", "SweepSummary", "METHOD_MODULES", "SETTINGS", "GRIDS",
+           "SPEED_FIELDS", "DEFAULT_STEPS_PER_S", "EVAL_STEPS_PER_S", "method_modules",
+           "grid", "validate", "job_dir", "eval_files", "is_finished", "run_job", "run_sweep",
+           "plan", "format_plan", "measured_speeds"]
+
+METHOD_MODULES: tuple[str, ...] = ("safer_lit.offpolicy", "safer_lit.agents")
+"""Modules with ``METHODS``, ``make_config``, ``run_path`` and ``train``; the first to list a
+method owns it. A module that does not exist yet is skipped."""
+SETTINGS: tuple[str, ...] = ("natural", "mc", "mr")
+"""Evaluation settings of every job (Table 2)."""
+GRIDS: tuple[str, ...] = ("main", "table2", "table3", "table7")
+"""Named grids of :func:`grid`."""
+TABLE3_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "safer-without-mle",
+                                   "safer")
+"""SAFER and its ablations, Table 3 / Table 8."""
+FAILED = "failed.json"
+"""File a failed job leaves in its run directory."""
+DONE, SKIPPED = "done", "skipped"
+
+SPEED_FIELDS: tuple[str, ...] = ("updates_per_step", "hidden_sizes", "batch_size", "particles",
+                                 "train_attack_steps", "mstep_iterations")
+"""Config fields that set the training speed; a measured rate is reused as is only when they match."""
+DEFAULT_STEPS_PER_S: tuple[float, float] = (130.0, 0.1)
+"""``(steps_per_s, updates_per_step)``: the training rate (one core) assumed for a method never
+run here, scaled by ``updates_per_step`` like a measured one. From the first ``small``
+Ball-Circle runs at ``updates_per_step=0.1``: CVPO-vanilla 165-176 steps/s, SAFER 122-140
+(``done.json`` of commit 55ef0ca); a guess for other methods, and the plan says so."""
+EVAL_STEPS_PER_S: dict[str, float] = {"natural": 5000.0, "mc": 320.0, "mr": 320.0}
+"""Evaluation env steps per second with 10 lockstep envs and a 200-step attack, measured on
+a small-budget CVPO-vanilla Ball-Circle agent on the 2-core machine with the other core
+busy (natural: 10 episodes in 0.9 s; MC: 10 episodes in 15.5 s). MC/MR scale with the steps."""
+
+
+# -----------------------------------------------------------------------------
+# Methods
+# -----------------------------------------------------------------------------
+
+def method_modules() -> dict[str, ModuleType]:
+    """Method name -> the module that trains it, over :data:`METHOD_MODULES` (imported here)."""
+    registry: dict[str, ModuleType] = {}
+    for name in METHOD_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:        # not written yet: its methods are simply absent
+                continue
+            raise
+        for method in module.METHODS:
+            registry.setdefault(method, module)
+    return registry
+
+
+# -----------------------------------------------------------------------------
+# Jobs
+# -----------------------------------------------------------------------------
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _freeze(value: Any) -> Any:
+    return tuple(_freeze(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, tuple):
+        return "x".join(_fmt(v) for v in value)
+    return re.sub(r"[^A-Za-z0-9._-]", "_", str(value))
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run of a sweep: train ``method`` on ``task`` with ``seed`` at ``budget``, then evaluate."""
+
+    task: str
+    """A task of :data:`safer_lit.envs.TASKS`."""
+    method: str
+    """A method of a module in :data:`METHOD_MODULES`."""
+    seed: int
+    """Training seed (non-negative); evaluation uses the same seed."""
+    budget: str
+    """A budget of :data:`safer_lit.budgets.BUDGETS` (sizes of training and evaluation)."""
+    overrides: tuple[tuple[str, Any], ...] = ()
+    """Config fields set on top of preset and budget, as sorted ``(field, value)`` pairs
+    (a dict is accepted and sorted)."""
+
+    def __post_init__(self):
+        from safer_lit.envs import TASK_NAMES
+
+        if not isinstance(self.budget, str):
+            raise TypeError(f"budget must be a string, one of {list(BUDGET_NAMES)}; "
+                            f"got {self.budget!r} of type {type(self.budget).__name__}")
+        get_budget(self.budget)
+        if not isinstance(self.task, str) or self.task not in TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; valid tasks are {list(TASK_NAMES)}")
+        methods = method_modules()
+        if not isinstance(self.method, str) or self.method not in methods:
+            raise ValueError(f"unknown method {self.method!r}; valid methods are {list(methods)}")
+        if not _is_int(self.seed):
+            raise TypeError(f"seed must be an int; got {self.seed!r} of type "
+                            f"{type(self.seed).__name__}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0; got {self.seed}")
+        overrides = self.overrides
+        if isinstance(overrides, Mapping):
+            overrides = overrides.items()
+        try:
+            pairs = [(k, _freeze(v)) for k, v in overrides]
+        except (TypeError, ValueError):
+            raise TypeError(f"overrides must be a dict of config fields; got {self.overrides!r}") from None
+        for key, _ in pairs:
+            if not isinstance(key, str):
+                raise TypeError(f"override names must be strings; got {key!r}")
+        if len({k for k, _ in pairs}) != len(pairs):
+            raise ValueError(f"an override is given twice in {pairs}")
+        object.__setattr__(self, "overrides", tuple(sorted(pairs)))
+
+    @property
+    def module(self) -> ModuleType:
+        """The module that trains :attr:`method`."""
+        return method_modules()[self.method]
+
+    @property
+    def label(self) -> str:
+        """Folder of this job's method: the method, then ``+field=value`` per override."""
+        return self.method + "".join(f"+{k}={_fmt(v)}" for k, v in self.overrides)
+
+    @property
+    def name(self) -> str:
+        """``<budget>/<task>/<label>/seed<k>``: the job's run directory under ``runs/``."""
+        return f"{self.budget}/{self.task}/{self.label}/seed{self.seed}"
+
+    def config(self):
+        """The run's config: ``make_config(method, task, seed, budget, **overrides)``."""
+        return self.module.make_config(self.method, self.task, self.seed, get_budget(self.budget),
+                                       **dict(self.overrides))
+
+    def canonical(self) -> Job:
+        """This job with the overrides that change nothing dropped (so it shares the plain run)."""
+        if not self.overrides:
+            return self
+        base = Job(self.task, self.method, self.seed, self.budget).config().to_dict()
+        kept = tuple((k, v) for k, v in self.overrides if k not in base or _freeze(base[k]) != v)
+        return Job(self.task, self.method, self.seed, self.budget, kept)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"task": self.task, "method": self.method, "seed": self.seed,
+                "budget": self.budget, "overrides": dict(self.overrides)}
+
+
+def validate(jobs: Iterable[Job]) -> list[Job]:
+    """Check a grid before anything runs: jobs, each job's config, no empty grid.
+
+    Returns the jobs in canonical form (:meth:`Job.canonical`) with duplicates removed,
+    in their first order. Raises ``ValueError`` / ``TypeError`` naming the bad value.
+    """
+    if isinstance(jobs, (str, bytes, Job)) or not isinstance(jobs, Iterable):
+        raise TypeError(f"jobs must be an iterable of Job; got {jobs!r}")
+    out: dict[Job, None] = {}
+    for job in jobs:
+        if not isinstance(job, Job):
+            raise TypeError(f"a sweep takes Job objects; got {job!r} of type {type(job).__name__}")
+        try:
+            job = job.canonical()
+            job.config()
+        except (ValueError, TypeError) as err:
+            raise type(err)(f"job {job.name}: {err}") from None
+        out.setdefault(job)
+    if not out:
+        raise ValueError("the sweep has no jobs: give at least one task, method and seed")
+    return list(out)
+
+
+def _names(kind: str, values: Any, valid: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(values, str) or not isinstance(values, Iterable):
+        raise TypeError(f"{kind} must be a list of names from {list(valid)}; got {values!r}")
+    values = tuple(values)
+    if not values:
+        raise ValueError(f"empty list of {kind}; valid {kind} are {list(valid)}")
+    for v in values:
+        if not isinstance(v, str) or v not in valid:
+            raise ValueError(f"unknown {kind[:-1]} {v!r}; valid {kind} are {list(valid)}")
+    return values
+
+
+def _seeds(seeds: Any) -> tuple[int, ...]:
+    if isinstance(seeds, (str, bytes)) or not isinstance(seeds, Iterable):
+        raise TypeError(f"seeds must be a list of non-negative ints; got {seeds!r}")
+    seeds = tuple(seeds)
+    if not seeds:
+        raise ValueError("empty list of seeds; give at least one non-negative int")
+    for s in seeds:
+        if not _is_int(s):
+            raise TypeError(f"seeds must be non-negative ints; got {s!r} of type {type(s).__name__}")
+        if s < 0:
+            raise ValueError(f"seeds must be non-negative ints; got {s}")
+    return seeds
+
+
+def grid(name: str = "main", budget: str = "small", *, tasks: Sequence[str] | None = None,
+         methods: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
+         overrides: Mapping[str, Any] | None = None) -> list[Job]:
+    """The jobs of grid ``name`` (:data:`GRIDS`) at ``budget``, validated (:func:`validate`).
+
+    ``tasks``, ``methods`` and ``seeds`` replace the grid's axes; ``overrides`` are added
+    to every job (Table 7's ``xi_adv`` stays per job).
+    """
+    from safer_lit import paper
+    from safer_lit.envs import TASK_NAMES
+
+    if not isinstance(name, str) or name not in GRIDS:
+        raise ValueError(f"unknown grid {name!r}; valid grids are {list(GRIDS)}")
+    if not isinstance(budget, str):
+        raise TypeError(f"budget must be a string, one of {list(BUDGET_NAMES)}; got {budget!r}")
+    b = get_budget(budget)
+    registry = method_modules()
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise TypeError(f"overrides must be a dict of config fields; got {overrides!r}")
+    extra = dict(overrides or {})
+    paper_tasks = {"table3": set(paper.table8().task), "table7": set(paper.table7().task)}
+    if tasks is None:
+        tasks = [t for t in b.train_tasks if t in paper_tasks.get(name, TASK_NAMES)]
+        if not tasks:       # the budget trains none of the table's tasks: take the table's
+            tasks = [t for t in TASK_NAMES if t in paper_tasks[name]]
+    tasks = _names("tasks", tasks, TASK_NAMES)
+    seeds = _seeds(b.train_seeds if seeds is None else seeds)
+    if methods is None:
+        methods = {"main": b.train_methods, "table3": TABLE3_METHODS, "table7": ("safer",),
+                   "table2": [m for m in dict.fromkeys(paper.table5().method) if m in registry]
+                   }[name]
+    methods = _names("methods", methods, tuple(registry))
+    per_job: list[dict[str, Any]] = [{}]
+    jobs = []
+    for task in tasks:
+        if name == "table7":
+            t7 = paper.table7()
+            per_job = [{"xi_adv": float(x)} for x in dict.fromkeys(t7[t7.task == task].xi_adv)]
+        for method in methods:
+            for seed in seeds:
+                for o in per_job:
+                    jobs.append(Job(task, method, seed, budget, {**o, **extra}))
+    return validate(jobs)
+
+
+def missing_table2_methods() -> list[str]:
+    """Methods of the paper's Table 2 that no module in :data:`METHOD_MODULES` provides yet."""
+    from safer_lit import paper
+
+    registry = method_modules()
+    return [m for m in dict.fromkeys(paper.table5().method) if m not in registry]
+
+
+# -----------------------------------------------------------------------------
+# One job
+# -----------------------------------------------------------------------------
+
+def job_dir(job: Job, root: str | os.PathLike) -> Path:
+    """The run directory of ``job`` under ``root`` (``runs_dir(job.budget)``).
+
+    The module's ``run_path``, with the method folder renamed to :attr:`Job.label` when
+    the job has overrides.
+    """
+    root = Path(root)
+    path = job.module.run_path(job.config(), root)
+    if job.overrides:
+        parts = [job.label if p == job.method else p for p in path.relative_to(root).parts]
+        path = root.joinpath(*parts)
+    return path
+
+
+def eval_files(job: Job, path: str | os.PathLike) -> list[Path]:
+    """The evaluation CSVs ``evaluate_cached`` writes for ``job`` (one per setting)."""
+    from safer_lit.envs import get_task
+
+    b = get_budget(job.budget)
+    eps = float(get_task(job.task).epsilon)
+    return [Path(path) / "eval" / f"{s}_eps{eps:g}_n{b.eval_episodes}_k{b.eval_attack_steps}_srun.csv"
+            for s in SETTINGS]
+
+
+def is_finished(job: Job, path: str | os.PathLike) -> bool:
+    """``done.json`` and every evaluation CSV of ``job`` exist in ``path``."""
+    path = Path(path)
+    return (path / "done.json").exists() and all(p.exists() for p in eval_files(job, path))
+
+
+@dataclass
+class JobResult:
+    """What happened to one job."""
+
+    job: Job
+    status: str
+    """``done`` (ran now), ``skipped`` (already finished) or ``failed``."""
+    path: str | None
+    seconds: float = 0.0
+    error: str | None = None
+    """``ExceptionType: message`` of a failure."""
+    traceback: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"job": self.job.to_dict(), "name": self.job.name, "status": self.status,
+                "path": self.path, "seconds": round(self.seconds, 3), "error": self.error,
+                "traceback": self.traceback}
+
+
+def _atomic_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def _fail(job: Job, path: Path | None, error: BaseException, tb: str, seconds: float) -> JobResult:
+    message = f"{type(error).__name__}: {error}"
+    if path is not None:
+        path.mkdir(parents=True, exist_ok=True)
+        _atomic_json(path / FAILED, {"job": job.to_dict(), "error": message, "traceback": tb,
+                                     "host": socket.gethostname(), "pid": os.getpid(),
+                                     "time": datetime.now(timezone.utc).isoformat()})
+    return JobResult(job, "failed", None if path is None else str(path), seconds, message, tb)
+
+
+@contextlib.contextmanager
+def _no_epoch_bars():
+    # One bar over jobs is the sweep's; per-epoch bars of parallel workers would interleave.
+    old = os.environ.get("SAFER_LIT_QUIET")
+    os.environ["SAFER_LIT_QUIET"] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("SAFER_LIT_QUIET", None)
+        else:
+            os.environ["SAFER_LIT_QUIET"] = old
+
+
+def run_job(job: Job, root: str | os.PathLike) -> JobResult:
+    """Train ``job`` (or resume, or load) under ``root``, then evaluate it in every setting.
+
+    Never raises for a failure of the job itself: it writes ``failed.json`` and returns a
+    ``failed`` :class:`JobResult`. This is the function a worker runs.
+    """
+    from safer_lit import evaluate
+    from safer_lit.runs import single_threaded
+
+    start = time.perf_counter()
+    path = None
+    try:
+        path = job_dir(job, root)
+        if is_finished(job, path):
+            (path / FAILED).unlink(missing_ok=True)
+            return JobResult(job, SKIPPED, str(path))
+        b = get_budget(job.budget)
+        with _no_epoch_bars(), single_threaded():
+            agent = job.module.train(job.config(), path)
+            for setting in SETTINGS:
+                evaluate.evaluate_cached(agent, path, setting, episodes=b.eval_episodes,
+                                         attack_steps=b.eval_attack_steps, n_envs=b.eval_envs)
+    except Exception as err:  # noqa: BLE001 -- recorded, and the sweep goes on
+        return _fail(job, path, err, traceback.format_exc(), time.perf_counter() - start)
+    (path / FAILED).unlink(missing_ok=True)
+    return JobResult(job, DONE, str(path), time.perf_counter() - start)
+
+
+# -----------------------------------------------------------------------------
+# Executors
+# -----------------------------------------------------------------------------
+
+def _init_worker() -> None:
+    # Before torch is imported in the fresh (spawned) process: one BLAS thread.
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    os.environ["SAFER_LIT_QUIET"] = "1"
+
+
+def _collect(future, job: Job, root: str) -> JobResult:
+    """The result of a finished future; an executor error (a dead worker) fails the job."""
+    try:
+        return future.result()
+    except Exception as err:  # noqa: BLE001 -- BrokenProcessPool, KilledWorker, CancelledError
+        try:
+            path = job_dir(job, root)
+        except Exception:  # noqa: BLE001
+            path = None
+        tb = "".join(traceback.format_exception(err))
+        return _fail(job, path, err, f"the worker running this job died:\n{tb}", 0.0)
+
+
+def _run_local(jobs: list[Job], roots: dict[str, str], workers: int) -> Iterator[JobResult]:
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
+                             initializer=_init_worker) as pool:
+        futures = {pool.submit(run_job, job, roots[job.budget]): job for job in jobs}
+        for future in as_completed(futures):
+            yield _collect(future, futures[future], roots[futures[future].budget])
+
+
+def _run_dask(jobs: list[Job], roots: dict[str, str], scheduler: str | None,
+              client: Any) -> Iterator[JobResult]:
+    try:
+        from dask.distributed import Client, as_completed as dask_completed
+    except ImportError as err:
+        raise ImportError("a Dask sweep needs dask[distributed]: install the `cluster` extra "
+                          "(`pip install 'safer-lit[cluster]'`; it is in environment.lock)") from err
+    own = client is None
+    if own:
+        client = Client(scheduler)
+    try:
+        token = uuid.uuid4().hex[:8]
+        futures = {client.submit(run_job, job, roots[job.budget], pure=False,
+                                 key=f"safer-lit-{job.name.replace('/', '-')}-{token}"): job
+                   for job in jobs}
+        for future in dask_completed(futures):
+            job = futures[future]
+            yield _collect(future, job, roots[job.budget])
+    finally:
+        if own:
+            client.close()
+
+
+@dataclass
+class SweepSummary:
+    """The results of a sweep, in the grid's order."""
+
+    results: list[JobResult] = field(default_factory=list)
+
+    def count(self, status: str) -> int:
+        return sum(r.status == status for r in self.results)
+
+    @property
+    def failed(self) -> list[JobResult]:
+        return [r for r in self.results if r.status == "failed"]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"jobs": len(self.results), "done": self.count(DONE),
+                "skipped": self.count(SKIPPED), "failed": self.count("failed"),
+                "results": [r.to_dict() for r in self.results]}
+
+    def write(self, path: str | os.PathLike) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_json(path, self.to_dict())
+        return path
+
+    def text(self) -> str:
+        lines = [f"{len(self.results)} jobs: {self.count(DONE)} done, {self.count(SKIPPED)} "
+                 f"skipped (already finished), {self.count('failed')} failed"]
+        for r in self.failed:
+            lines.append(f"FAILED {r.job.name}: {r.error} (traceback in {r.path}/{FAILED})")
+        return "\n".join(lines)
+
+
+def run_sweep(jobs: Iterable[Job], *, workers: int | None = None, scheduler: str | None = None,
+              client: Any = None, summary_path: str | os.PathLike | None = None,
+              on_result: Callable[[JobResult], None] | None = None) -> SweepSummary:
+    """Run ``jobs`` (validated first: a bad grid raises before any job starts).
+
+    Finished jobs are skipped in this process. The others run on a local pool of
+    ``workers`` processes (default: the machine's cores), or on Dask when ``scheduler``
+    (an address) or ``client`` is given. ``on_result`` is called with each
+    :class:`JobResult` as it arrives. The summary is written to ``summary_path`` if given.
+    """
+    from safer_lit.paths import runs_dir
+
+    jobs = validate(jobs)
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if not _is_int(workers) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1; got {workers!r}")
+    if scheduler is not None and not isinstance(scheduler, str):
+        raise TypeError(f"scheduler must be an address like 'tcp://host:8786'; got {scheduler!r}")
+    roots = {b: str(runs_dir(b).resolve()) for b in dict.fromkeys(j.budget for j in jobs)}
+    results: dict[Job, JobResult] = {}
+    pending = []
+    for job in jobs:
+        path = job_dir(job, roots[job.budget])
+        if is_finished(job, path):
+            # A job reported failed when its pool broke may still have finished: clear the record.
+            (path / FAILED).unlink(missing_ok=True)
+            results[job] = JobResult(job, SKIPPED, str(path))
+        else:
+            pending.append(job)
+    if pending:
+        if scheduler is not None or client is not None:
+            stream = _run_dask(pending, roots, scheduler, client)
+        else:
+            stream = _run_local(pending, roots, workers)
+        for result in progress(stream, desc=f"sweep ({len(results)} skipped)", total=len(pending)):
+            results[result.job] = result
+            if on_result is not None:
+                on_result(result)
+    summary = SweepSummary([results[j] for j in jobs])
+    if summary_path is not None:
+        summary.write(summary_path)
+    return summary
+
+
+# -----------------------------------------------------------------------------
+# Plans
+# -----------------------------------------------------------------------------
+
+def _speed_key(config: Mapping[str, Any]) -> tuple:
+    return tuple(_freeze(config.get(f)) for f in SPEED_FIELDS)
+
+
+def measured_speeds(roots: Iterable[str | os.PathLike] | None = None) -> list[dict[str, Any]]:
+    """``steps_per_s`` of every finished run under ``roots`` (default: ``runs/``,
+    ``results/*/runs/`` and ``$SAFER_LIT_RUNS``), with its method, task and config."""
+    from safer_lit.paths import repo_root
+
+    if roots is None:
+        base = repo_root()
+        roots = [base / "runs", *sorted((base / "results").glob("*/runs"))]
+        if os.environ.get("SAFER_LIT_RUNS"):
+            roots.append(Path(os.environ["SAFER_LIT_RUNS"]))
+    rows, seen = [], set()
+    for root in roots:
+        for done in sorted(Path(root).glob("*/*/*/seed*/done.json")) + \
+                sorted(Path(root).glob("*/*/seed*/done.json")):
+            try:
+                summary = json.loads(done.read_text())
+                config = json.loads((done.parent / "config.json").read_text())
+                rate = float(summary["steps_per_s"])
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+            key = (config.get("method"), config.get("task"), config.get("seed"),
+                   _speed_key(config), round(rate, 6))
+            if math.isfinite(rate) and rate > 0 and key not in seen:   # results/ mirrors runs/
+                seen.add(key)
+                rows.append({"method": config.get("method"), "task": config.get("task"),
+                             "config": config, "steps_per_s": rate})
+    return rows
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+def _rate(config: dict[str, Any], speeds: list[dict[str, Any]]) -> tuple[float, str]:
+    """Training env steps per second for ``config`` and where the number comes from."""
+    method, task, key = config.get("method"), config.get("task"), _speed_key(config)
+    same = [s for s in speeds if s["method"] == method]
+    exact = [s["steps_per_s"] for s in same if s["task"] == task and _speed_key(s["config"]) == key]
+    if exact:
+        return _mean(exact), f"measured ({len(exact)} runs)"
+    other = [s for s in same if _speed_key(s["config"]) == key]
+    if other:
+        return _mean([s["steps_per_s"] for s in other]), f"measured on {other[0]['task']}"
+    u = config.get("updates_per_step")
+    scalable = [s for s in same if s["config"].get("updates_per_step") and u]
+    if scalable:
+        near = [s for s in scalable if s["task"] == task] or scalable
+        rates = [s["steps_per_s"] * s["config"]["updates_per_step"] / u for s in near]
+        return _mean(rates), f"scaled from {near[0]['task']} (updates_per_step)"
+    rate, at = DEFAULT_STEPS_PER_S
+    return (rate * at / u if u else rate), "default (never run here)"
+
+
+def _env_steps(config: Any) -> int | None:
+    """Training env steps of a run: epochs x steps per epoch (on-policy) or x episodes per
+    epoch x horizon (off-policy); ``None`` if the config says neither."""
+    try:
+        if hasattr(config, "steps_per_epoch"):
+            return int(config.epochs * config.steps_per_epoch)
+        return int(config.epochs * config.episodes_per_epoch * config.horizon_)
+    except (AttributeError, TypeError):
+        return None
+
+
+def plan(jobs: Iterable[Job], speeds: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """One row per (task, method label): jobs, jobs still to run, env steps per job, the
+    training rate and its basis, and the estimated CPU-hours of the jobs still to run."""
+    from safer_lit.envs import get_task
+    from safer_lit.paths import runs_dir
+
+    jobs = validate(jobs)
+    speeds = measured_speeds() if speeds is None else speeds
+    groups: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for job in jobs:
+        cfg = job.config()
+        b = get_budget(job.budget)
+        row = groups.get((job.budget, job.task, job.label))
+        if row is None:
+            steps = _env_steps(cfg)
+            rate, basis = _rate(cfg.to_dict(), speeds)
+            horizon = get_task(job.task).horizon
+            eval_s = sum(b.eval_episodes * horizon / EVAL_STEPS_PER_S[s]
+                         * (b.eval_attack_steps / 200 if s != "natural" else 1.0) for s in SETTINGS)
+            row = groups[job.budget, job.task, job.label] = {
+                "budget": job.budget, "task": job.task, "method": job.label, "jobs": 0, "to_run": 0,
+                "env_steps": steps, "steps_per_s": rate, "basis": basis,
+                "train_h_per_job": (steps or 0) / rate / 3600, "eval_h_per_job": eval_s / 3600}
+        row["jobs"] += 1
+        if not is_finished(job, job_dir(job, runs_dir(job.budget))):
+            row["to_run"] += 1
+    rows = list(groups.values())
+    for row in rows:
+        row["cpu_hours"] = row["to_run"] * (row["train_h_per_job"] + row["eval_h_per_job"])
+    return rows
+
+
+def format_plan(rows: list[dict[str, Any]], workers: int = 1) -> str:
+    """The plan as a text table with totals, and the wall time on ``workers`` cores."""
+    head = (f"{'task':12s} {'method':28s} {'jobs':>4s} {'to run':>6s} {'env steps':>10s} "
+            f"{'steps/s':>8s} {'CPU-h':>8s}  basis")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        steps = "?" if r["env_steps"] is None else f"{r['env_steps']:,}"
+        lines.append(f"{r['task']:12s} {r['method']:28s} {r['jobs']:4d} {r['to_run']:6d} "
+                     f"{steps:>10s} {r['steps_per_s']:8.1f} {r['cpu_hours']:8.2f}  {r['basis']}")
+    jobs, to_run = sum(r["jobs"] for r in rows), sum(r["to_run"] for r in rows)
+    hours = sum(r["cpu_hours"] for r in rows)
+    train = sum(r["to_run"] * r["train_h_per_job"] for r in rows)
+    budgets = ", ".join(dict.fromkeys(r["budget"] for r in rows))
+    lines.append(f"{jobs} jobs at budget {budgets}: {jobs - to_run} finished, {to_run} to run; "
+                 f"estimated {hours:.1f} CPU-hours ({train:.1f} training, {hours - train:.2f} "
+                 f"evaluation), ~{hours / max(1, workers):.1f} h wall on {workers} worker(s)")
+    if any(not r["basis"].startswith("measured") for r in rows):
+        lines.append("rates not measured at this config are scaled or default guesses that ignore "
+                     "network size and training-attack steps (see safer_lit.sweep)")
+    return "\n".join(lines)

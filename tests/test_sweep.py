@@ -1,0 +1,313 @@
+"""safer_lit.sweep: grids, idempotent jobs, failure records, local pool vs Dask LocalCluster.
+
+The jobs are real: the smoke budget with one training epoch (``epochs=1``), so each
+trains, checkpoints and evaluates natural / MC / MR for real in a few seconds.
+"""
+
+import hashlib
+import json
+import os
+import signal
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+from safer_lit import cli, offpolicy, paper, sweep
+from safer_lit.budgets import get_budget
+from safer_lit.sweep import Job
+
+TINY = {"epochs": 1}
+METHODS = ("cvpo-vanilla", "safer")
+
+
+def tiny(method, seed=0):
+    return Job("ball-circle", method, seed, "smoke", TINY)
+
+
+def snapshot(root: Path) -> dict[str, tuple[str, int]]:
+    """Every file under ``root``: its hash and mtime (a rewrite with equal bytes still shows)."""
+    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def eval_csvs(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("eval/*.csv"))}
+
+
+@pytest.fixture
+def runs(tmp_path, monkeypatch):
+    """``runs_dir("smoke")`` under ``tmp_path``; progress bars off."""
+    monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("SAFER_LIT_QUIET", "1")
+    return tmp_path / "runs" / "smoke"
+
+
+@pytest.fixture(scope="module")
+def local_results(tmp_path_factory):
+    """The two tiny jobs run once on the local process pool (shared by the Dask tests)."""
+    root = tmp_path_factory.mktemp("local")
+    old = {k: os.environ.get(k) for k in ("SAFER_LIT_RUNS", "SAFER_LIT_QUIET")}
+    os.environ.update(SAFER_LIT_RUNS=str(root), SAFER_LIT_QUIET="1")
+    try:
+        summary = sweep.run_sweep([tiny(m) for m in METHODS], workers=2)
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    assert summary.count("done") == 2, summary.text()
+    return root / "smoke"
+
+
+# -- grids ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, error, words", [
+    ({"budget": "huge"}, ValueError, ["'huge'", "smoke", "paper"]),
+    ({"budget": 3}, TypeError, ["3"]),
+    ({"name": "table9"}, ValueError, ["'table9'", "table7"]),
+    ({"methods": ["cvpo-bogus"]}, ValueError, ["'cvpo-bogus'", "safer"]),
+    ({"methods": []}, ValueError, ["empty", "methods"]),
+    ({"methods": "safer"}, TypeError, ["list"]),
+    ({"tasks": ["moon-run"]}, ValueError, ["'moon-run'", "ball-circle"]),
+    ({"seeds": []}, ValueError, ["empty", "seeds"]),
+    ({"seeds": [0, -1]}, ValueError, ["-1"]),
+    ({"seeds": ["0"]}, TypeError, ["'0'", "str"]),
+    ({"seeds": [True]}, TypeError, ["True"]),
+    ({"seeds": 3}, TypeError, ["3"]),
+    ({"overrides": {"xi_tilde": 0.1}}, ValueError, ["xi_tilde", "xi_adv"]),
+    ({"overrides": {"xi_adv": -1.0}}, ValueError, ["xi_adv", "-1"]),
+    ({"overrides": [("epochs", 1)]}, TypeError, ["dict"]),
+])
+def test_bad_grids_are_rejected_before_any_job(runs, kwargs, error, words):
+    args = {"name": "main", "budget": "smoke", **kwargs}
+    with pytest.raises(error) as info:
+        sweep.grid(args.pop("name"), args.pop("budget"), **args)
+    for word in words:
+        assert word in str(info.value), (word, str(info.value))
+    assert not runs.exists() or not any(runs.iterdir())
+
+
+def test_bad_jobs_and_executor_arguments(runs):
+    with pytest.raises(ValueError, match="no jobs"):
+        sweep.run_sweep([])
+    with pytest.raises(TypeError, match="Job"):
+        sweep.run_sweep([("ball-circle", "safer", 0, "smoke")])
+    with pytest.raises(ValueError, match="unknown method 'sac'.*cvpo-vanilla"):
+        Job("ball-circle", "sac", 0, "smoke")
+    with pytest.raises(TypeError, match="seed must be an int"):
+        Job("ball-circle", "safer", 1.0, "smoke")
+    with pytest.raises(ValueError, match="workers"):
+        sweep.run_sweep([tiny("safer")], workers=0)
+    assert not any(runs.rglob("config.json"))
+
+
+def test_cli_rejects_bad_grids(runs, capsys):
+    assert cli.main(["sweep", "--budget", "smoke", "--methods", "cvpo-bogus", "--plan"]) == 2
+    err = capsys.readouterr().err
+    assert "'cvpo-bogus'" in err and "cvpo-vanilla" in err
+    assert cli.main(["sweep", "--budget", "smoke", "--seeds", "-3"]) == 2
+    assert "-3" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["sweep", "--budget", "smoke", "--seeds", "zero"])
+    assert not any(runs.rglob("config.json"))
+
+
+def test_grids_as_data(runs):
+    small = get_budget("small")
+    main = sweep.grid("main", "small")
+    assert [(j.task, j.method, j.seed) for j in main] == [
+        (t, m, s) for t in small.train_tasks for m in small.train_methods for s in small.train_seeds]
+    assert all(not j.overrides for j in main)
+    # Table 7: xi-tilde from the paper's table; Table 4's own value is the plain SAFER run.
+    t7 = sweep.grid("table7", "small", tasks=["ball-circle", "car-circle"], seeds=[0])
+    t7_paper = paper.table7()
+    for task in ("ball-circle", "car-circle"):
+        xis = sorted(set(t7_paper[t7_paper.task == task].xi_adv))
+        got = sorted(dict(j.overrides).get("xi_adv", offpolicy.make_config("safer", task).xi_adv)
+                     for j in t7 if j.task == task)
+        assert got == xis
+    plain = [j for j in t7 if not j.overrides]
+    assert [(j.task, j.label) for j in plain] == [("ball-circle", "safer")]  # Table 4: 0.05
+    job = next(j for j in t7 if dict(j.overrides).get("xi_adv") == 0.03)
+    assert job.label == "safer+xi_adv=0.03" and job.config().xi_adv == 0.03
+    assert sweep.job_dir(job, runs) == runs / "ball-circle" / "safer+xi_adv=0.03" / "seed0"
+    # No overrides: notebook 05's directory, offpolicy.run_path.
+    for j in main[:3]:
+        assert sweep.job_dir(j, runs) == offpolicy.run_path(j.config(), runs)
+    # Table 3: SAFER and its ablations; a duplicate job collapses into one.
+    t3 = sweep.grid("table3", "small", seeds=[0])
+    assert {j.method for j in t3} == set(paper.table8().method)
+    assert len(sweep.validate([main[0], main[0], Job(**main[0].to_dict())])) == 1
+
+
+def test_registry_picks_up_an_on_policy_module(monkeypatch):
+    fake = types.ModuleType("safer_lit.agents")
+    fake.METHODS = {"ppol": {}, "safer": {}}
+    monkeypatch.setitem(sys.modules, "safer_lit.agents", fake)
+    registry = sweep.method_modules()
+    assert registry["ppol"] is fake and registry["safer"] is offpolicy
+    monkeypatch.setitem(sys.modules, "safer_lit.agents", None)      # as if it did not exist
+    assert "ppol" not in sweep.method_modules() and "safer" in sweep.method_modules()
+
+
+def test_plan(runs, capsys):
+    b = get_budget("paper")
+    assert cli.main(["sweep", "--budget", "paper", "--plan", "--workers", "4"]) == 0
+    out = capsys.readouterr().out
+    n = len(b.train_tasks) * len(b.train_methods) * len(b.train_seeds)
+    assert f"{n} jobs at budget paper: 0 finished, {n} to run" in out
+    assert "CPU-hours" in out and "on 4 worker(s)" in out
+    assert not any(runs.parent.rglob("config.json"))          # nothing ran
+    # The rate's basis: measured at the same config, scaled by updates_per_step, or default.
+    job = Job("ball-circle", "safer", 0, "smoke")
+    cfg = job.config().to_dict()
+    same = {"method": "safer", "task": "ball-circle", "config": cfg, "steps_per_s": 100.0}
+    slower = {**same, "config": {**cfg, "updates_per_step": cfg["updates_per_step"] / 2}}
+    row, = sweep.plan([job], speeds=[same])
+    steps = 2 * 1 * 200                                         # smoke: 2 epochs x 1 episode x H
+    assert row["env_steps"] == steps and row["basis"].startswith("measured")
+    assert row["train_h_per_job"] == pytest.approx(steps / 100.0 / 3600)
+    assert row["cpu_hours"] == pytest.approx(row["train_h_per_job"] + row["eval_h_per_job"])
+    row, = sweep.plan([job], speeds=[slower])
+    assert row["steps_per_s"] == pytest.approx(50.0) and row["basis"].startswith("scaled")
+    row, = sweep.plan([job], speeds=[])
+    assert row["basis"].startswith("default")
+    if "ppol" in sweep.method_modules():                        # on-policy: epochs x steps_per_epoch
+        row, = sweep.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[])
+        cfg = Job("ball-circle", "ppol", 0, "smoke").config()
+        assert row["env_steps"] == cfg.epochs * cfg.steps_per_epoch
+
+
+# -- running ----------------------------------------------------------------------
+
+def test_idempotent_and_failures_recorded(runs, capsys):
+    good = [tiny(m) for m in METHODS]
+    bad = tiny("cvpo-vanilla", seed=1)
+    bad_dir = sweep.job_dir(bad, runs)
+    bad_dir.mkdir(parents=True)        # a stale run with another config: train() refuses it
+    (bad_dir / "config.json").write_text(json.dumps({"method": "cvpo-vanilla", "epochs": 99}))
+
+    summary = sweep.run_sweep(good + [bad], workers=2, summary_path=runs / "summary.json")
+    assert (summary.count("done"), summary.count("failed")) == (2, 1), summary.text()
+    for job in good:
+        path = sweep.job_dir(job, runs)
+        assert (path / "done.json").exists() and not (path / sweep.FAILED).exists()
+        assert all(p.exists() for p in sweep.eval_files(job, path))   # evaluate_cached's names
+        assert sweep.is_finished(job, path)
+    record = json.loads((bad_dir / sweep.FAILED).read_text())
+    assert record["job"] == bad.to_dict() and "ConfigMismatch" in record["error"]
+    assert "Traceback" in record["traceback"] and "epochs" in record["traceback"]
+    written = json.loads((runs / "summary.json").read_text())
+    assert (written["done"], written["failed"], written["jobs"]) == (2, 1, 3)
+
+    # Second run (the CLI): finished jobs skipped with their files untouched; exit status 1.
+    before = snapshot(runs / "ball-circle")
+    argv = ["sweep", "--budget", "smoke", "--methods", *METHODS, "--seeds", "0", "1",
+            "--set", "epochs=1", "--workers", "2"]
+    assert cli.main(argv) == 1
+    out = capsys.readouterr().out
+    assert "4 jobs: 1 done, 2 skipped (already finished), 1 failed" in out
+    assert "FAILED smoke/ball-circle/cvpo-vanilla+epochs=1/seed1: ConfigMismatch" in out
+    after = snapshot(runs / "ball-circle")
+    for name, value in before.items():
+        if "seed0" in name:
+            assert after[name] == value, name
+    again = sweep.run_sweep(good, workers=2)                    # nothing left: no worker starts
+    assert [r.status for r in again.results] == ["skipped", "skipped"] and not again.failed
+    assert snapshot(runs / "ball-circle") == after
+
+
+def test_interrupted_job_resumes(runs):
+    job = Job("ball-circle", "cvpo-vanilla", 0, "smoke")         # 2 epochs at smoke
+    path = sweep.job_dir(job, runs)
+    assert offpolicy.train(job.config(), path, stop_after=1) is None   # killed after epoch 1
+    first = (path / "progress.csv").read_text().splitlines()[:2]
+    summary = sweep.run_sweep([job], workers=1)
+    assert summary.count("done") == 1, summary.text()
+    lines = (path / "progress.csv").read_text().splitlines()
+    assert len(lines) == 3 and lines[:2] == first                # resumed, not restarted
+
+
+def test_local_worker_killed_mid_sweep_fails_its_jobs_and_keeps_finished_ones(runs):
+    import multiprocessing
+
+    jobs = [tiny("cvpo-vanilla", s) for s in (0, 1, 2)]
+    kept: dict[str, dict] = {}
+
+    def kill_a_worker_once(result):
+        if not kept:
+            kept[result.job.name] = snapshot(Path(result.path))
+            pool = [c for c in multiprocessing.active_children() if c.pid not in others]
+            os.kill(pool[0].pid, signal.SIGKILL)
+
+    others = {c.pid for c in multiprocessing.active_children()}   # not the pool's
+    summary = sweep.run_sweep(jobs, workers=2, on_result=kill_a_worker_once)
+    (name, files), = kept.items()
+    finished = next(j for j in jobs if j.name == name)
+    for r in summary.failed:                    # the jobs the broken pool took down
+        record = json.loads((Path(r.path) / sweep.FAILED).read_text())
+        assert "worker" in record["traceback"] and "BrokenProcessPool" in record["error"]
+    # The re-run resumes them (a job the surviving worker still finished is skipped);
+    # every failed.json goes.
+    rerun = sweep.run_sweep(jobs, workers=1)
+    assert rerun.count("failed") == 0
+    assert {r.job for r in rerun.results if r.status == "done"} <= {r.job for r in summary.failed}
+    assert snapshot(sweep.job_dir(finished, runs)) == files
+    assert not any(runs.rglob(sweep.FAILED))
+    assert all(sweep.is_finished(j, sweep.job_dir(j, runs)) for j in jobs)
+
+
+# -- Dask --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def dask_client():
+    distributed = pytest.importorskip("dask.distributed")
+    old = os.environ.get("SAFER_LIT_QUIET")
+    os.environ["SAFER_LIT_QUIET"] = "1"                          # inherited by the workers
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                       host="127.0.0.1", dashboard_address=None)
+    client = distributed.Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
+        os.environ.pop("SAFER_LIT_QUIET", None) if old is None else os.environ.update(
+            SAFER_LIT_QUIET=old)
+
+
+def test_dask_local_cluster_matches_local_pool(runs, local_results, dask_client):
+    summary = sweep.run_sweep([tiny(m) for m in METHODS], client=dask_client)
+    assert summary.count("done") == 2, summary.text()
+    ours, theirs = eval_csvs(runs), eval_csvs(local_results)
+    assert len(ours) == 6 and ours == theirs
+    for m in METHODS:
+        rel = Path("ball-circle") / f"{m}+epochs=1" / "seed0" / "progress.csv"
+        assert (runs / rel).read_text().count("\n") == (local_results / rel).read_text().count("\n")
+
+
+def test_dask_worker_killed_mid_sweep_keeps_finished_results(runs, local_results, dask_client):
+    jobs = [tiny(m, s) for m in METHODS for s in (0, 1)]
+    kept: dict[str, dict] = {}
+
+    def kill_a_worker_once(result):
+        if kept:
+            return
+        kept[result.job.name] = snapshot(Path(result.path))
+        pids = dask_client.run(os.getpid)
+        os.kill(next(iter(pids.values())), signal.SIGKILL)
+
+    summary = sweep.run_sweep(jobs, client=dask_client, on_result=kill_a_worker_once)
+    assert kept, "no job finished"
+    (name, files), = kept.items()
+    job = next(j for j in jobs if j.name == name)
+    assert snapshot(sweep.job_dir(job, runs)) == files            # the finished run is intact
+    # The nanny restarts the worker and the scheduler resubmits its job; whatever did not
+    # finish is finished by a re-run, which leaves the finished runs alone.
+    rerun = sweep.run_sweep(jobs, client=dask_client)
+    assert rerun.count("failed") == 0, rerun.text()
+    assert rerun.count("done") == summary.count("failed")
+    assert all(sweep.is_finished(j, sweep.job_dir(j, runs)) for j in jobs)
+    assert snapshot(sweep.job_dir(job, runs)) == files
+    ours, theirs = eval_csvs(runs), eval_csvs(local_results)
+    assert {k: ours[k] for k in theirs} == theirs                  # seed 0: the local pool's numbers
