@@ -60,9 +60,14 @@ def reference_loss(cfg, m, actor, old, states, actions, weights, perturbed):
     if cfg.robust:
         a = actor.distribution(perturbed)
         if cfg.adversarial_kl:
-            ref = mvn(n.mean.detach(), n.scale_tril.detach()) if cfg.stop_gradient \
-                else mvn(o.mean, o.scale_tril)
-            loss = loss + float(m.beta_tilde) * kl_divergence(ref, mvn(a.mean, a.scale_tril)).mean()
+            r_mean, r_L = (n.mean.detach(), n.scale_tril.detach()) if cfg.stop_gradient \
+                else (o.mean, o.scale_tril)
+            if cfg.adversarial_kl_form == "full":
+                k = kl_divergence(mvn(r_mean, r_L), mvn(a.mean, a.scale_tril)).mean()
+            else:   # decoupled: mean part under the reference covariance + covariance part
+                k = kl_divergence(mvn(r_mean, r_L), mvn(a.mean, r_L)).mean() \
+                    + kl_divergence(mvn(r_mean, r_L), mvn(r_mean, a.scale_tril)).mean()
+            loss = loss + float(m.beta_tilde) * k
         if cfg.adversarial_mle and cfg.adversarial_mle_form == "full":
             loss = loss - expected_log_lik(mvn(a.mean, a.scale_tril), actions, weights)
         elif cfg.adversarial_mle:   # decoupled: mean under the old covariance, and vice versa
@@ -78,6 +83,9 @@ CONFIGS = {
     "safer-full-kl": MStepConfig.safer(vanilla_kl="full"),
     "safer-stop-gradient": MStepConfig.safer(stop_gradient=True),
     "safer-full-adversarial-mle": MStepConfig.safer(adversarial_mle_form="full"),
+    "safer-full-adversarial-kl": MStepConfig.safer(adversarial_kl_form="full"),
+    "safer-full-adversarial-kl-stop-gradient": MStepConfig.safer(adversarial_kl_form="full",
+                                                                 stop_gradient=True),
     **{name: MStepConfig.ablation(name) for name in ABLATIONS if name != "full"},
 }
 
@@ -346,3 +354,24 @@ def test_decoupled_adversarial_mle_cannot_buy_likelihood_with_a_wider_covariance
         assert float(grad.abs().max()) < 1e-8, (form, grad)      # the optimum
     full_opt, decoupled_opt = scatter(m1), scatter(m0)
     assert bool((torch.linalg.det(full_opt) > 10 * torch.linalg.det(decoupled_opt)).all())
+
+
+def test_decoupled_adversarial_kl_cannot_be_lowered_by_widening():
+    """With the means apart, the full KL falls as the covariance at nu(s) grows (the
+    loophole); the decoupled sum is stationary at the old covariance (its minimum)."""
+    from safer_lit.networks import CholeskyGaussian
+    n = 5
+    m0 = torch.randn(n, D_A, dtype=torch.float64)
+    L0 = 0.3 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1)
+    old = CholeskyGaussian(m0, L0)
+    m1 = m0 + 0.5                                              # the attack moved the mean
+    slopes = {}
+    for form in ("full", "decoupled"):
+        m = MStep(MStepConfig.safer(adversarial_kl_form=form))
+        log_scale = torch.zeros((), dtype=torch.float64, requires_grad=True)
+        kl = m._adversarial_kl(old, CholeskyGaussian(m1, L0 * log_scale.exp()))
+        (slopes[form],) = torch.autograd.grad(kl, log_scale)
+    assert float(slopes["full"]) < -0.1                          # widening lowers the full KL
+    assert abs(float(slopes["decoupled"])) < 1e-12               # ... but not the decoupled one
+    with pytest.raises(ValueError, match=r"adversarial_kl_form.*'decoupled', 'full'"):
+        MStepConfig.safer(adversarial_kl_form="sum")

@@ -43,11 +43,25 @@ Which KL each M-step uses, and why
   shrink its variance to fit the weights. That collapse is what MPO introduced the
   split to prevent. ``vanilla_kl="full"`` gives Eq. (7) literally: one full KL
   with bound ``xi``, the single "VM-step KL threshold" of Table 4.
-* The **adversarial term** always uses the **full** KL with one bound
-  ``xi_adv`` ($\tilde\xi$, Table 4 "KL threshold in Eq. (8)"). The paper gives one
-  threshold, and Theorem 2 bounds the cost through this one KL. Its job is
-  smoothing, for which a shift in mean and a change in covariance between
-  $\pi(\cdot|s)$ and $\pi(\cdot|\nu(s))$ both count.
+* The **adversarial KL** has one bound ``xi_adv`` ($\tilde\xi$, Table 4 "KL threshold
+  in Eq. (8)"), as the paper gives one threshold, and one multiplier $\tilde\beta$. By
+  default it is the **sum of the decoupled parts**
+  (``adversarial_kl_form="decoupled"``),
+  $D_{KL}(\mathcal N(\mu_i(s),\Sigma_i(s))\|\mathcal N(\mu_\theta(\nu(s)),\Sigma_i(s)))
+  + D_{KL}(\mathcal N(\mu_i(s),\Sigma_i(s))\|\mathcal N(\mu_i(s),\Sigma_\theta(\nu(s))))$.
+  Both parts are zero exactly when $\pi_\theta(\cdot|\nu(s)) = \pi_{\theta_i}(\cdot|s)$, as
+  the full KL is, so the constraint asks for the same smoothing. The reason is measured
+  (issue 5, Ball-Circle, ``small``: ``tools/mstep_term_probe.py`` on the epoch-40
+  checkpoint of the run archived as
+  ``results/archive/runs/safer-full-adversarial-kl-seed0-partial``): the full KL
+  $\tfrac12[\mathrm{tr}(\Sigma_\theta^{-1}\Sigma_i) + \Delta\mu^\top\Sigma_\theta^{-1}\Delta\mu - d
+  + \ln|\Sigma_\theta|/|\Sigma_i|]$ falls when $\Sigma_\theta(\nu(s))$ grows while the
+  means differ, so a descent step on $\tilde\beta\,D_{KL}$ *widened* the policy (mean log
+  std +0.58 per unit step, against -0.39 from the vanilla MLE), and the policy's std rose
+  from 0.3 to 0.8 (median over replay states) in 30 epochs. In the decoupled sum the mean
+  part is measured under the old covariance and the covariance part at the old mean, so
+  widening cannot buy a smaller KL (measured: +0.002 and -0.02 on the same batch).
+  ``adversarial_kl_form="full"`` is Eq. (8) literally.
 * The **adversarial MLE** is decoupled the same way by default
   (``adversarial_mle_form="decoupled"``):
   $\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s)) + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$.
@@ -107,6 +121,9 @@ VANILLA_KL: tuple[str, ...] = ("decoupled", "full")
 ADVERSARIAL_MLE: tuple[str, ...] = ("decoupled", "full")
 """Choices of :attr:`MStepConfig.adversarial_mle_form`."""
 
+ADVERSARIAL_KL: tuple[str, ...] = ("decoupled", "full")
+"""Choices of :attr:`MStepConfig.adversarial_kl_form`."""
+
 
 @dataclass(frozen=True)
 class MStepConfig:
@@ -155,6 +172,10 @@ class MStepConfig:
     fitted under the old covariance at s, covariance at $\\nu(s)$ under the old mean at s,
     as the vanilla term) or ``"full"`` ($\\log\\pi_\\theta(a|\\nu(s))$ literally). See the module
     docstring for why the default is decoupled."""
+    adversarial_kl_form: str = "decoupled"
+    """How the $\\tilde\\xi$ constraint of Eq. (8) measures the KL: ``"decoupled"`` (mean
+    part + covariance part, one bound $\\tilde\\xi$ on their sum) or ``"full"`` (one full
+    KL). See the module docstring for why the default is decoupled."""
     stop_gradient: bool = False
     """Adversarial KL against ``sg[pi_theta(.|s)]`` instead of $\\pi_{\\theta_i}(\\cdot|s)$ (Appendix B.1)."""
     max_grad_norm: float | None = None
@@ -167,6 +188,9 @@ class MStepConfig:
             raise ValueError(f"iterations must be a positive int; got {self.iterations!r}")
         if self.vanilla_kl not in VANILLA_KL:
             raise ValueError(f"vanilla_kl must be one of {list(VANILLA_KL)}; got {self.vanilla_kl!r}")
+        if self.adversarial_kl_form not in ADVERSARIAL_KL:
+            raise ValueError(f"adversarial_kl_form must be one of {list(ADVERSARIAL_KL)}; "
+                             f"got {self.adversarial_kl_form!r}")
         if self.adversarial_mle_form not in ADVERSARIAL_MLE:
             raise ValueError(f"adversarial_mle_form must be one of {list(ADVERSARIAL_MLE)}; "
                              f"got {self.adversarial_mle_form!r}")
@@ -271,6 +295,12 @@ class MStep:
         r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
         value = getattr(self, name) - lr * (bound - float(kl.detach()))
         setattr(self, name, value.clamp(0.0, cap))
+
+    def _adversarial_kl(self, ref: CholeskyGaussian, new_adv: CholeskyGaussian) -> Tensor:
+        r"""The KL of the $\tilde\xi$ constraint of Eq. (8), full or decoupled, mean over states."""
+        if self.config.adversarial_kl_form == "full":
+            return kl_full(ref, new_adv).mean()
+        return kl_mean(ref, new_adv).mean() + kl_cov(ref, new_adv).mean()
 
     def _adversarial_mle(self, old: CholeskyGaussian, new_adv: CholeskyGaussian,
                          actions: Tensor, weights: Tensor) -> Tensor:
@@ -380,7 +410,7 @@ class MStep:
             # -- adversarial step, Eq. (8) -----------------------------------
             if cfg.adversarial_kl:
                 ref = new.detach() if cfg.stop_gradient else old
-                k_adv = kl_full(ref, new_adv).mean()
+                k_adv = self._adversarial_kl(ref, new_adv)
                 self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
                              cfg.beta_tilde_max)
                 loss = loss + float(self.beta_tilde) * k_adv
@@ -405,6 +435,6 @@ class MStep:
                    "kl_cov": float(kl_cov(old, new).mean()), "kl_adv": nan}
             if new_adv is not None:
                 ref = new if cfg.stop_gradient else old
-                out["kl_adv"] = float(kl_full(ref, new_adv).mean())
+                out["kl_adv"] = float(self._adversarial_kl(ref, new_adv))
         out.update({name: float(getattr(self, name)) for name in self.MULTIPLIERS})
         return out

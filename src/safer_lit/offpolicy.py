@@ -96,7 +96,7 @@ from safer_lit import presets
 from safer_lit.attacks import epsilon_schedule, mc_attack, random_attack
 from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
-from safer_lit.mstep import ADVERSARIAL_MLE, MStep, MStepConfig
+from safer_lit.mstep import ADVERSARIAL_KL, ADVERSARIAL_MLE, MStep, MStepConfig
 from safer_lit import training
 from safer_lit.networks import GaussianActor, QEnsemble, make_target, polyak_update
 from safer_lit.replay import ReplayBuffer
@@ -174,6 +174,9 @@ class OffPolicyConfig:
     adversarial_mle_form: str = "decoupled"
     """Form of the adversarial MLE of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_MLE``; the
     literal ``"full"`` form made SAFER's std explode, see ``safer_lit.mstep``)."""
+    adversarial_kl_form: str = "decoupled"
+    """Form of the xi-tilde KL of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_KL``; the literal
+    ``"full"`` KL can be lowered by widening the policy, see ``safer_lit.mstep``)."""
     actor_lr: float = 0.002
     """alpha_theta of Eq. (66) (Table 4)."""
     max_grad_norm: float | None = None
@@ -229,7 +232,8 @@ class OffPolicyConfig:
             raise ValueError(f"updates_per_step must be > 0; got {self.updates_per_step!r}")
         for name, choices in (("collect_noise", COLLECT_NOISE), ("replay_attack", REPLAY_ATTACK),
                               ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS),
-                              ("adversarial_mle_form", ADVERSARIAL_MLE)):
+                              ("adversarial_mle_form", ADVERSARIAL_MLE),
+                              ("adversarial_kl_form", ADVERSARIAL_KL)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
@@ -246,10 +250,10 @@ class OffPolicyConfig:
     def mstep_config(self) -> MStepConfig:
         common = dict(iterations=self.mstep_iterations, xi_mean=self.xi, xi_cov=self.xi_cov,
                       xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm)
-        if self.mstep == "vanilla":     # no adversarial term: adversarial_mle_form is unused
+        if self.mstep == "vanilla":     # no adversarial term: adversarial_*_form unused
             return MStepConfig.cvpo(**common)
         return MStepConfig.ablation(self.mstep, adversarial_mle_form=self.adversarial_mle_form,
-                                    **common)
+                                    adversarial_kl_form=self.adversarial_kl_form, **common)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
