@@ -71,9 +71,16 @@ Decisions (and where the paper leaves room)
    start ``init=(eta, lam)`` may replace it. One iteration is one pass of
    ``exp`` over the N x K particles plus a few BLAS reductions over the
    contiguous K axis (``@``, ``np.vecdot``); the Hessian's sums are only
-   formed when a step is taken. Work arrays are cached per thread and shape
-   (training calls with one shape every step, and fresh 256 kB buffers cost
-   page faults). float64 numpy on one thread.
+   formed when a step is taken. The solve is bound by memory traffic, so it
+   is written to make few passes over few arrays: ``(Q_r - lam Q_c)/eta`` is
+   one BLAS product with the stacked ``[R; C]``, the per-state sums of
+   ``q c`` and ``q u`` one ``vecdot`` with the stacked ``[C; U]``, the
+   Hessian reuses the weights' buffer, the centring is a BLAS rank-1 update
+   (numpy's row broadcast is slow for short rows), and the finiteness check
+   of the inputs rides on the row means the centring needs anyway. Five
+   (N, K) arrays (R, C, U, C2, W), cached per thread and shape (training
+   calls with one shape every step, and fresh 256 kB buffers cost page
+   faults). float64 numpy on one thread.
    **Robust path.** If Newton does not converge (a singular Hessian: N = 1
    with K = 2, or $Q_r$ affine in $Q_c$; or $\eta^* = 0$ with $\lambda^* >
    0$), the solver minimises the convex profile $\phi(\lambda) = \min_\eta
@@ -261,7 +268,9 @@ class EStepInstance:
 # Input checks
 # ---------------------------------------------------------------------------
 
-def _as_matrix(name: str, value: Any) -> np.ndarray:
+def _as_matrix(name: str, value: Any, *, finite: bool = True) -> np.ndarray:
+    """``value`` as a float64 (N, K) array; ``finite=False`` leaves the NaN/inf
+    check to the caller (:class:`_Problem` does it on the row means it needs anyway)."""
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -269,6 +278,8 @@ def _as_matrix(name: str, value: Any) -> np.ndarray:
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
         raise ValueError(f"{name} must have shape (N states, K actions) with N, K >= 1; "
                          f"got shape {arr.shape}")
+    if not finite:
+        return arr
     # 0 * x is NaN exactly when x is NaN or +-inf, so one BLAS product over the
     # rows finds any non-finite entry (faster than isfinite, which allocates).
     with np.errstate(invalid="ignore"):
@@ -290,9 +301,24 @@ def _as_scalar(name: str, value: Any, *, positive: bool = False, allow_inf: bool
     return x
 
 
-def _check(q_r: Any, q_c: Any, kappa: Any, delta: Any, weights: Any):
-    r = _as_matrix("q_r", q_r)
-    c = _as_matrix("q_c", q_c)
+def _largest_finite(name: str, row_means: np.ndarray) -> float:
+    """max |row_means|, raising unless the prior means of the rows of ``name`` are finite.
+
+    A row mean with prior weights summing to 1 is NaN or +-inf exactly when its
+    row holds a NaN or an inf (a zero weight gives 0 * inf = NaN), and a mean of
+    finite numbers cannot overflow; ``max`` propagates NaN.
+    """
+    top = float(np.abs(row_means).max())
+    if not math.isfinite(top):
+        raise ValueError(f"{name} must be finite; it holds NaN or inf")
+    return top
+
+
+def _check(q_r: Any, q_c: Any, kappa: Any, delta: Any, weights: Any, *, finite: bool = True):
+    """Validated (q_r, q_c, kappa, delta, weights); ``finite=False`` defers the
+    NaN/inf check of q_r, q_c to :class:`_Problem`, which always makes it."""
+    r = _as_matrix("q_r", q_r, finite=finite)
+    c = _as_matrix("q_c", q_c, finite=finite)
     if r.shape != c.shape:
         raise ValueError(f"q_r and q_c must have the same shape; got {r.shape} and {c.shape}")
     kappa = _as_scalar("kappa", kappa, allow_inf=True)
@@ -342,14 +368,20 @@ class _Eval:
 _LOCAL = threading.local()
 
 
+def _new_buffers(n: int, k: int) -> list[np.ndarray]:
+    """Work arrays: a (3, n, k) stack holding R, C and U (so that [R; C] and [C; U]
+    are each one contiguous block for BLAS), then C2 and W of shape (n, k)."""
+    return [np.empty((3, n, k)), np.empty((n, k)), np.empty((n, k))]
+
+
 def _buffers(n: int, k: int) -> list[np.ndarray]:
-    """Six (n, k) float64 work arrays, cached per thread for the last two shapes."""
+    """:func:`_new_buffers`, cached per thread for the last two shapes."""
     cache = getattr(_LOCAL, "cache", None)
     if cache is None:
         cache = _LOCAL.cache = {}
     bufs = cache.pop((n, k), None)
     if bufs is None:
-        bufs = [np.empty((n, k)) for _ in range(6)]
+        bufs = _new_buffers(n, k)
     cache[(n, k)] = bufs               # most recent last
     while len(cache) > 2:
         cache.pop(next(iter(cache)))
@@ -357,6 +389,30 @@ def _buffers(n: int, k: int) -> list[np.ndarray]:
 
 
 _EXP_SAFE = 700.0   # exp(700) ~ 1e304: below it K such terms cannot overflow
+
+_DGER: list[Callable[..., np.ndarray]] = []
+
+
+def _centre_rows(out: np.ndarray, x: np.ndarray, m: np.ndarray, ones: np.ndarray,
+                 scale: float = 1.0) -> None:
+    """``out = scale * (x - m[:, None])`` for (N, K) arrays: a scaled copy plus one
+    BLAS rank-1 update.
+
+    numpy's broadcast over short rows (K = 32) runs at half the speed of a plain
+    pass; BLAS ``dger`` on the transposed (Fortran-ordered) view does the same
+    subtraction in place.
+    """
+    if not _DGER:
+        from scipy.linalg.blas import dger
+        _DGER.append(dger)
+    if scale == 1.0:
+        np.copyto(out, x)
+    else:
+        np.multiply(x, scale, out=out)
+    a = out.T
+    res = _DGER[0](-scale, ones, m, a=a, overwrite_a=1)
+    if res is not a:                            # (f2py copied; not expected)
+        np.copyto(out, res.T)
 
 
 class _Problem:
@@ -368,7 +424,8 @@ class _Problem:
     underflow, and needs no per-state max shift unless f / eta could overflow,
     which a global bound rules out cheaply (then the usual max shift is used).
     Sums over the K actions of a state are BLAS matrix-vector products and
-    ``np.vecdot``, fast on the contiguous last axis.
+    ``np.vecdot``, fast on the contiguous last axis. ``R``, ``C`` and the
+    exponent ``U`` are the three slices of one (3, N, K) buffer (decision 4).
     """
 
     def __init__(self, r: np.ndarray, c: np.ndarray, kappa: float, delta: float,
@@ -376,12 +433,14 @@ class _Problem:
         n, k = r.shape
         self.n, self.k = n, k
         self.delta = delta
-        # Six (N, K) arrays; a thread-local cache reuses them across calls of the
+        # Five (N, K) arrays; a thread-local cache reuses them across calls of the
         # same shape (training calls the E-step with one shape every step), which
         # avoids page-faulting fresh memory each call. Only a short-lived problem
         # inside one public call may use it (a second one of the same shape would
         # overwrite the first); results handed to callers are always fresh arrays.
-        R, C, C2, U, W, T = _buffers(n, k) if workspace else [np.empty((n, k)) for _ in range(6)]
+        RCU, C2, W = _buffers(n, k) if workspace else _new_buffers(n, k)
+        R, C, U = RCU[0], RCU[1], RCU[2]
+        RC = RCU[:2]
         self.ones = np.ones(k)
         self.uniform = w is None
         if self.uniform:
@@ -394,32 +453,54 @@ class _Problem:
             with np.errstate(divide="ignore"):
                 self.logP = np.log(self.P)
             mr, mc = np.vecdot(self.P, r), np.vecdot(self.P, c)
-        np.subtract(r, mr[:, None], out=R)
-        np.subtract(c, mc[:, None], out=C)
-        var_r, var_c, cov_rc = self._prior_moments(R, C, T)
-        # A spread below the rounding of the centring (eps * |offset|) is no
-        # spread: duplicate actions, K = 1.
-        tiny_r = (_ZERO_VAR * float(np.abs(mr).max())) ** 2
-        tiny_c = (_ZERO_VAR * float(np.abs(mc).max())) ** 2
-        self.flat_r = var_r <= tiny_r
-        self.flat_c = var_c <= tiny_c
-        if self.flat_r:
-            R.fill(0.0)
-        if self.flat_c:
-            C.fill(0.0)
-        self.scale_c = math.sqrt(var_c) if not self.flat_c else 1.0
-        self.scale_r = (math.sqrt(var_r) if not self.flat_r
-                        else (self.scale_c if not self.flat_c else 1.0))
-        np.multiply(R, 1.0 / self.scale_r, out=R)
-        np.multiply(C, 1.0 / self.scale_c, out=C)
-        np.multiply(C, C, out=C2)
-        self.R, self.C, self.C2, self.U, self.W, self.T = R, C, C2, U, W, T
-        # for the overflow bound: f / eta <= (max R + lam max(-C)) / eta
-        self.r_top = float(R.max())
-        self.c_neg = float(-C.min())
+        top_r = _largest_finite("q_r", mr)
+        top_c = _largest_finite("q_c", mc)
+        moments = self._raw_moments(r, c, mr, mc) if self.uniform else None
+        if moments is not None:
+            # Spread well above the offsets: scale and centre in one go.
+            var_r, var_c, cov_rc = moments
+            self.flat_r = self.flat_c = False
+            self.scale_r, self.scale_c = math.sqrt(var_r), math.sqrt(var_c)
+            _centre_rows(R, r, mr, self.ones, 1.0 / self.scale_r)
+            _centre_rows(C, c, mc, self.ones, 1.0 / self.scale_c)
+        else:
+            _centre_rows(R, r, mr, self.ones)
+            _centre_rows(C, c, mc, self.ones)
+            var_r, var_c, cov_rc = self._prior_moments(R, C, W)
+            # A spread below the rounding of the centring (eps * |offset|) is no
+            # spread: duplicate actions, K = 1.
+            tiny_r = (_ZERO_VAR * top_r) ** 2
+            tiny_c = (_ZERO_VAR * top_c) ** 2
+            self.flat_r = var_r <= tiny_r
+            self.flat_c = var_c <= tiny_c
+            if self.flat_r:
+                R.fill(0.0)
+            if self.flat_c:
+                C.fill(0.0)
+            self.scale_c = math.sqrt(var_c) if not self.flat_c else 1.0
+            self.scale_r = (math.sqrt(var_r) if not self.flat_r
+                            else (self.scale_c if not self.flat_c else 1.0))
+            np.multiply(RC, np.array([1.0 / self.scale_r, 1.0 / self.scale_c])[:, None, None],
+                        out=RC)
+        np.square(C, out=C2)
+        self.R, self.C, self.C2, self.U, self.W = R, C, C2, U, W
+        self.RC_flat, self.U_flat = RC.reshape(2, n * k), U.reshape(n * k)
+        self.CU = RCU[1:]                  # [C; U]: both per-state sums in one call
+        # For the overflow bound f / eta <= (max R + lam max(-C)) / eta. With a
+        # uniform prior sum R^2 = N K var(R), which bounds max |R| without a
+        # pass; the exact max and min are found only if that bound is too weak.
+        self._exact_top = not self.uniform
+        if self.uniform:
+            v_r = 0.0 if self.flat_r else var_r / self.scale_r ** 2
+            v_c = 0.0 if self.flat_c else var_c / self.scale_c ** 2
+            self.r_top = 1.01 * math.sqrt(n * k * v_r)
+            self.c_neg = 1.01 * math.sqrt(n * k * v_c)
+        else:
+            self.r_top = float(R.max())
+            self.c_neg = float(-C.min())
         # Q_r = scale_r R + offset_r + (a per-state constant averaging to 0); same for Q_c
-        self.offset_r = float(mr.mean())
-        self.offset_c = float(mc.mean())
+        self.offset_r = float(mr.sum()) / n
+        self.offset_c = float(mc.sum()) / n
         self.prior_reward = 0.0            # E_s E_pi[R]: centred
         self.prior_cost = 0.0              # E_s E_pi[C]
         self.var_r = 0.0 if self.flat_r else var_r / self.scale_r ** 2
@@ -430,6 +511,20 @@ class _Problem:
         self.log_k = math.log(k)
         self.S0 = np.ones(n)
         self._moments = None
+        self._w_stale = False      # add_hessian reuses W; weights() then recomputes it
+
+    def _raw_moments(self, r, c, mr, mc) -> tuple[float, float, float] | None:
+        """Prior moments of :meth:`_prior_moments` from the raw (uncentred) Q,
+        uniform prior: E[x y] - E_s[m_x m_y]. None when the offsets dwarf the
+        spread (a variance under 1e-6 of the mean square would lose digits),
+        then the data are centred first."""
+        m, n = r.size, self.n
+        rr, cc = float(np.vdot(r, r)) / m, float(np.vdot(c, c)) / m
+        var_r = rr - float(mr @ mr) / n
+        var_c = cc - float(mc @ mc) / n
+        if not (var_r > 1e-6 * rr and var_c > 1e-6 * cc):
+            return None
+        return var_r, var_c, float(np.vdot(r, c)) / m - float(mr @ mc) / n
 
     def _prior_moments(self, R, C, T):
         """Mean over states of Var_pi(Q_r), Var_pi(Q_c), Cov_pi(Q_r, Q_c) (centred R, C)."""
@@ -467,18 +562,26 @@ class _Problem:
         q = pi exp(u) / S0 (for uniform pi the 1/K is carried as log K).
         ``R`` replaces the normalised Q_r (the least-cost problem passes -C).
         """
+        C, U, W, n = self.C, self.U, self.W, self.n
+        inv_eta = 1.0 / eta
         if R is None:
             R, r_top = self.R, self.r_top
+            if lam != 0.0:                               # f / eta = [1/eta, -lam/eta] @ [R; C]
+                np.matmul(np.array([inv_eta, -lam * inv_eta]), self.RC_flat, out=self.U_flat)
+            else:
+                np.multiply(R, inv_eta, out=U)
         else:
             r_top = float(R.max())
-        C, U, W, T, n = self.C, self.U, self.W, self.T, self.n
-        inv_eta = 1.0 / eta
-        np.multiply(R, inv_eta, out=U)
-        if lam != 0.0:
-            np.multiply(C, lam * inv_eta, out=W)
-            np.subtract(U, W, out=U)                     # f / eta
-        Z = U if self.uniform else np.add(U, self.logP, out=T)   # log pi + f/eta
+            np.multiply(R, inv_eta, out=U)
+            if lam != 0.0:
+                np.multiply(C, lam * inv_eta, out=W)
+                np.subtract(U, W, out=U)                 # f / eta
+        Z = U if self.uniform else np.add(U, self.logP, out=W)   # log pi + f/eta
         m_sum = 0.0
+        if (r_top + lam * self.c_neg) * inv_eta >= _EXP_SAFE and not self._exact_top:
+            self.r_top, self.c_neg, self._exact_top = float(self.R.max()), float(-C.min()), True
+            if R is self.R:
+                r_top = self.r_top
         if (r_top + lam * self.c_neg) * inv_eta < _EXP_SAFE:
             np.exp(Z, out=W)
         else:                                            # log-sum-exp with a max shift
@@ -491,19 +594,20 @@ class _Problem:
         S0 = W @ self.ones
         inv = 1.0 / S0
         self.S0 = S0
-        Su = np.vecdot(W, U)                             # per state: S0 E_q[u], S0 E_q[c]
-        Sc = np.vecdot(W, C)
+        S = np.vecdot(W, self.CU)                        # per state: S0 E_q[c], S0 E_q[u]
+        sum_c, sum_u = (S @ inv).tolist()                # sums over states of E_q[c], E_q[u]
         log_s0 = float(np.log(S0).sum())
-        kl = (float(Su @ inv) - log_s0) / n
+        kl = (sum_u - log_s0) / n
         lse = (m_sum + log_s0) / n                       # E_s log E_pi exp(f / eta)
         if self.uniform:
             kl += self.log_k
             lse -= self.log_k
-        cost = float(Sc @ inv) / n
+        cost = sum_c / n
         g = eta * (self.delta + lse)
         if lam != 0.0:
             g += lam * self.kappa
-        self._moments = (eta, inv, Su, Sc)
+        self._moments = (eta, inv, S)
+        self._w_stale = False
         ev = _Eval(g=g, g_eta=self.delta - kl, g_lam=self.kappa - cost,
                    h_ee=math.nan, h_el=math.nan, h_ll=math.nan, kl=kl, cost=cost)
         if hessian:
@@ -514,15 +618,21 @@ class _Problem:
         """Fill in the Hessian of the *last* evaluation (its buffers are still in place).
 
         H = eta^-1 E_s Cov_q[(u, c)] with u = f/eta (any per-state shift), from
-        the weighted sums of u^2, u c and c^2 per state.
+        the weighted sums of u^2, u c and c^2 per state. The product W u is
+        formed in place of W (no further work array); :meth:`weights` recomputes
+        W from ``U`` if it is asked for afterwards (the solvers never do: a
+        Hessian is formed only to take a step, and the step evaluates anew).
         """
-        eta, inv, Su, Sc = self._moments
-        W, T, U, C, n = self.W, self.T, self.U, self.C, self.n
-        Eu, Ec = Su * inv, Sc * inv
-        np.multiply(W, U, out=T)
-        var_u = float(np.vecdot(T, U) @ inv) - float(Eu @ Eu)
-        cov_uc = float(np.vecdot(T, C) @ inv) - float(Eu @ Ec)
-        var_c = float(np.vecdot(W, self.C2) @ inv) - float(Ec @ Ec)
+        eta, inv, S = self._moments
+        W, n = self.W, self.n
+        E = S * inv                                      # per state E_q[c], E_q[u]
+        (cc, cu), (_, uu) = (E @ E.T).tolist()           # sums over states of their products
+        var_c = float(np.vecdot(W, self.C2) @ inv) - cc
+        np.multiply(W, self.U, out=W)
+        self._w_stale = True
+        sum_uc, sum_uu = (np.vecdot(W, self.CU) @ inv).tolist()
+        var_u = sum_uu - uu
+        cov_uc = sum_uc - cu
         ev.h_ee = max(var_u, 0.0) / (n * eta)
         ev.h_el = cov_uc / (n * eta)
         ev.h_ll = max(var_c, 0.0) / (n * eta)
@@ -530,7 +640,10 @@ class _Problem:
 
     def weights(self) -> np.ndarray:
         """q of the last :meth:`evaluate`, a fresh (N, K) array."""
-        return self.W * (1.0 / self.S0)[:, None]
+        if self._w_stale:                   # W was reused by add_hessian: exp(u) again
+            np.exp(self.U if self.uniform else np.add(self.U, self.logP, out=self.W), out=self.W)
+            self._w_stale = False
+        return np.einsum("sa,s->sa", self.W, 1.0 / self.S0)
 
     def max_kl(self) -> float:
         """Largest mean KL(q || pi) any q can have: E_s max_a log(1 / pi(a|s))."""
@@ -816,7 +929,7 @@ def _floor_polish(prob: _Problem, lam0: float, tol: float, max_iter: int = 60):
     Returns (lam, q as (N, K), evaluations, converged).
     """
     eta = ETA_FLOOR
-    base, W, T, C = prob.U, prob.W, prob.T, prob.C
+    base, W, C = prob.U, prob.W, prob.C
     np.multiply(C, -lam0, out=base)
     np.add(base, prob.R, out=base)
     np.multiply(base, 1.0 / eta, out=base)
@@ -827,10 +940,10 @@ def _floor_polish(prob: _Problem, lam0: float, tol: float, max_iter: int = 60):
     lo, hi, mu = -math.inf, math.inf, 0.0
     its = 0
     while True:
-        np.multiply(C, -mu, out=T)
-        np.add(T, base, out=T)
-        np.subtract(T, T.max(axis=1)[:, None], out=T)
-        np.exp(T, out=W)
+        np.multiply(C, -mu, out=W)
+        np.add(W, base, out=W)
+        np.subtract(W, W.max(axis=1)[:, None], out=W)
+        np.exp(W, out=W)
         inv = 1.0 / (W @ prob.ones)
         Ec = np.vecdot(W, C) * inv
         resid = kappa - float(Ec.sum()) / n               # increases with mu
@@ -1016,7 +1129,7 @@ def solve_dual(q_r: Any, q_c: Any, kappa: float, delta: float, weights: Any = No
     DualSolution
         See :data:`STATUSES` for what each status guarantees.
     """
-    r, c, kappa, delta, w = _check(q_r, q_c, kappa, delta, weights)
+    r, c, kappa, delta, w = _check(q_r, q_c, kappa, delta, weights, finite=False)
     if init is not None:
         init = (_as_scalar("init eta", init[0], positive=True), _as_scalar("init lam", init[1]))
         if init[1] < 0:
