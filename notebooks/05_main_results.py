@@ -38,15 +38,12 @@ BUDGET = "small"
 SEED = 0
 
 # %%
-import json
-
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, evaluate, offpolicy, plots, presets
+from safer_lit import envs, evaluate, offpolicy, plots, presets, sweep
 from safer_lit.budgets import from_parameters
-from safer_lit.paths import results_dir, runs_dir, save_figure
-from safer_lit.progress import progress
+from safer_lit.paths import results_dir, save_figure
 
 budget = from_parameters(BUDGET, SEED)
 plots.set_style()
@@ -72,23 +69,24 @@ config_table = pd.DataFrame({t: offpolicy.make_config("safer", t, SEED, budget).
 config_table
 
 # %% [markdown]
-# ## 2. Training (idempotent)
+# ## 2. Training and evaluation (idempotent)
+#
+# The runs are the jobs of the sweep `main` (`safer_lit.sweep`): the budget's tasks x
+# methods x seeds. A job trains (or resumes, or finds its run finished), then evaluates
+# natural, MC and MR into its run directory. A job whose finished record is committed
+# under `results/<budget>/runs/` with the same config is read from there and not
+# re-trained (`SAFER_LIT_RECORDED=0` re-runs everything). `safer-lit sweep` runs the same
+# jobs from the shell, on more workers or on a Dask cluster.
 
 # %%
-jobs = [(t, m, s) for t in budget.train_tasks for m in budget.train_methods
-        for s in budget.train_seeds]
-agents, curves, speeds = {}, [], []
-for task, method, seed in progress(jobs, desc="runs"):
-    cfg = offpolicy.make_config(method, task, seed, budget)
-    path = offpolicy.run_path(cfg, runs_dir(budget.name))
-    agents[task, method, seed] = (offpolicy.train(cfg, path), path)
-    df = pd.read_csv(path / "progress.csv").assign(task=task, method=method, seed=seed)
-    curves.append(df)
-    done = json.loads((path / "done.json").read_text())
-    speeds.append({"task": task, "method": method, "seed": seed, **done})
-curves = pd.concat(curves, ignore_index=True)
-speeds = pd.DataFrame(speeds)
-speeds.to_csv(results_dir(budget.name) / "05_main_results_speed.csv", index=False)
+jobs = sweep.grid("main", budget.name)
+summary = sweep.run_sweep(jobs)
+print(summary.text())
+assert not summary.failed, "a job failed; its traceback is in its run directory's failed.json"
+files = sweep.collect(jobs)
+curves, speeds = files["progress"], files["runs"]
+speeds.drop(columns=["path"]).to_csv(results_dir(budget.name) / "05_main_results_speed.csv",
+                                     index=False)
 speed_table = speeds.groupby(["task", "method"])[["env_steps", "train_seconds", "steps_per_s"]] \
     .mean().round(1)
 speed_table
@@ -119,8 +117,7 @@ for task in budget.train_tasks:
 # `budget.eval_attack_steps` steps of lr 0.2 (the paper: 200), $\epsilon$ of Table 2.
 
 # %%
-results = pd.concat([evaluate.evaluate_settings(agent, path, budget) for agent, path in
-                     progress(list(agents.values()), desc="evaluation")], ignore_index=True)
+results = files["evaluations"][list(evaluate.COLUMNS)]   # label = method here (no overrides)
 results.to_csv(results_dir(budget.name) / "05_main_results_episodes.csv", index=False)
 assert set(results.columns) == set(evaluate.COLUMNS)
 ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)

@@ -44,10 +44,9 @@ SEED = 0
 # %%
 import matplotlib.pyplot as plt
 import pandas as pd
-from safer_lit import agents, envs, evaluate, offpolicy, plots, presets
+from safer_lit import agents, envs, evaluate, plots, presets, sweep
 from safer_lit.budgets import from_parameters
-from safer_lit.paths import results_dir, runs_dir, save_figure
-from safer_lit.progress import progress
+from safer_lit.paths import results_dir, save_figure
 
 budget = from_parameters(BUDGET, SEED)
 plots.set_style()
@@ -81,20 +80,12 @@ pd.Series(onpolicy_config.ppo.to_dict()).to_frame("ppo")
 # finished run is loaded, not retrained, and a killed one resumes.
 
 # %%
-runs, on_agents = {}, {}
-jobs = [(t, m, s) for t in budget.train_tasks for m in budget.onpolicy_methods
-        for s in budget.train_seeds]
-for task, method, seed in progress(jobs, desc="on-policy runs"):
-    cfg = agents.make_config(method, task, seed, budget)
-    path = agents.run_path(cfg, runs_dir(budget.name))
-    on_agents[task, method, seed] = (agents.train(cfg, path), path)
-    runs[task, method, seed] = path
-for task, seed in progress([(t, s) for t in budget.train_tasks for s in budget.train_seeds],
-                           desc="SAFER runs (shared with 05)"):
-    cfg = offpolicy.make_config("safer", task, seed, budget)
-    path = offpolicy.run_path(cfg, runs_dir(budget.name))
-    on_agents[task, "safer", seed] = (offpolicy.train(cfg, path), path)
-    runs[task, "safer", seed] = path
+jobs = sweep.grid("main", budget.name, methods=[*budget.onpolicy_methods, "safer"])
+summary = sweep.run_sweep(jobs)
+print(summary.text())
+assert not summary.failed, "a job failed; its traceback is in its run directory's failed.json"
+files = sweep.collect(jobs)
+runs = {(r.task, r.method, r.seed): r.path for r in files["runs"].itertuples()}
 frame = plots.training_cost_frame(runs)
 frame.to_csv(results_dir(budget.name) / "07_training_cost_curves.csv", index=False)
 assert (frame.groupby(["task", "method", "seed"])["best_reward"].diff().dropna() >= 0).all(), \
@@ -169,8 +160,7 @@ for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cos
 # the same `evaluate.evaluate_cached` files as notebook 05 for SAFER.
 
 # %%
-results = pd.concat([evaluate.evaluate_settings(agent, path, budget) for agent, path in
-                     progress(list(on_agents.values()), desc="evaluation")], ignore_index=True)
+results = files["evaluations"][list(evaluate.COLUMNS)]   # label = method here (no overrides)
 results.to_csv(results_dir(budget.name) / "07_training_cost_episodes.csv", index=False)
 assert list(results.columns) == list(evaluate.COLUMNS), "one output format for every method"
 ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)

@@ -40,6 +40,7 @@ def eval_csvs(root: Path) -> dict[str, bytes]:
 def runs(tmp_path, monkeypatch):
     """``runs_dir("smoke")`` under ``tmp_path``; progress bars off."""
     monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("SAFER_LIT_RESULTS", str(tmp_path / "results"))   # no committed records
     monkeypatch.setenv("SAFER_LIT_QUIET", "1")
     return tmp_path / "runs" / "smoke"
 
@@ -311,3 +312,34 @@ def test_dask_worker_killed_mid_sweep_keeps_finished_results(runs, local_results
     assert snapshot(sweep.job_dir(job, runs)) == files
     ours, theirs = eval_csvs(runs), eval_csvs(local_results)
     assert {k: ours[k] for k in theirs} == theirs                  # seed 0: the local pool's numbers
+
+
+def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch):
+    """A finished job mirrored into results/<budget>/runs (CSV/JSON only, as committed) is
+    skipped and collected from there; a changed config or SAFER_LIT_RECORDED=0 re-runs it."""
+    import shutil
+
+    from safer_lit import report
+
+    job = tiny("cvpo-vanilla")
+    assert sweep.run_sweep([job], workers=1).count("done") == 1
+    live = sweep.job_dir(job, runs)
+    before = sweep.collect([job])
+    record_root = runs.parent.parent / "results"
+    assert report.sync_runs("smoke", runs.parent, record_root) > 0
+    shutil.rmtree(live)                                  # a fresh clone: no runs/, no checkpoint
+    record = sweep.recorded_dir(job, runs)
+    assert sweep.finished_dir(job, runs) == record and not (record / "checkpoint.pt").exists()
+    summary = sweep.run_sweep([job], workers=1)
+    assert summary.count("skipped") == 1 and not live.exists()
+    after = sweep.collect([job])
+    assert after["evaluations"].equals(before["evaluations"])
+    assert after["progress"].equals(before["progress"])
+    assert after["runs"].path.iloc[0] == str(record)
+    # a different config (here: another epoch count) does not match the record
+    assert sweep.finished_dir(Job("ball-circle", "cvpo-vanilla", 0, "smoke", {"epochs": 2}),
+                              runs) is None
+    monkeypatch.setenv("SAFER_LIT_RECORDED", "0")
+    assert sweep.finished_dir(job, runs) is None
+    with pytest.raises(ValueError, match="not finished"):
+        sweep.collect([job])

@@ -112,7 +112,8 @@ from safer_lit.progress import progress
 
 __all__ = ["Job", "JobResult", "SweepSummary", "METHOD_MODULES", "SETTINGS", "GRIDS",
            "SPEED_FIELDS", "DEFAULT_STEPS_PER_S", "EVAL_STEPS_PER_S", "method_modules",
-           "grid", "validate", "job_dir", "eval_files", "is_finished", "run_job", "run_sweep",
+           "grid", "validate", "job_dir", "eval_files", "is_finished", "recorded_dir",
+           "finished_dir", "collect", "run_job", "run_sweep",
            "plan", "format_plan", "measured_speeds"]
 
 METHOD_MODULES: tuple[str, ...] = ("safer_lit.offpolicy", "safer_lit.agents")
@@ -398,6 +399,43 @@ def is_finished(job: Job, path: str | os.PathLike) -> bool:
     return (path / "done.json").exists() and all(p.exists() for p in eval_files(job, path))
 
 
+RECORDED_ENV = "SAFER_LIT_RECORDED"
+"""Set to ``0`` to ignore the committed run records and re-run every job."""
+
+
+def recorded_dir(job: Job, root: str | os.PathLike) -> Path:
+    """Where the committed record of ``job`` lives: the mirror of ``job_dir(job, root)``
+    under ``results/<budget>/runs/`` (``safer_lit.report.sync_runs`` writes it: config,
+    progress, ``done.json`` and evaluations; no checkpoint)."""
+    from safer_lit.paths import results_dir
+
+    root = Path(root)
+    return results_dir(job.budget) / "runs" / job_dir(job, root).relative_to(root)
+
+
+def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
+    """The directory holding ``job``'s finished files: its live run directory if finished
+    there, else its committed record if that is finished and has the same ``config.json``
+    as the job would write (so a change of preset or code default re-runs it), else None.
+
+    The record lets ``make repro`` rebuild tables and figures from the repository's run
+    files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
+    """
+    from safer_lit.runs import RunDir
+
+    live = job_dir(job, root)
+    if is_finished(job, live):
+        return live
+    if os.environ.get(RECORDED_ENV, "1") == "0":
+        return None
+    record = recorded_dir(job, root)
+    if not (is_finished(job, record) and (record / RunDir.CONFIG).exists()):
+        return None
+    want = json.loads(json.dumps(job.config().to_dict(), sort_keys=True, default=str))
+    have = json.loads((record / RunDir.CONFIG).read_text())
+    return record if want == have else None
+
+
 @dataclass
 class JobResult:
     """What happened to one job."""
@@ -466,9 +504,7 @@ def run_job(job: Job, root: str | os.PathLike) -> JobResult:
         b = get_budget(job.budget)
         with _no_epoch_bars(), single_threaded():
             agent = job.module.train(job.config(), path)
-            for setting in SETTINGS:
-                evaluate.evaluate_cached(agent, path, setting, episodes=b.eval_episodes,
-                                         attack_steps=b.eval_attack_steps, n_envs=b.eval_envs)
+            evaluate.evaluate_settings(agent, path, b, SETTINGS)
     except Exception as err:  # noqa: BLE001 -- recorded, and the sweep goes on
         return _fail(job, path, err, traceback.format_exc(), time.perf_counter() - start)
     (path / FAILED).unlink(missing_ok=True)
@@ -586,10 +622,10 @@ def run_sweep(jobs: Iterable[Job], *, workers: int | None = None, scheduler: str
     results: dict[Job, JobResult] = {}
     pending = []
     for job in jobs:
-        path = job_dir(job, roots[job.budget])
-        if is_finished(job, path):
+        path = finished_dir(job, roots[job.budget])
+        if path is not None:
             # A job reported failed when its pool broke may still have finished: clear the record.
-            (path / FAILED).unlink(missing_ok=True)
+            (job_dir(job, roots[job.budget]) / FAILED).unlink(missing_ok=True)
             results[job] = JobResult(job, SKIPPED, str(path))
         else:
             pending.append(job)
@@ -606,6 +642,33 @@ def run_sweep(jobs: Iterable[Job], *, workers: int | None = None, scheduler: str
     if summary_path is not None:
         summary.write(summary_path)
     return summary
+
+
+def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
+    """The files of finished ``jobs`` as tables (live run directory first, then the record).
+
+    Returns ``evaluations`` (one row per episode, :data:`safer_lit.evaluate.COLUMNS` plus
+    ``label``), ``progress`` (every ``progress.csv`` row, with ``task``, ``method``,
+    ``label``, ``seed``) and ``runs`` (each job's ``done.json`` and where it was read
+    from). A job that is not finished raises ``ValueError`` naming it: run the sweep first.
+    """
+    import pandas as pd
+
+    from safer_lit.paths import runs_dir
+
+    evals, curves, runs = [], [], []
+    for job in validate(jobs):
+        path = finished_dir(job, runs_dir(job.budget))
+        if path is None:
+            raise ValueError(f"job {job.name} is not finished; run it first "
+                             f"(safer-lit sweep, or run_sweep)")
+        tags = {"task": job.task, "method": job.method, "label": job.label, "seed": job.seed}
+        evals += [pd.read_csv(f).assign(label=job.label) for f in eval_files(job, path)]
+        curves.append(pd.read_csv(path / "progress.csv").assign(**tags))
+        done = json.loads((path / "done.json").read_text())
+        runs.append({**tags, **done, "path": str(path)})
+    return {"evaluations": pd.concat(evals, ignore_index=True),
+            "progress": pd.concat(curves, ignore_index=True), "runs": pd.DataFrame(runs)}
 
 
 # -----------------------------------------------------------------------------
