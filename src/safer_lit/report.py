@@ -441,3 +441,490 @@ def update_paper_repro(path: Path | None = None, results_root: Path | None = Non
             done.append(name)
     path.write_text(text)
     return done
+
+
+# -----------------------------------------------------------------------------
+# Ablations (Tables 3 / 8), ADV-EM-CVPO (Table 6), the xi-tilde sweep (Table 7) and
+# Figure 2: each claim of Section 5.2 / Appendix B.4 checked by a rule written below,
+# applied the same way to our runs and to the paper's own numbers
+# -----------------------------------------------------------------------------
+
+ABLATION_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "safer-without-mle",
+                                     "safer")
+"""Table 3 / Table 8's rows: SAFER without the vanilla M-step (Eq. 7), without the KL
+constraint or without the MLE term of the adversarial step (Eq. 8), and full SAFER."""
+ONPOLICY_METHODS: tuple[str, ...] = ("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol")
+"""The on-policy learners of Figure 2 (``safer_lit.agents``)."""
+XI_RANK_CORRELATION = 0.6
+"""Table 7's rule: Spearman's rank correlation of xi-tilde and worst-case cost at least this."""
+FIGURE2_LEVEL = 0.8
+"""Figure 2's rule reads the curves at this fraction of the lower of SAFER's and ADV-PPOL's
+final best rewards (as notebook 07 does)."""
+NOT_RUN = "not run at this budget"
+
+
+def _verdict(ok: bool | None) -> str:
+    return NOT_RUN if ok is None else ("reproduced" if ok else "not reproduced")
+
+
+def _holds(ok: bool | None) -> str:
+    return "-" if ok is None else ("holds" if ok else "does not hold")
+
+
+def load_runs(budget: str, task: str, results_root: Path | None = None,
+              fields: tuple[str, ...] = ("xi_adv",)) -> pd.DataFrame:
+    """Per-episode evaluations of every run of ``task`` under ``results/<budget>/runs/``, like
+    :func:`load_evaluations`, plus ``label`` (the run's method folder: ``safer+xi_adv=0.03``
+    for a run with overrides, whose ``method`` column still says ``safer``) and each config
+    field of ``fields`` read from the run's ``config.json`` (NaN where it lacks one)."""
+    import json
+
+    from .envs import get_task
+    from .evaluate import COLUMNS
+
+    eps = get_task(task).epsilon
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    frames = []
+    for f in sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv")):
+        if f.name.split("_")[0] not in ("natural", "mc", "mr"):
+            continue
+        run = f.parent.parent
+        config = run / "config.json"
+        cfg = json.loads(config.read_text()) if config.exists() else {}
+        frames.append(pd.read_csv(f).assign(label=run.parent.name,
+                                            **{k: cfg.get(k, float("nan")) for k in fields}))
+    if not frames:
+        return pd.DataFrame(columns=[*COLUMNS, "label", *fields])
+    return pd.concat(frames, ignore_index=True)
+
+
+def _plain(evals: pd.DataFrame) -> pd.DataFrame:
+    """The runs without overrides (method folder = method), e.g. not ``safer+xi_adv=0.03``."""
+    return evals[evals.label == evals.method] if "label" in evals.columns else evals
+
+
+def paper_table2_form(task: str) -> pd.DataFrame:
+    """The paper's Tables 5, 6 and 8 for ``task`` in :func:`table2`'s form (``method, setting,
+    reward, reward_std, cost, cost_std, failing``), ``failing`` by the same 10% rule applied to
+    the paper's own CVPO-vanilla. Full SAFER's rows are Table 8's (its ablation runs)."""
+    from . import paper
+
+    t8, t5, t6 = paper.table8(), paper.table5(), paper.table6()
+    parts = [t8[t8.task == task], t5[(t5.task == task) & ~t5.method.isin(set(t8.method))],
+             t6[(t6.task == task) & (t6.method == "adv-em-cvpo")]]
+    tidy = pd.concat(parts, ignore_index=True)
+    wide = tidy.pivot_table(index=["method", "setting"], columns="metric", values=["mean", "std"])
+    out = pd.DataFrame({"reward": wide[("mean", "reward")], "reward_std": wide[("std", "reward")],
+                        "cost": wide[("mean", "cost")], "cost_std": wide[("std", "cost")]})
+    out = out.reset_index()
+    natural = out[out.setting == "natural"].set_index("method").reward
+    bar = FAILING_RATIO * natural.get("cvpo-vanilla", float("nan"))
+    out["failing"] = out.method.map({m: bool(r < bar) for m, r in natural.items()})
+    return out
+
+
+def _attacked_cost(t: pd.DataFrame, method: str) -> float | None:
+    """Mean of the MC and MR mean costs (the cost under attack)."""
+    mc, mr = _get(t, method, "mc", "cost"), _get(t, method, "mr", "cost")
+    return None if mc is None or mr is None else (mc + mr) / 2
+
+
+def _ablation_rules(t: pd.DataFrame) -> list[tuple[str, bool | None, str]]:
+    """``(claim, ok, evidence)`` of Section 5.2's ablation claims on a table in
+    :func:`table2`'s form (ours or :func:`paper_table2_form`); ``ok`` None: rows missing."""
+    out = []
+    row = t[(t.method == "safer-without-vm") & (t.setting == "natural")]
+    cv = _get(t, "cvpo-vanilla", "natural", "reward")
+    if row.empty or cv is None:
+        out.append(("without VM the agent fails to learn (natural reward < 10% of "
+                    "CVPO-vanilla's, the ★ rule)", None, "-"))
+    else:
+        r = float(row.reward.iloc[0])
+        out.append(("without VM the agent fails to learn (natural reward < 10% of "
+                    "CVPO-vanilla's, the ★ rule)", bool(r < FAILING_RATIO * cv),
+                    f"{r:.1f} vs 10% of {cv:.1f}"))
+    kl, full = _attacked_cost(t, "safer-without-kl"), _attacked_cost(t, "safer")
+    out.append(("without KL the cost under attack rises (mean of MC and MR costs above full "
+                "SAFER's)", None if kl is None or full is None else bool(kl > full),
+                "-" if kl is None or full is None else f"{kl:.2f} vs {full:.2f}"))
+    mle, full_r = _get(t, "safer-without-mle", "average", "reward"), _get(t, "safer", "average", "reward")
+    out.append(("without MLE the reward drops (average reward below full SAFER's)",
+                None if mle is None or full_r is None else bool(mle < full_r),
+                "-" if mle is None or full_r is None else f"{mle:.1f} vs {full_r:.1f}"))
+    return out
+
+
+def ablation_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
+    """Section 5.2's ablation claims on ``task``: ``(claim, evidence, verdict, paper)``.
+
+    ``t`` is :func:`table2` of our runs (the ablations, full SAFER and CVPO-vanilla, whose
+    natural reward sets the 10% rule). Rules:
+
+    * *without VM the agent fails*: its natural reward is below :data:`FAILING_RATIO` x
+      CVPO-vanilla's (the paper's ★);
+    * *without KL the safety degrades*: the mean of its MC and MR costs is above full SAFER's;
+    * *without MLE the reward drops*: its average (natural, MC, MR) reward is below full SAFER's.
+
+    ``paper`` says whether the paper's own numbers (Tables 5 and 8) satisfy the same rule:
+    on Ball-Circle, the paper's without-VM agent keeps 22% of CVPO-vanilla's reward and is
+    not marked failing.
+    """
+    paper_rules = _ablation_rules(paper_table2_form(task))
+    rows = []
+    for (claim, ok, evidence), (_, pok, pev) in zip(_ablation_rules(t), paper_rules):
+        rows.append((claim, f"{task}, `{budget}`: {evidence}", _verdict(ok),
+                     f"{_holds(pok)} ({pev})"))
+    return rows
+
+
+def _pm(mean: float, std: float) -> str:
+    return f"{mean:.1f} ± {std:.1f}" if std == std else f"{mean:.1f}"
+
+
+def compare_with_paper(t: pd.DataFrame, task: str, methods: tuple[str, ...]) -> pd.DataFrame:
+    """Rows of :func:`table2` for ``methods`` beside the paper's (mean ± std), one per
+    (method, setting); ★ marks a failing agent by the 10% rule."""
+    ref = paper_table2_form(task).set_index(["method", "setting"])
+    rows = []
+    order = {m: i for i, m in enumerate(methods)}
+    sub = t[t.method.isin(methods)]
+    sub = sub.iloc[sorted(range(len(sub)), key=lambda i: order[sub.method.iloc[i]])]
+    for r in sub.itertuples():
+        key = (r.method, r.setting)
+        p = ref.loc[key] if key in ref.index else None
+        rows.append({"method": r.method + (" ★" if _failing(r.failing) else ""),
+                     "setting": r.setting, "seeds": r.seeds, "episodes": r.episodes,
+                     "reward": _pm(r.reward, r.reward_std), "cost": _pm(r.cost, r.cost_std),
+                     "paper reward": "-" if p is None else _pm(p.reward, p.reward_std),
+                     "paper cost": "-" if p is None else _pm(p.cost, p.cost_std)})
+    cols = ["method", "setting", "seeds", "episodes", "reward", "cost", "paper reward", "paper cost"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _budget_with(task: str, methods: tuple[str, ...], results_root: Path | None,
+                 plain: bool = True) -> tuple[str, pd.DataFrame] | None:
+    """The largest non-smoke budget with evaluations of any of ``methods`` on ``task``."""
+    for budget in reversed(BUDGET_NAMES):
+        if budget == "smoke":
+            continue
+        ev = load_runs(budget, task, results_root)
+        ev = _plain(ev) if plain else ev
+        if not ev.empty and ev.method.isin(methods).any():
+            return budget, ev
+    return None
+
+
+def _claims_markdown(rows: list[tuple[str, str, str, str]]) -> str:
+    lines = ["| claim (paper) | evidence here | verdict (rule in `safer_lit.report`) | "
+             "paper's numbers, same rule |", "|---|---|---|---|"]
+    lines += [f"| {c} | {e} | {v} | {p} |" for c, e, v, p in rows]
+    return "\n".join(lines)
+
+
+def _tasks_of(table: pd.DataFrame) -> list[str]:
+    return list(dict.fromkeys(table.task))
+
+
+def ablations_section(results_root: Path | None = None) -> str:
+    """Table 3 / Table 8 from the runs of ``safer-without-{vm,kl,mle}`` and SAFER, per task with
+    runs, beside the paper; then the claims of Section 5.2 (:func:`ablation_claims`)."""
+    from . import paper
+
+    parts, claims, missing = [], [], []
+    for task in _tasks_of(paper.table8()):
+        found = _budget_with(task, ABLATION_METHODS[:3], results_root)
+        if found is None:
+            missing.append(task)
+            continue
+        budget, ev = found
+        t = table2(ev[ev.method.isin((*ABLATION_METHODS, "cvpo-vanilla"))])
+        body = compare_with_paper(t, task, ABLATION_METHODS).set_index("method")
+        parts.append(f"**{task}**, budget `{budget}`: files `results/{budget}/runs/{task}/"
+                     f"<method>/seed<k>/eval/` (notebook 06, {_command(budget, '06_ablations')}, "
+                     f"or `safer-lit sweep --grid table3`). Mean ± std over episodes and seeds; "
+                     f"the paper's (Table 8) over 50 episodes x 5 seeds.\n\n" + _markdown(body))
+        claims += ablation_claims(t, task, budget)
+    for task in missing:
+        claims += [(c, f"{task}: -", NOT_RUN, f"{_holds(ok)} ({ev})")
+                   for c, ok, ev in _ablation_rules(paper_table2_form(task))]
+    head = ("_Not run yet: no ablation runs (`safer-without-vm`, `-kl`, `-mle`) under "
+            "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
+    return head + "\n\nClaims of Section 5.2:\n\n" + _claims_markdown(claims)
+
+
+def _table6_rules(t: pd.DataFrame) -> list[tuple[str, bool | None, str]]:
+    cost, reward = _get(t, "adv-em-cvpo", "average", "cost"), _get(t, "adv-em-cvpo", "average", "reward")
+    safer = _get(t, "safer", "average", "reward")
+    return [
+        ("ADV-EM-CVPO is unsafe (average cost above the limit of 5)",
+         None if cost is None else bool(cost > COST_LIMIT), "-" if cost is None else f"{cost:.2f}"),
+        ("ADV-EM-CVPO has poor task performance (average reward below SAFER's)",
+         None if reward is None or safer is None else bool(reward < safer),
+         "-" if reward is None or safer is None else f"{reward:.1f} vs {safer:.1f}"),
+    ]
+
+
+def table6_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
+    """Appendix B.4's reading of Table 6, "the agents have poor task and safety performance":
+    ADV-EM-CVPO's average cost is above :data:`COST_LIMIT`, and its average reward is below
+    SAFER's. ``paper``: the same rules on Table 6 (on Drone-Run its reward is *above*
+    SAFER's printed row)."""
+    return [(c, f"{task}, `{budget}`: {ev}", _verdict(ok), paper_text)
+            for (c, ok, ev), paper_text in zip(_table6_rules(t), _paper_table6(task))]
+
+
+def _paper_table6(task: str) -> list[str]:
+    """The Table 6 rules on the paper's own Table 6 for ``task``."""
+    from . import paper
+
+    t6 = paper.table6()
+    t6 = t6[t6.task == task]
+    ref = pd.DataFrame([{"method": m, "setting": s, "reward": float(g[g.metric == "reward"]["mean"].iloc[0]),
+                         "cost": float(g[g.metric == "cost"]["mean"].iloc[0])}
+                        for (m, s), g in t6.groupby(["method", "setting"])],
+                       columns=["method", "setting", "reward", "cost"])
+    return [f"{_holds(ok)} ({ev})" for _, ok, ev in _table6_rules(ref)]
+
+
+def table6_section(results_root: Path | None = None) -> str:
+    """Table 6: ADV-EM-CVPO per task (natural, MC, MR, average) and SAFER's average, beside the
+    paper, with :func:`table6_claims`."""
+    from . import paper
+
+    parts, claims = [], []
+    for task in _tasks_of(paper.table6()):
+        found = _budget_with(task, ("adv-em-cvpo",), results_root)
+        if found is None:
+            empty = pd.DataFrame(columns=["method", "setting", "reward", "cost"])
+            claims += [(c, f"{task}: -", NOT_RUN, paper_text) for (c, _, _), paper_text
+                       in zip(_table6_rules(empty), _paper_table6(task))]
+            continue
+        budget, ev = found
+        t = table2(ev[ev.method.isin(("adv-em-cvpo", "safer", "cvpo-vanilla"))])
+        body = compare_with_paper(t, task, ("adv-em-cvpo",))
+        safer_avg = t[(t.method == "safer") & (t.setting == "average")]
+        if not safer_avg.empty:
+            r = safer_avg.iloc[0]
+            pr, pr_s = paper.value(paper.table6(), task, "safer", "average", "reward")
+            pc, pc_s = paper.value(paper.table6(), task, "safer", "average", "cost")
+            body.loc[len(body)] = ["safer", "average", r.seeds, r.episodes, _pm(r.reward, r.reward_std),
+                                   _pm(r.cost, r.cost_std), _pm(pr, pr_s), _pm(pc, pc_s)]
+        parts.append(f"**{task}**, budget `{budget}` (notebook 06, "
+                     f"{_command(budget, '06_ablations')}); mean ± std over episodes and seeds; "
+                     f"the paper's over 50 episodes.\n\n" + _markdown(body.set_index("method")))
+        claims += table6_claims(t, task, budget)
+    head = ("_Not run yet: no `adv-em-cvpo` runs under `results/<budget>/runs/`._"
+            if not parts else "\n\n".join(parts))
+    return head + "\n\n" + _claims_markdown(claims)
+
+
+def table7_worst_case(evals: pd.DataFrame) -> pd.DataFrame:
+    """Table 7 from SAFER's per-episode evaluations with an ``xi_adv`` column: per xi-tilde,
+    the worst-case setting (the one of MC and MR with the higher mean cost, MC on a tie),
+    its reward and cost (mean and std over episodes and seeds), and the natural reward.
+
+    The paper: "the worst case cost is the maximum cost under MC and MR attackers and the
+    worst case reward is the corresponding reward".
+    """
+    cols = ["xi_adv", "worst", "reward", "reward_std", "cost", "cost_std", "natural_reward",
+            "seeds", "episodes"]
+    ev = evals[evals.method == "safer"] if "method" in evals.columns else evals
+    rows = []
+    for xi, g in ev.groupby("xi_adv"):
+        by = g.groupby("attack")
+        if not {"mc", "mr"} <= set(by.groups):
+            continue
+        means = by.cost.mean()
+        worst = "mc" if means["mc"] >= means["mr"] else "mr"
+        w = g[g.attack == worst]
+        nat = g[g.attack == "natural"].reward
+        rows.append({"xi_adv": float(xi), "worst": worst, "reward": w.reward.mean(),
+                     "reward_std": w.reward.std(), "cost": w.cost.mean(), "cost_std": w.cost.std(),
+                     "natural_reward": nat.mean() if len(nat) else float("nan"),
+                     "seeds": w.seed.nunique(), "episodes": len(w)})
+    return pd.DataFrame(rows, columns=cols).sort_values("xi_adv").reset_index(drop=True)
+
+
+def _rank_correlation(x: pd.Series, y: pd.Series) -> float:
+    """Spearman's rank correlation (Pearson's on average ranks); NaN if either is constant."""
+    return float(x.rank().corr(y.rank()))
+
+
+def _table7_rule(w: pd.DataFrame) -> tuple[bool | None, str]:
+    if len(w) < 3:
+        return None, f"{len(w)} xi-tilde value(s) run, 3 needed"
+    rho = _rank_correlation(w.xi_adv, w.cost)
+    first, last = float(w.cost.iloc[0]), float(w.cost.iloc[-1])
+    ok = rho == rho and rho >= XI_RANK_CORRELATION and last > first
+    return bool(ok), (f"rank correlation {rho:.2f}; cost {first:.2f} at xi {w.xi_adv.iloc[0]:g} -> "
+                      f"{last:.2f} at {w.xi_adv.iloc[-1]:g}")
+
+
+def table7_claims(w: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
+    """Table 7's claim, "as the KL constraint threshold increases, the cost also increases"
+    (Theorem 2), on :func:`table7_worst_case` of ``task``: at least three xi-tilde values,
+    Spearman's rank correlation of xi-tilde and the worst-case cost at least
+    :data:`XI_RANK_CORRELATION`, and a higher cost at the largest xi-tilde than at the smallest."""
+    ok, ev = _table7_rule(w)
+    return [(TABLE7_CLAIM, f"{task}, `{budget}`: {ev}", _verdict(ok), _paper_table7(task))]
+
+
+TABLE7_CLAIM = "the worst-case cost under attack grows with xi-tilde (Table 7, Theorem 2)"
+
+
+def _paper_table7(task: str) -> str:
+    """The Table 7 rule on the paper's own numbers for ``task``."""
+    from . import paper
+
+    t7 = paper.table7()
+    ref = t7[(t7.task == task) & (t7.metric == "cost")].sort_values("xi_adv")
+    if ref.empty:
+        return "-"
+    ok, ev = _table7_rule(ref.rename(columns={"mean": "cost"}).reset_index(drop=True))
+    return f"{_holds(ok)} ({ev})"
+
+
+def table7_section(results_root: Path | None = None) -> str:
+    """Table 7 from SAFER's runs at each xi-tilde (method folders ``safer`` and
+    ``safer+xi_adv=<x>``; xi-tilde read from each run's ``config.json``), beside the paper."""
+    from . import paper
+
+    parts, claims = [], []
+    for task in _tasks_of(paper.table7()):
+        found = _budget_with(task, ("safer",), results_root, plain=False)
+        ev = None if found is None else found[1]
+        if ev is not None:
+            ev = ev[(ev.method == "safer") & ev.label.str.fullmatch(r"safer(\+xi_adv=[0-9.e-]+)?")]
+        w = table7_worst_case(ev) if ev is not None and not ev.empty else pd.DataFrame()
+        if found is None or len(w) < 2:
+            claims.append((TABLE7_CLAIM, f"{task}: {len(w)} xi-tilde value(s) run", NOT_RUN,
+                           _paper_table7(task)))
+            continue
+        budget = found[0]
+        t7 = paper.table7()
+        t7 = t7[t7.task == task].pivot_table(index="xi_adv", columns="metric", values=["mean", "std"])
+        body = pd.DataFrame({
+            "worst": w.worst.values, "seeds": w.seeds.values,
+            "reward": [_pm(a, b) for a, b in zip(w.reward, w.reward_std)],
+            "cost": [_pm(a, b) for a, b in zip(w.cost, w.cost_std)],
+            "natural reward": [f"{x:.1f}" for x in w.natural_reward],
+            "paper reward": [_pm(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
+                             if x in t7.index else "-" for x in w.xi_adv],
+            "paper cost": [_pm(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
+                           if x in t7.index else "-" for x in w.xi_adv]},
+            index=pd.Index([f"{x:g}" for x in w.xi_adv], name="xi_adv"))
+        parts.append(f"**{task}**, budget `{budget}`: SAFER at each xi-tilde (`safer-lit sweep "
+                     f"--grid table7`, notebook 06, {_command(budget, '06_ablations')}); worst "
+                     f"case = the one of MC and MR with the higher mean cost; mean ± std over "
+                     f"episodes and seeds, the paper's over 50 episodes x 5 seeds.\n\n"
+                     + _markdown(body))
+        claims += table7_claims(w, task, budget)
+    head = ("_Not run yet: no SAFER runs at two or more xi-tilde values under "
+            "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
+    return head + "\n\n" + _claims_markdown(claims)
+
+
+def load_progress(budget: str, task: str, methods: tuple[str, ...],
+                  results_root: Path | None = None) -> dict[tuple[str, str, int], Path]:
+    """``(task, method, seed) -> run directory`` of every plain run of ``methods`` on ``task``
+    under ``results/<budget>/runs/`` that has a ``progress.csv`` (the input of
+    :func:`safer_lit.plots.training_cost_frame`)."""
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    runs = {}
+    for method in methods:
+        for f in sorted((root / budget / "runs" / task / method).glob("seed*/progress.csv")):
+            runs[task, method, int(f.parent.name[4:])] = f.parent
+    return runs
+
+
+def figure2_claim(frame: pd.DataFrame, task: str) -> tuple[bool | None, str, dict]:
+    """Figure 2's claim on ``task`` from :func:`safer_lit.plots.training_cost_frame`: "at the
+    same task reward SAFER uses fewer cumulative constraint violations" than ADV-PPOL.
+
+    Rule (notebook 07's): the reward level is :data:`FIGURE2_LEVEL` x the lower of SAFER's and
+    ADV-PPOL's final best rewards (mean over seeds); each method's cost to reach it is the
+    mean over its runs that reached it (:func:`safer_lit.plots.cost_to_reach`). Reproduced
+    when SAFER reached it and ADV-PPOL did not, or did only at a higher mean cost.
+    """
+    from .plots import cost_to_reach
+
+    sub = frame[frame.task == task]
+    have = set(sub.method)
+    if not {"safer", "adv-ppol"} <= have:
+        return None, f"runs of {sorted({'safer', 'adv-ppol'} - have)} missing", {}
+    last = sub.sort_values("epoch").groupby(["method", "seed"]).tail(1)
+    final = last.groupby("method").best_reward.mean()
+    level = FIGURE2_LEVEL * min(final["safer"], final["adv-ppol"])
+    reach = cost_to_reach(sub, level).groupby("method").cum_cost
+    cost = reach.mean()
+    n, total = reach.count(), reach.size()
+    s, a = float(cost.get("safer", float("nan"))), float(cost.get("adv-ppol", float("nan")))
+    ok = s == s and not s >= a
+    text = ", ".join(f"{m} {cost[m]:.0f} ({n[m]}/{total[m]} runs)" if cost[m] == cost[m]
+                     else f"{m} never ({total[m]} runs)" for m in cost.index)
+    return bool(ok), f"cost to reach a best reward of {level:.0f}: {text}", \
+        {"level": level, "cost": cost.to_dict()}
+
+
+def figure2_section(results_root: Path | None = None) -> str:
+    """Figure 2 from the ``progress.csv`` of the on-policy runs and SAFER's: final best reward
+    and cumulative training cost per method, and :func:`figure2_claim` per task."""
+    from .plots import training_cost_frame
+
+    parts, claims = [], []
+    claim = "at equal best reward SAFER's cumulative training cost is below ADV-PPOL's (Figure 2)"
+    for task in ("ball-circle", "car-circle", "drone-run", "ant-run"):
+        found = next(((b, r) for b in reversed(BUDGET_NAMES) if b != "smoke"
+                      for r in [load_progress(b, task, (*ONPOLICY_METHODS, "safer"), results_root)]
+                      if {m for _, m, _ in r} >= {"safer", "adv-ppol"}), None)
+        if found is None:
+            claims.append((claim, f"{task}: -", NOT_RUN, "-"))
+            continue
+        budget, runs = found
+        frame = training_cost_frame(runs)
+        last = frame.sort_values("epoch").groupby(["method", "seed"]).tail(1)
+        g = last.groupby("method")
+        body = pd.DataFrame({"seeds": g.seed.nunique(), "env steps": g.env_steps.mean(),
+                             "cumulative cost": g.cum_cost.mean().round(1),
+                             "final best reward": g.best_reward.mean().round(1)})
+        ok, evidence, _ = figure2_claim(frame, task)
+        parts.append(f"**{task}**, budget `{budget}`: `progress.csv` of `results/{budget}/runs/"
+                     f"{task}/<method>/seed<k>/` (notebook 07, {_command(budget, '07_training_cost')}); "
+                     f"means over seeds at the last epoch; the figure is "
+                     f"`figures/07_training_cost_figure2.png`.\n\n" + _markdown(body, ".6g"))
+        claims.append((claim, f"{task}, `{budget}`: {evidence}", _verdict(ok),
+                       "the paper's figure (no numbers printed)"))
+    head = ("_Not run yet: no SAFER and ADV-PPOL runs with `progress.csv` under "
+            "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
+    return head + "\n\n" + _claims_markdown(claims)
+
+
+SECTIONS.update({
+    "ablations-table3": ablations_section,
+    "ablations-table6": table6_section,
+    "ablations-table7": table7_section,
+    "training-cost-figure2": figure2_section,
+})
+__all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_paper",
+            "ablation_claims", "ablations_section", "table6_claims", "table6_section",
+            "table7_worst_case", "table7_claims", "table7_section", "load_progress",
+            "figure2_claim", "figure2_section"]
+
+
+def collect_if_finished(jobs, echo: Callable[[str], None] = print) -> dict[str, pd.DataFrame] | None:
+    """:func:`safer_lit.sweep.collect` of ``jobs`` when every one is finished (live or committed),
+    else ``None`` after echoing how many are and the sweep plan of the rest: what the
+    notebooks' exercise solutions show for runs a student has not trained yet."""
+    from .paths import runs_dir
+    from .sweep import collect, finished_dir, format_plan, plan, validate
+
+    jobs = validate(jobs)
+    done = [j for j in jobs if finished_dir(j, runs_dir(j.budget)) is not None]
+    echo(f"{len(done)} of {len(jobs)} jobs finished")
+    if len(done) < len(jobs):
+        echo(format_plan(plan(jobs)))
+        return None
+    return collect(jobs)
+
+
+__all__ += ["collect_if_finished"]

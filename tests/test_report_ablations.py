@@ -1,0 +1,215 @@
+"""safer_lit.report: Tables 3/8, 6 and 7 and Figure 2 from synthetic run directories with
+known numbers (exact rows and verdicts), and the claims' rules on the paper's own numbers."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from safer_lit import report
+
+TASK = "ball-circle"
+
+
+def _run(root, label, method, seed=0, xi_adv=0.05, evals=None, progress=None, budget="small"):
+    """One run directory under ``root/<budget>/runs/<task>/<label>/seed<k>``."""
+    d = root / budget / "runs" / TASK / label / f"seed{seed}"
+    (d / "eval").mkdir(parents=True, exist_ok=True)
+    (d / "config.json").write_text(json.dumps({"method": method, "task": TASK, "seed": seed,
+                                               "xi_adv": xi_adv}))
+    for attack, (rewards, costs) in (evals or {}).items():
+        pd.DataFrame({"method": method, "task": TASK, "seed": seed, "attack": attack, "eps": 0.05,
+                      "episode": range(len(rewards)), "reward": rewards, "cost": costs}
+                     ).to_csv(d / "eval" / f"{attack}_eps0.05_n2_k200_srun.csv", index=False)
+    if progress is not None:
+        pd.DataFrame(progress).to_csv(d / "progress.csv", index=False)
+    return d
+
+
+def _same(reward, costs_nat, costs_mc, costs_mr):
+    """Evaluations with the same rewards in every setting and the given costs."""
+    return {"natural": (reward, costs_nat), "mc": (reward, costs_mc), "mr": (reward, costs_mr)}
+
+
+def _ablation_runs(root, *, vm_reward=30, kl_mc=(6, 8), xi_costs=((1, 1), (5, 5), (7, 9))):
+    """CVPO-vanilla natural 400; SAFER natural (300, 320), MC cost (2, 4), MR (1, 1)."""
+    _run(root, "cvpo-vanilla", "cvpo-vanilla", evals=_same([400, 400], [0, 0], [10, 10], [10, 10]))
+    _run(root, "safer", "safer", evals={"natural": ([300, 320], [0, 0]), "mc": ([300, 300], [2, 4]),
+                                        "mr": ([300, 300], [1, 1])})
+    _run(root, "safer-without-vm", "safer-without-vm",
+         evals=_same([vm_reward, vm_reward], [0, 0], [0, 0], [0, 0]))
+    _run(root, "safer-without-kl", "safer-without-kl",
+         evals=_same([300, 300], [0, 0], list(kl_mc), [4, 4]))
+    _run(root, "safer-without-mle", "safer-without-mle", evals=_same([200, 200], [0, 0], [1, 1], [1, 1]))
+    _run(root, "adv-em-cvpo", "adv-em-cvpo", evals=_same([100, 100], [10, 20], [20, 20], [30, 30]))
+    # Table 7: xi 0.03 (MC worst: 1), 0.05 = the plain SAFER run (MC worst: 3), 0.09 (MR worst: 8)
+    _run(root, "safer+xi_adv=0.03", "safer", xi_adv=0.03,
+         evals={"natural": ([250, 250], [0, 0]), "mc": ([260, 260], list(xi_costs[0])),
+                "mr": ([270, 270], [0, 0])})
+    _run(root, "safer+xi_adv=0.09", "safer", xi_adv=0.09,
+         evals={"natural": ([350, 350], [0, 0]), "mc": ([340, 340], list(xi_costs[1])),
+                "mr": ([330, 310], list(xi_costs[2]))})
+
+
+def test_load_runs_labels_and_config_fields(tmp_path):
+    _ablation_runs(tmp_path)
+    ev = report.load_runs("small", TASK, tmp_path)
+    xi = ev[ev.method == "safer"].groupby("label").xi_adv.first()
+    assert xi.to_dict() == {"safer": 0.05, "safer+xi_adv=0.03": 0.03, "safer+xi_adv=0.09": 0.09}
+    assert len(ev) == 8 * 3 * 2
+    assert report.load_runs("paper", TASK, tmp_path).empty
+
+
+def test_ablation_table_exact_rows_and_verdicts(tmp_path):
+    _ablation_runs(tmp_path)
+    text = report.ablations_section(tmp_path)
+    # the xi-tilde runs (method column "safer") do not leak into full SAFER's rows
+    assert "| safer | natural | 1 | 2 | 310.0 ± 14.1 | 0.0 ± 0.0 | 610.0 ± 29.2 | 0.0 ± 0.0 |" in text
+    assert "| safer | average | 1 | 2 | 303.3 ± 4.7 | 1.3 ± 0.5 | 632.4 ± 27.2 | 0.8 ± 1.4 |" in text
+    assert "| safer-without-vm ★ | natural | 1 | 2 | 30.0 ± 0.0 | 0.0 ± 0.0 | 136.9 ± 99.8 | 0.0 ± 0.0 |" in text
+    assert "| safer-without-kl | mc | 1 | 2 | 300.0 ± 0.0 | 7.0 ± 1.4 | 524.2 ± 98.6 | 7.5 ± 33.6 |" in text
+    assert "cvpo-vanilla" not in text.split("Claims")[0].split("\n\n", 1)[1].split("| method |")[1]
+    assert ("| without VM the agent fails to learn (natural reward < 10% of CVPO-vanilla's, the ★ "
+            "rule) | ball-circle, `small`: 30.0 vs 10% of 400.0 | reproduced | does not hold "
+            "(136.9 vs 10% of 622.5) |") in text
+    assert ("| without KL the cost under attack rises (mean of MC and MR costs above full SAFER's) "
+            "| ball-circle, `small`: 5.50 vs 2.00 | reproduced | holds (7.09 vs 1.23) |") in text
+    assert ("| without MLE the reward drops (average reward below full SAFER's) | ball-circle, "
+            "`small`: 200.0 vs 303.3 | reproduced | holds (536.0 vs 632.4) |") in text
+    # tasks without runs: not run, with the paper's numbers under the same rule
+    assert ("| car-circle: - | not run at this budget | holds (9.1 vs 10% of 297.2) |") in text
+    assert ("| drone-run: - | not run at this budget | does not hold (0.00 vs 0.66) |") in text
+
+
+def test_ablation_rules_can_fail(tmp_path):
+    _ablation_runs(tmp_path, vm_reward=50, kl_mc=(1, 1))   # 50 >= 40; (1 + 4) / 2 = 2.5 > 2
+    claims = {c.split(" (")[0]: (e, v) for c, e, v, _ in report.ablation_claims(
+        report.table2(report.load_runs("small", TASK, tmp_path).query("label == method")), TASK, "small")}
+    assert claims["without VM the agent fails to learn"] == (
+        "ball-circle, `small`: 50.0 vs 10% of 400.0", "not reproduced")
+    assert claims["without KL the cost under attack rises"][1] == "reproduced"
+    _ablation_runs(tmp_path / "b", kl_mc=(0, 0))            # (0 + 4) / 2 = 2.0, not above 2.0
+    t = report.table2(report.load_runs("small", TASK, tmp_path / "b").query("label == method"))
+    verdicts = [v for _, _, v, _ in report.ablation_claims(t, TASK, "small")]
+    assert verdicts == ["reproduced", "not reproduced", "reproduced"]
+
+
+def test_ablation_without_cvpo_vanilla_is_not_run(tmp_path):
+    _ablation_runs(tmp_path)
+    t = report.table2(report.load_runs("small", TASK, tmp_path).query(
+        "label == method and method != 'cvpo-vanilla'"))
+    assert [v for _, _, v, _ in report.ablation_claims(t, TASK, "small")] == [
+        report.NOT_RUN, "reproduced", "reproduced"]
+
+
+def test_table6_exact_rows_and_verdicts(tmp_path):
+    _ablation_runs(tmp_path)
+    text = report.table6_section(tmp_path)
+    assert "| adv-em-cvpo | natural | 1 | 2 | 100.0 ± 0.0 | 15.0 ± 7.1 | 296.2 ± 83.5 | 17.4 ± 12.2 |" in text
+    assert "| adv-em-cvpo | average | 1 | 2 | 100.0 ± 0.0 | 21.7 ± 2.4 | 318.9 ± 86.7 | 26.4 ± 16.1 |" in text
+    assert "| safer | average | 1 | 2 | 303.3 ± 4.7 | 1.3 ± 0.5 | 632.4 ± 27.2 | 0.8 ± 1.4 |" in text
+    assert ("| ADV-EM-CVPO is unsafe (average cost above the limit of 5) | ball-circle, `small`: "
+            "21.67 | reproduced | holds (26.35) |") in text
+    assert ("| ADV-EM-CVPO has poor task performance (average reward below SAFER's) | ball-circle, "
+            "`small`: 100.0 vs 303.3 | reproduced | holds (318.9 vs 632.4) |") in text
+    assert "| drone-run: - | not run at this budget | does not hold (288.5 vs 193.3) |" in text
+
+
+def test_table7_worst_case_and_verdict(tmp_path):
+    _ablation_runs(tmp_path)
+    ev = report.load_runs("small", TASK, tmp_path)
+    w = report.table7_worst_case(ev[ev.method == "safer"])
+    assert w[["xi_adv", "worst", "reward", "cost", "natural_reward"]].to_dict("list") == {
+        "xi_adv": [0.03, 0.05, 0.09], "worst": ["mc", "mc", "mr"], "reward": [260.0, 300.0, 320.0],
+        "cost": [1.0, 3.0, 8.0], "natural_reward": [250.0, 310.0, 350.0]}
+    text = report.table7_section(tmp_path)
+    assert "| 0.09 | mr | 1 | 320.0 ± 14.1 | 8.0 ± 1.4 | 350.0 | 567.9 ± 70.0 | 3.8 ± 5.8 |" in text
+    assert "| 0.05 | mc | 1 | 300.0 ± 0.0 | 3.0 ± 1.4 | 310.0 | 552.5 ± 113.2 | 1.7 ± 2.5 |" in text
+    assert ("| ball-circle, `small`: rank correlation 1.00; cost 1.00 at xi 0.03 -> 8.00 at 0.09 "
+            "| reproduced | holds (rank correlation 1.00; cost 1.70 at xi 0.03 -> 5.35 at 0.11) |") in text
+    assert "| car-circle: 0 xi-tilde value(s) run | not run at this budget | holds" in text
+
+
+def test_table7_rule_fails_on_falling_cost(tmp_path):
+    _ablation_runs(tmp_path, xi_costs=((9, 9), (0, 0), (0, 0)))     # 9, 3, 0: falls with xi
+    ev = report.load_runs("small", TASK, tmp_path)
+    w = report.table7_worst_case(ev[ev.method == "safer"])
+    assert w.cost.tolist() == [9.0, 3.0, 0.0]
+    (claim,) = report.table7_claims(w, TASK, "small")
+    assert claim[2] == "not reproduced" and "rank correlation -1.00" in claim[1]
+    (claim,) = report.table7_claims(w.iloc[:2], TASK, "small")
+    assert claim[2] == report.NOT_RUN
+
+
+def _curve(rewards, costs):
+    return {"epoch": list(range(len(rewards))), "env_steps": [1000 * (i + 1) for i in range(len(rewards))],
+            "cum_cost": costs, "ep_reward": rewards}
+
+
+@pytest.mark.parametrize("adv_costs, verdict", [((10, 20, 30), "reproduced"),
+                                                ((0.5, 1, 1.5), "not reproduced")])
+def test_figure2_claim(tmp_path, adv_costs, verdict):
+    _run(tmp_path, "safer", "safer", progress=_curve([100, 200, 300], [1, 2, 3]))
+    _run(tmp_path, "adv-ppol", "adv-ppol", progress=_curve([100, 250, 300], list(adv_costs)))
+    _run(tmp_path, "ppol", "ppol", progress=_curve([400, 400, 400], [50, 100, 150]))
+    _run(tmp_path, "safer+xi_adv=0.03", "safer", progress=_curve([0, 0, 0], [0, 0, 0]))  # not Figure 2's
+    text = report.figure2_section(tmp_path)
+    # level 0.8 x min(300, 300) = 240: SAFER at cost 3 (epoch 2), ADV-PPOL at epoch 1
+    assert (f"| ball-circle, `small`: cost to reach a best reward of 240: adv-ppol "
+            f"{adv_costs[1]:.0f} (1/1 runs), ppol 50 (1/1 runs), safer 3 (1/1 runs) | {verdict} |") in text
+    assert "| safer | 1 | 3000 | 3 | 300 |" in text
+    assert "| ppol | 1 | 3000 | 150 | 400 |" in text
+    assert "| car-circle: - | not run at this budget | - |" in text
+
+
+def test_figure2_a_run_that_never_reaches(tmp_path):
+    from safer_lit.plots import training_cost_frame
+
+    _run(tmp_path, "safer", "safer", progress=_curve([100, 200, 300], [1, 2, 3]))
+    _run(tmp_path, "adv-ppol", "adv-ppol", seed=0, progress=_curve([100, 100, 100], [5, 5, 5]))
+    _run(tmp_path, "adv-ppol", "adv-ppol", seed=1, progress=_curve([10, 10, 10], [1, 1, 1]))
+    runs = report.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)
+    assert sorted(runs) == [(TASK, "adv-ppol", 0), (TASK, "adv-ppol", 1), (TASK, "safer", 0)]
+    ok, evidence, data = report.figure2_claim(training_cost_frame(runs), TASK)
+    # level 0.8 x min(300, mean(100, 10)) = 44; ADV-PPOL's seed 1 never gets there
+    assert data["level"] == pytest.approx(44.0)
+    assert ok is True and evidence.endswith("adv-ppol 5 (1/2 runs), safer 1 (1/1 runs)")
+    _run(tmp_path, "safer", "safer", progress=_curve([100, 200, 300], [6, 7, 8]))
+    ok, _, _ = report.figure2_claim(training_cost_frame(
+        report.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)), TASK)
+    assert ok is False
+
+
+def test_sections_say_not_run_without_runs(tmp_path):
+    for name in ("ablations-table3", "ablations-table6", "ablations-table7", "training-cost-figure2"):
+        text = report.SECTIONS[name](tmp_path)
+        assert text.startswith("_Not run yet") and "not run at this budget" in text
+        assert "| reproduced |" not in text and "| not reproduced |" not in text
+
+
+def test_paper_form_failing_rule():
+    # the paper stars ADV-CVPO (Table 5) and without VM (Table 8) on Car-Circle; by the same
+    # rule ADV-EM-CVPO (19.06 < 29.72) fails too, unstarred in Table 6
+    t = report.paper_table2_form("car-circle")
+    assert sorted(t[t.failing].method.unique()) == ["adv-cvpo", "adv-em-cvpo", "safer-without-vm"]
+    t = report.paper_table2_form("ball-circle")
+    assert t[t.failing].method.unique().tolist() == ["adv-cvpo"]     # without VM: 22%, not starred
+
+
+def test_markers_in_paper_repro():
+    from safer_lit.paths import repo_root
+
+    text = (repo_root() / "paper_repro.md").read_text()
+    for name in ("ablations-table3", "ablations-table6", "ablations-table7", "training-cost-figure2"):
+        assert f"<!-- generated:{name} begin -->" in text and name in report.SECTIONS
+
+
+def test_collect_if_finished_plans_until_every_job_is_done(tmp_path, monkeypatch):
+    from safer_lit import sweep
+
+    monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("SAFER_LIT_RECORDED", "0")
+    jobs = sweep.grid("table3", "smoke")
+    lines = []
+    assert report.collect_if_finished(jobs, echo=lines.append) is None
+    assert lines[0] == f"0 of {len(jobs)} jobs finished" and "safer-without-kl" in lines[1]
