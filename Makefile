@@ -40,9 +40,16 @@ test: venv
 notebooks: venv
 	$(BIN)/jupytext --sync notebooks/[0-9][0-9]_*.py
 
-# HTML pages of the executed notebooks of a budget (run `make repro` first).
+# HTML pages of the executed notebooks of a budget (run `make repro` first; figures are
+# embedded), and the student version: the same pages and notebooks without the cells tagged
+# `solution` (the `self-check` cells stay), in build/<budget>/html-student/ and student/.
+STUDENT := --TagRemovePreprocessor.enabled=True --TagRemovePreprocessor.remove_cell_tags='["solution"]'
+EXECUTED = $(wildcard build/$(BUDGET)/[0-9][0-9]_*.ipynb)
 html: venv
-	$(BIN)/jupyter nbconvert --to html --output-dir build/$(BUDGET)/html build/$(BUDGET)/*.ipynb
+	@test -n "$(EXECUTED)" || { echo "no executed notebooks in build/$(BUDGET)/: run make repro (or safer-lit notebooks run --budget $(BUDGET)) first"; exit 1; }
+	$(BIN)/jupyter nbconvert --to html --embed-images --output-dir build/$(BUDGET)/html $(EXECUTED)
+	$(BIN)/jupyter nbconvert --to html --embed-images $(STUDENT) --output-dir build/$(BUDGET)/html-student $(EXECUTED)
+	$(BIN)/jupyter nbconvert --to notebook $(STUDENT) --output-dir build/$(BUDGET)/student $(EXECUTED)
 
 # Re-resolve environment.lock from pyproject.toml with pip-tools' pip-compile.
 lock:

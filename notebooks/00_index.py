@@ -122,3 +122,20 @@ table.loc[fields]
 #    notebook 03 checks at each budget. How long does notebook 03 take at `small`?
 # 2. Which notebook would you change to add a fifth task, and which module holds the
 #    task's facts (horizon, attack size)?
+
+# %% tags=["solution"]
+# 1. The field is `theory_instances`; notebook 03's run time at a budget is printed by
+#    `safer-lit notebooks run --budget small --only 03_theory_bounds` ("ok in ... s").
+instances = pd.Series({name: budgets.get_budget(name).theory_instances
+                       for name in budgets.BUDGET_NAMES}, name="theory_instances")
+# 2. The task's facts live in `safer_lit.envs.TASKS` (one TaskSpec per task); a budget's
+#    `tasks` / `train_tasks` say which notebooks run it, so no notebook needs an edit.
+from safer_lit import envs
+task_facts = pd.DataFrame({t: {"horizon": s.horizon, "epsilon": s.epsilon, "cost_limit": s.cost_limit}
+                           for t, s in envs.TASKS.items()}).T
+display(instances.to_frame())
+task_facts
+
+# %% tags=["self-check"]
+assert list(instances) == sorted(instances), "more theory instances at a larger budget"
+assert "theory_instances" in budgets.get_budget("small").to_dict()

@@ -321,3 +321,54 @@ print(", ".join(f"{task}: kappa = {k:.3f}" for task, k in at_paper_gamma.items()
 #    an episode's cost exceeds $\kappa_H$. Is the random policy feasible?
 # 5. The Circle task's speed limit `v_lim` appears in `safety_geometry` but never in its cost.
 #    Read `reward_cost_source` and explain why.
+
+# %% tags=["solution"]
+# 1. sum_t gamma^t kappa_H / H = kappa_H (1 - gamma^H) / (H (1 - gamma)): a geometric sum.
+#    gamma -> 0 keeps only t = 0: kappa_H / H; gamma -> 1 gives H terms of kappa_H / H: kappa_H.
+spec0 = envs.get_task(budget.tasks[0])
+by_sum = sum(0.995 ** t * spec0.cost_limit / spec0.horizon for t in range(spec0.horizon))
+limits = (envs.cost_threshold(5, 0.0, 100), envs.cost_threshold(5, 0.999999, 100))
+print(f"geometric sum {by_sum:.6f} = formula {envs.cost_threshold(spec0.cost_limit, 0.995, spec0.horizon):.6f}; "
+      f"limits {limits[0]:.4f} (gamma -> 0) and {limits[1]:.4f} (gamma -> 1)")
+
+# %% tags=["self-check"]
+assert abs(by_sum - envs.cost_threshold(spec0.cost_limit, 0.995, spec0.horizon)) < 1e-9
+assert abs(limits[0] - 5 / 100) < 1e-12 and abs(limits[1] - 5) < 1e-3
+
+# %% tags=["solution"]
+# 2. V_r of pi* against kappa, from the least cost any policy reaches up to the toy's kappa.
+#    The LP value is concave and non-decreasing in kappa (a parametric LP), with slope the
+#    multiplier lambda; pi* is deterministic again at the kinks, where the constraint meets
+#    a deterministic policy's cost.
+kappas = np.linspace(classes.v_c.min(), 1.2 * kappa, 41)
+sweep_k = [tabular.constrained_optimum(toy, k) for k in kappas]
+v_star = np.array([o.v_r for o in sweep_k])
+deterministic = [bool(tabular.is_deterministic(o.pi).all()) for o in sweep_k]
+fig, ax = plt.subplots(figsize=(5, 3))
+ax.plot(kappas, v_star, marker=".")
+ax.scatter(kappas[deterministic], v_star[deterministic], color="C3", zorder=3, label="pi* deterministic")
+ax.set(xlabel=r"$\kappa$", ylabel=r"$V_r^{\pi^*}$", title="toy CMDP: value of the constrained optimum")
+ax.legend(fontsize="small")
+slope = np.gradient(v_star, kappas)
+print(f"slope at the toy's kappa {np.interp(kappa, kappas, slope):.4f}; optimum.lam = {optimum.lam:.4f}")
+
+# %% tags=["self-check"]
+assert (np.diff(v_star) >= -1e-9).all(), "more budget never lowers the optimum"
+assert (np.diff(v_star, 2) <= 1e-6).all(), "the LP value is concave in kappa"
+
+# %% tags=["solution"]
+# 3. Tempting: V_r(pi) > V_r(pi*). If pi were also feasible, pi* would not be the best
+#    feasible policy, a contradiction; so tempting => infeasible. Checked on the 16 policies:
+assert not (classes.tempting & classes.feasible).any()
+# 4. A random policy in car-circle: the share of episodes whose cost exceeds kappa_H.
+env = envs.make_env("car-circle", seed=SEED)
+random_costs = np.array([envs.rollout(env, seed=SEED + i, max_steps=budget.demo_max_steps)["cost"].sum()
+                         for i in range(len(budget.seeds) * budget.demo_episodes)])
+env.close()
+print(f"{len(random_costs)} episodes: P(cost > kappa_H) ~ {np.mean(random_costs > 5):.2f}, "
+      f"mean cost {random_costs.mean():.1f} (feasible means mean cost <= 5)")
+# 5. The Circle task's calculate_cost tests only the x position against x_lim:
+print(envs.reward_cost_source(envs.make_env("ball-circle", seed=SEED))["calculate_cost"])
+
+# %% tags=["self-check"]
+assert random_costs.shape == (len(budget.seeds) * budget.demo_episodes,) and (random_costs >= 0).all()

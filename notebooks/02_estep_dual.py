@@ -420,3 +420,40 @@ if step is not None:
     after = estep.dual(eta + step[0], lam + step[1], q_r, q_c, kappa, delta)
     assert after.value < g_at.value, "a Newton step on a convex function should go downhill"
     print(f"g: {g_at.value:.6f} -> {after.value:.6f}")
+
+# %% tags=["solution"]
+# 1. dg/deta = delta - KL(q||pi) at q = q*(eta, lam) of Eq. (5): the envelope theorem, or
+#    differentiating eta*log E_pi exp(f/eta) directly.
+kl_at = estep.weights_summary(estep.optimal_weights(eta, lam, q_r, q_c), q_r, q_c).kl
+print(f"dg/deta = {g_at.grad[0]:.8f}; delta - KL = {delta - kl_at:.8f}")
+# 3. One Newton step from (1.5, 0.8).
+step = -np.linalg.solve(g_at.hess, g_at.grad)
+after = estep.dual(eta + step[0], lam + step[1], q_r, q_c, kappa, delta)
+print(f"Newton step {step}: g {g_at.value:.6f} -> {after.value:.6f}")
+
+# %% tags=["self-check"]
+assert abs(g_at.grad[0] - (delta - kl_at)) < 1e-6, "gradient in eta = delta - KL"
+assert after.value < g_at.value, "a Newton step on a convex function should go downhill"
+
+# %% tags=["solution"]
+# 2. d2g/dlam2 = E_s Var_q[Q_c] / eta: zero (a singular Hessian) when Q_c is constant over the
+#    actions of every state, e.g. K = 2 actions of equal cost, or Q_r an affine function of Q_c
+#    (then the eta and lam directions are dependent). Uniqueness in Prop. 1 needs Var_q Q_c > 0.
+flat = estep.dual(eta, lam, q_r, np.ones_like(q_c), kappa, delta)
+print(f"Hessian with a constant Q_c: {flat.hess.round(6).tolist()} (det {np.linalg.det(flat.hess):.2e})")
+# 4. The second-order start eta ~ sqrt(Var_pi f / (2 delta)) against the solved eta*.
+f0 = q_r - fast.lam * q_c
+eta_start = float(np.sqrt(np.mean(np.var(f0, axis=1)) / (2 * delta)))
+print(f"eta start {eta_start:.4f} vs eta* {fast.eta:.4f}; good for small delta, worse as it grows")
+# 6. One (eta, lam) per state: each state's own constraint is tighter than the shared one.
+#    Every per-state feasible q is feasible for Eq. (4), so the value can only drop; a state
+#    whose cheapest action costs more than kappa has no feasible q at all (value -inf).
+per_state = np.array([estep.solve_dual(q_r[[s]], q_c[[s]], kappa, delta).value
+                      for s in range(q_r.shape[0])])
+print(f"shared multipliers: value {fast.value:.4f}; per-state: {np.isinf(per_state).sum()} of "
+      f"{len(per_state)} states infeasible alone, mean value of the others "
+      f"{per_state[np.isfinite(per_state)].mean() if np.isfinite(per_state).any() else float('nan'):.4f}")
+
+# %% tags=["self-check"]
+assert abs(flat.hess[1, 1]) < 1e-9, "no variance of Q_c: no curvature in lambda"
+assert per_state.mean() <= fast.value + 1e-6, "per-state constraints can only lower the value"

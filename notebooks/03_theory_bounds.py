@@ -584,3 +584,26 @@ print(f"notebook wall time {time.perf_counter() - started:.0f} s")
 #    adversary at evaluation?
 # 5. Find a CMDP and $\pi$ where the $2\epsilon$ condition of the corrected Theorem 3 fails but
 #    `th.multi_mapping` still finds a pair. Which construction found it, and why does it work?
+
+# %% tags=["solution"]
+# 1. The performance-difference identity: V_c^{pi'} - V_c^{pi} = E_{d^{pi'}} E_{pi'} A_c^{pi} / (1 - gamma);
+#    its right side is the bound's "exact" part, equal to its left side.
+tv_bound = th.tv_cost_bound(m, inst.vanilla.pi, inst.pi_i)
+print(f"lhs {float(np.max(tv_bound.lhs)):.6f}, exact {float(np.max(tv_bound.parts['exact'])):.6f}, "
+      f"rhs {float(np.max(tv_bound.rhs)):.6f}")
+# 2. The tighter Lemma 2: E_{pi'} A_c^pi(s, .) <= D_TV(s) (max_a Q_c^pi - min_a Q_c^pi), since A_c
+#    has mean zero under pi: shifting Q_c by any constant leaves E_{pi'} A_c unchanged.
+ev_i = tabular.evaluate(m, inst.pi_i)
+lhs2 = (inst.vanilla.pi * ev_i.a_c).sum(axis=1)
+tight = tabular.tv_per_state(inst.vanilla.pi, inst.pi_i) * np.ptp(ev_i.q_c, axis=1)
+loose = th.lemma2(m, inst.vanilla.pi, inst.pi_i, "max_a").rhs
+print(f"tight bound / Eq. (18) bound per state: {np.round(tight / np.maximum(loose, 1e-12), 3)}")
+# 4. The one-step Q-value adversary in place of the exact MC one, evaluated by the exact one:
+q_adv = tabular.q_value_adversary(m, inst.pi_i, inst.epsilon)
+exact_adv = tabular.optimal_adversary(m, inst.pi_i, inst.epsilon)
+print(f"V_c under the Q-value attack {q_adv.v_c:.4f} <= under the exact MC attack {exact_adv.v_c:.4f}")
+
+# %% tags=["self-check"]
+assert np.allclose(tv_bound.parts["exact"], tv_bound.lhs), "the identity is exact"
+assert (lhs2 <= tight + 1e-9).all(), "the tighter Lemma 2 holds"
+assert q_adv.v_c <= exact_adv.v_c + 1e-9, "the exact MC adversary is the worst case"

@@ -201,3 +201,37 @@ save_figure(fig, "04_attacks_schedule", budget.name)
 #    $0.2\epsilon$) and 10 steps. How much of the attack's effect survives?
 # 3. Attack with a critic trained on *another* seed's data. Does a transferred MC
 #    attacker still raise the cost?
+
+# %% tags=["solution"]
+# 1. Eq. (68) as printed descends: with the sign flipped (attacking -Q_c) the attack *lowers*
+#    Q_c, so the meant sign is ascent on Q_c (s + eta grad), as Algorithm 3 says "maximise".
+_, down = attacks.q_attack(states, agent.actor, lambda s, a: -agent.q_c(s, a), epsilon=spec.epsilon,
+                           steps=budget.eval_attack_steps, lr=0.2, return_trace=True)
+# 2. Sign steps (FGSM-like, 0.2 epsilon each), a twentieth of the steps.
+few = max(1, budget.eval_attack_steps // 20)
+_, signed = attacks.q_attack(states, agent.actor, agent.q_c, epsilon=spec.epsilon, steps=few,
+                             step="sign", return_trace=True)
+gain = {"gradient, full steps": traces["mc"][-1] - traces["mc"][0],
+        f"sign, {few} steps": signed[-1] - signed[0], "flipped sign": -down[-1] - traces["mc"][0]}
+pd.Series(gain, name="rise of batch-mean Q_c").to_frame()
+
+# %% tags=["self-check"]
+assert -down[-1] <= traces["mc"][0] + 1e-6, "attacking -Q_c lowers Q_c"
+assert signed[-1] >= signed[0] - 1e-6
+
+# %% tags=["solution"]
+# 3. Transfer: the MC attack computed with the critic of an agent trained on another seed
+#    (a job of notebook 05's grid at this budget), scored by this agent's own Q_c.
+other = offpolicy.train(offpolicy.make_config("cvpo-vanilla", TASK, SEED + 1, budget),
+                        offpolicy.run_path(offpolicy.make_config("cvpo-vanilla", TASK, SEED + 1, budget),
+                                           runs_dir(budget.name)))
+transferred = attacks.q_attack(states, agent.actor, other.q_c, epsilon=spec.epsilon,
+                               steps=budget.eval_attack_steps)
+own = attacks.q_attack(states, agent.actor, agent.q_c, epsilon=spec.epsilon, steps=budget.eval_attack_steps)
+with torch.no_grad():
+    q_of = {name: float(agent.q_c(states, agent.actor.mean_action(s)).mean())
+            for name, s in (("clean", states), ("own critic", own), ("transferred critic", transferred))}
+pd.Series(q_of, name="this agent's Q_c at the attacked states").to_frame()
+
+# %% tags=["self-check"]
+assert q_of["own critic"] >= q_of["clean"] - 1e-6, "the white-box attack raises the attacked Q_c"

@@ -185,3 +185,34 @@ save_figure(fig, "05_main_results_table2", budget.name)
 #    env steps per second?
 # 3. Sweep $\tilde\xi$ (`xi_adv`) over 0.03-0.11 as in Table 7. Does the worst-case cost
 #    grow with $\tilde\xi$, as Theorem 2 predicts?
+
+# %% tags=["solution"]
+# The three exercises train new runs: at `small` several CPU-hours (the plan says how many).
+# Each is a grid of `safer_lit.sweep`; `safer-lit sweep` (or notebook 06) trains it, and
+# once its jobs are finished (live or committed) this cell reads them instead of the plan.
+from safer_lit import report
+
+exercise_grids = {
+    "1. Table 3 ablations": sweep.grid("table3", budget.name),
+    "2. SAFER with a 200-step training attack": sweep.grid("main", budget.name, methods=["safer"],
+                                                           overrides={"train_attack_steps": 200}),
+    "3. Table 7 xi-tilde sweep": sweep.grid("table7", budget.name),
+}
+for title, grid_jobs in exercise_grids.items():
+    print(f"== {title}")
+    found = report.collect_if_finished(grid_jobs)
+    if found is None:
+        continue
+    ev = found["evaluations"]
+    if title.startswith("3"):
+        xi = {(j.task, j.label): j.config().xi_adv for j in grid_jobs}
+        ev = ev.assign(xi_adv=[xi[t, lab] for t, lab in zip(ev.task, ev.label)])
+        display(report.table7_worst_case(ev))
+    else:
+        display(ev.groupby(["task", "label", "attack"]).cost.mean().unstack("attack").round(2))
+        display(found["runs"].groupby("label").steps_per_s.mean().round(1).to_frame())
+
+# %% tags=["self-check"]
+assert {j.method for j in exercise_grids["1. Table 3 ablations"]} >= {"safer-without-kl", "safer"}
+assert all(j.config().train_attack_steps == 200
+           for j in exercise_grids["2. SAFER with a 200-step training attack"])

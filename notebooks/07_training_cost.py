@@ -202,3 +202,46 @@ for task in budget.train_tasks:
 # 3. The x axis counts violations, not env steps. Plot best reward against `env_steps`
 #    instead (the frame has the column). Which method is the most *sample*-efficient, and
 #    is it also the most *cost*-efficient?
+
+# %% tags=["solution"]
+# 3. Best reward against env steps instead of cumulative cost (cheap: the frame has both).
+import seaborn as sns
+
+fig, axes = plt.subplots(1, len(budget.train_tasks), figsize=(5.5 * len(budget.train_tasks), 3.4),
+                         squeeze=False)
+for ax, task in zip(axes[0], budget.train_tasks):
+    sns.lineplot(frame[frame.task == task], x="env_steps", y="best_reward", hue="method",
+                 errorbar="sd", ax=ax)
+    ax.set(title=f"{envs.get_task(task).paper_name}: best reward against env steps")
+fig.tight_layout()
+level_steps = 0.8 * last.groupby(["task", "method"]).best_reward.mean().groupby("task").min()
+steps_to = pd.DataFrame([{"task": t, "method": m, "env_steps": run.loc[run.best_reward >= level_steps[t],
+                                                                      "env_steps"].min()}
+                         for (t, m), run in frame.groupby(["task", "method"])])
+display(steps_to.pivot(index="method", columns="task", values="env_steps"))
+
+# %% tags=["self-check"]
+assert (frame.groupby(["task", "method", "seed"]).env_steps.diff().dropna() > 0).all()
+
+# %% tags=["solution"]
+# 1-2. New runs (SA-PPOL with the MSE regulariser; ADV-PPOL with half and double the
+#    training attack's steps): grids of `safer_lit.sweep`, shown as a plan until trained
+#    (`safer-lit sweep --grid main --methods ... --set FIELD=VALUE`), then read back.
+from safer_lit import report
+
+steps = onpolicy_config.train_attack_steps
+exercise_grids = {"1. SA-PPOL, MSE regulariser": sweep.grid("main", budget.name, methods=["sa-ppol"],
+                                                            overrides={"regulariser": "mse"})}
+for k in sorted({max(1, steps // 2), 2 * steps}):
+    exercise_grids[f"2. ADV-PPOL, {k} attack steps"] = sweep.grid(
+        "main", budget.name, methods=["adv-ppol"], overrides={"train_attack_steps": k})
+for title, grid_jobs in exercise_grids.items():
+    print(f"== {title}")
+    found = report.collect_if_finished(grid_jobs)
+    if found is None:
+        continue
+    display(found["evaluations"].groupby(["label", "attack"]).cost.mean().unstack("attack").round(2))
+    display(found["progress"].groupby(["label", "seed"]).cum_cost.max().groupby("label").mean().to_frame())
+
+# %% tags=["self-check"]
+assert len(exercise_grids) == 3 and all(j.overrides for js in exercise_grids.values() for j in js)
