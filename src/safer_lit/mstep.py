@@ -62,6 +62,16 @@ Which KL each M-step uses, and why
   part is measured under the old covariance and the covariance part at the old mean, so
   widening cannot buy a smaller KL (measured: +0.002 and -0.02 on the same batch).
   ``adversarial_kl_form="full"`` is Eq. (8) literally.
+* **The adversarial multiplier** $\tilde\beta$ has no public setting. It takes the
+  mean-part multiplier's rate and cap (``lr_beta_tilde`` 32, ``beta_tilde_max`` 3.2,
+  the public code's 1.0 and 0.1 times K = 32), because the decoupled adversarial KL is
+  dominated by its mean part. Measured reason: with the full-KL multiplier's settings
+  (320, 32) the three SAFER runs at ``small`` sat at the cap from epoch 20 with the
+  adversarial KL at 0.5-0.8 (bound 0.05); the KL's pull of $\mu_\theta(\nu(s))$ to the
+  *old* mean was 20 times the two likelihoods' pull to the E-step's target (gradient
+  norms 32 x 1.7 vs 2.7, ``tools/mstep_term_probe.py`` at epoch 42), so the policy
+  stayed where it started: natural reward 0.2-2.6 at epoch 42, where CVPO-vanilla is
+  at 150-400 (archived as ``results/archive/runs/safer-beta-tilde-cap32-seed*-partial``).
 * The **adversarial MLE** is decoupled the same way by default
   (``adversarial_mle_form="decoupled"``):
   $\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s)) + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$.
@@ -151,16 +161,21 @@ class MStepConfig:
     """Rate of the mean-part multiplier (public code 1.0, times 32)."""
     lr_beta_cov: float = 3200.0
     """Rate of the covariance-part multiplier (public code 100, times 32)."""
-    lr_beta_tilde: float = 320.0
-    """$\\alpha_{\\tilde\\beta}$ of Eq. (65) (no public value; the same as ``lr_beta``)."""
+    lr_beta_tilde: float = 32.0
+    """$\\alpha_{\\tilde\\beta}$ of Eq. (65). No public value; the mean-part multiplier's
+    rate, because the decoupled adversarial KL is dominated by its mean part (module
+    docstring). The earlier default, 320 (``lr_beta``'s), froze learning (measured)."""
     beta_max: float = 32.0
     """Cap of $\\beta$ for the full vanilla KL (public discrete-action code: 1, times 32)."""
     beta_mean_max: float = 3.2
     """Cap of the mean-part multiplier (public code 0.1, times 32)."""
     beta_cov_max: float = 320.0
     """Cap of the covariance-part multiplier (public code 10, times 32)."""
-    beta_tilde_max: float = 32.0
-    """Cap of $\\tilde\\beta$ (no public value; the same as ``beta_max``)."""
+    beta_tilde_max: float = 3.2
+    """Cap of $\\tilde\\beta$. No public value; the mean-part multiplier's cap, as for
+    ``lr_beta_tilde``. With the earlier cap 32 the constraint's pull towards the old
+    policy outweighed both likelihood terms 20 to 1 and SAFER stopped learning (module
+    docstring)."""
     vanilla_step: bool = True
     """Include the vanilla M-step, Eq. (7) (its MLE and its KL constraint); ``False`` is "without VM"."""
     adversarial_mle: bool = False
