@@ -176,3 +176,13 @@ def test_table2_section_from_run_files(tmp_path):
     assert "| adv-cvpo ★ | natural |" in text
     assert "| safer | mc | 2 | 4 | 420.0 ± 0.0 | **3.0 ± 1.2** | 625.9 ± 26.3 | 0.5 ± 1.4 |" in text
     assert "Not run yet" in report.table2_section("car-circle", tmp_path)
+
+
+def test_runs_with_overrides_stay_out_of_the_main_rows(tmp_path):
+    for folder, cost in (("safer", 1.0), ("safer+xi_adv=0.03", 50.0)):
+        d = tmp_path / "small" / "runs" / "ball-circle" / folder / "seed0" / "eval"
+        d.mkdir(parents=True)
+        _episodes("safer", "natural", [100.0], [cost]).to_csv(d / "natural_eps0.05_n1_k200_srun.csv",
+                                                            index=False)
+    df = report.load_evaluations("small", "ball-circle", tmp_path)
+    assert df.cost.tolist() == [1.0]

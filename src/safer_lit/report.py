@@ -196,7 +196,9 @@ def load_evaluations(budget: str, task: str, results_root: Path | None = None) -
     eps = get_task(task).epsilon
     root = Path(results_root) if results_root is not None else repo_root() / "results"
     files = sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv"))
-    frames = [pd.read_csv(f) for f in files if f.name.split("_")[0] in ("natural", "mc", "mr")]
+    # runs with overrides (``safer+xi_adv=0.03``, Table 7) are not their method's main rows
+    frames = [pd.read_csv(f) for f in files if f.name.split("_")[0] in ("natural", "mc", "mr")
+              and "+" not in f.parts[-4]]
     if not frames:
         return pd.DataFrame(columns=list(COLUMNS))
     return pd.concat(frames, ignore_index=True)
