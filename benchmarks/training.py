@@ -1,15 +1,20 @@
-"""End-to-end training throughput on Ball-Circle: safer-lit's CVPO-vanilla and SAFER vs FSRL's CVPO.
+"""End-to-end training throughput on Ball-Circle: safer-lit's CVPO-vanilla, SAFER and PPOL vs FSRL's CVPO.
 
-    .venv/bin/python benchmarks/training.py                 # 4 rounds of 3000 env steps each
+    .venv/bin/python benchmarks/training.py                        # 3 rounds of 3000 env steps each
     .venv/bin/python benchmarks/training.py --steps 2000 --rounds 2
+    .venv/bin/python benchmarks/training.py --baseline 92fd402     # also that commit's code: before/after
+    .venv/bin/python benchmarks/training.py --baseline 92fd402,HEAD~1 --only cvpo-vanilla,safer
 
 Everything runs in this one benchmark run, on one thread, at the settings at which
 REFERENCE.md measured the peer: K = 32 particles, minibatch 256, 0.2 updates per env
 step, (128, 128) networks, 1000 env steps per epoch. The peer is FSRL's
-``CVPOAgent.learn()`` (``benchmarks/peer_fsrl.py``), run as a subprocess of
-``.venv-peer`` (``make peer-venv``) when that venv exists. The contestants take turns,
-round after round, so that machine noise hits all alike; the table reports each
-one's median over rounds and the ratios against the peer's median.
+``CVPOAgent.learn()`` (``benchmarks/peer_fsrl.py``), run from ``.venv-peer``
+(``make peer-venv``) when that venv exists. Every contestant runs in a fresh
+subprocess (``--one NAME``) and they take turns, round after round, so that machine
+noise hits all alike; the table reports each one's median over rounds and the ratios
+against the peer's median. ``--baseline REV[,REV...]`` adds safer-lit's learners as
+of each git revision ``REV`` (its ``src/`` exported to a temporary directory), so
+that an optimisation's before/after comes from one run.
 
 What is timed:
 
@@ -20,21 +25,20 @@ What is timed:
   (SAFER: its 10-step MC attack on every minibatch, the ``small`` budget's
   ``train_attack_steps``), logging and the per-epoch checkpoint. The first update
   comes after 1000 env steps, as in the peer (its warm-up is one collect of 1000).
+* ``ppol``: ``agents.train`` of PPO-Lagrangian at the ``small`` budget (10 envs in
+  lockstep, 10,000 env steps per epoch, 80 actor and critic iterations, its Q critics'
+  TD steps), one epoch of 10,000 steps whatever ``--steps`` is. It is on-policy, so
+  not matched to the peer; it is here for issue 8's table.
 * ``fsrl-cvpo``: the peer's ``learn()`` wall time (it writes no checkpoint).
 """
 
 from __future__ import annotations
 
-import os
-
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-os.environ.setdefault("SAFER_LIT_QUIET", "1")
+import _common  # noqa: F401  (threads, quiet progress bars)
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
+import os  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -42,21 +46,18 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from safer_lit import envs, offpolicy  # noqa: E402
-from safer_lit.budgets import get_budget  # noqa: E402
-from safer_lit.runs import single_threaded  # noqa: E402
-
 ROOT = Path(__file__).resolve().parents[1]
 PEER_PYTHON = ROOT / ".venv-peer" / "bin" / "python"
-TASK = "ball-circle"
-MATCHED = dict(particles=32, batch_size=256, updates_per_step=0.2, hidden_sizes=(128, 128),
-               update_after=1000, torch_threads=1)
+TASK = _common.TASK
+MATCHED = _common.MATCHED
+OURS = ("cvpo-vanilla", "safer", "ppol")
 
 
 def env_only(steps: int, seed: int = 0) -> float:
+    import numpy as np
+
+    from safer_lit import envs
+
     env = envs.make_env(TASK, seed=seed)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
@@ -72,53 +73,106 @@ def env_only(steps: int, seed: int = 0) -> float:
 
 
 def ours(method: str, steps: int, seed: int = 0) -> float:
+    from safer_lit import agents, envs, offpolicy
+    from safer_lit.budgets import get_budget
+
     budget = get_budget("small")
-    spec = envs.get_task(TASK)
-    epochs = max(2, steps // (spec.horizon * 5))
-    config = offpolicy.make_config(method, TASK, seed, budget, epochs=epochs, **MATCHED)
+    if method == "ppol":
+        module = agents
+        config = agents.make_config(method, TASK, seed, budget,
+                                    epochs=max(1, steps // budget.onpolicy_steps_per_epoch))
+    else:
+        module = offpolicy
+        epochs = max(2, steps // (envs.get_task(TASK).horizon * 5))
+        config = offpolicy.make_config(method, TASK, seed, budget, epochs=epochs, **MATCHED)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        agent = offpolicy.train(config, Path(tmp) / "run")
+        agent = module.train(config, Path(tmp) / "run")
         seconds = time.perf_counter() - start
     return agent.summary["env_steps"] / seconds
 
 
-def peer(steps: int, seed: int = 0) -> float | None:
-    if not PEER_PYTHON.exists():
-        return None
-    env = {**os.environ, "WANDB_MODE": "disabled"}
-    out = subprocess.run([str(PEER_PYTHON), str(ROOT / "benchmarks" / "peer_fsrl.py"),
-                          "--steps", str(steps), "--seed", str(seed)],
-                         capture_output=True, text=True, env=env, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])["env_steps_per_s"]
+def one(name: str, steps: int, seed: int) -> float:
+    """The rate of one contestant in this process (the ``--one`` mode)."""
+    from safer_lit.runs import single_threaded
+
+    import torch
+
+    torch.set_num_threads(1)
+    with single_threaded():
+        return env_only(steps, seed) if name == "env-only" else ours(name, steps, seed)
+
+
+def run_subprocess(name: str, steps: int, seed: int, src: Path | None = None) -> float | None:
+    env = {**os.environ}
+    if name == "peer":
+        if not PEER_PYTHON.exists():
+            return None
+        cmd = [str(PEER_PYTHON), str(ROOT / "benchmarks" / "peer_fsrl.py"), "--steps", str(steps),
+               "--seed", str(seed)]
+        env["WANDB_MODE"] = "disabled"
+    else:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--steps", str(steps),
+               "--seed", str(seed)]
+        if src is not None:
+            env["PYTHONPATH"] = str(src)
+            cmd += ["--expect-src", str(src)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if out.returncode != 0:
+        raise RuntimeError(f"{name} failed:\n{out.stderr[-3000:]}")
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["env_steps_per_s"])
+
+
+def export_src(rev: str, into: Path) -> Path:
+    """``git archive`` of revision ``rev``'s ``src/`` into ``into``; returns the importable dir."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "src"], capture_output=True,
+                             check=True).stdout
+    into.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into / "src"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000, help="env steps per contestant per round")
-    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--baseline", metavar="REV[,REV...]",
+                        help="also time safer-lit at these git revisions")
+    parser.add_argument("--only", help="comma-separated subset of cvpo-vanilla,safer,ppol")
+    parser.add_argument("--one", help=argparse.SUPPRESS)
+    parser.add_argument("--expect-src", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    contestants = {"env only (random actions)": lambda: env_only(args.steps),
-                   "cvpo-vanilla": lambda: ours("cvpo-vanilla", args.steps),
-                   "safer": lambda: ours("safer", args.steps),
-                   "fsrl-cvpo (peer)": lambda: peer(args.steps)}
-    rates: dict[str, list[float]] = {name: [] for name in contestants}
+    if args.one:
+        if args.expect_src:
+            import safer_lit
+
+            assert Path(safer_lit.__file__).resolve().is_relative_to(Path(args.expect_src).resolve()), \
+                f"{safer_lit.__file__} is not under {args.expect_src}"
+        print(json.dumps({"name": args.one, "env_steps_per_s": one(args.one, args.steps, args.seed)}))
+        return
     t0 = time.perf_counter()
-    with single_threaded():
+    mine = tuple(args.only.split(",")) if args.only else OURS
+    with tempfile.TemporaryDirectory() as tmp:
+        revs = args.baseline.split(",") if args.baseline else []
+        srcs = {rev: export_src(rev, Path(tmp) / f"rev{i}") for i, rev in enumerate(revs)}
+        contestants: dict[str, tuple[str, Path | None]] = {"env only (random actions)": ("env-only", None)}
+        for m in mine:
+            contestants[m] = (m, None)
+            for rev, src in srcs.items():
+                contestants[f"{m} @{rev}"] = (m, src)
+        contestants["fsrl-cvpo (peer)"] = ("peer", None)
+        rates: dict[str, list[float]] = {name: [] for name in contestants}
         for r in range(args.rounds):
-            for name, run in contestants.items():
-                rate = run()
+            for name, (what, src) in contestants.items():
+                rate = run_subprocess(what, args.steps, args.seed, src)
                 if rate is not None:
                     rates[name].append(rate)
                 print(f"round {r + 1}/{args.rounds} {name}: "
                       f"{'n/a' if rate is None else f'{rate:.1f} env steps/s'}",
                       file=sys.stderr, flush=True)
-    print(f"# {datetime.date.today()} | {platform.processor() or platform.machine()} | "
-          f"nproc {os.cpu_count()} | 1 thread | torch {torch.__version__} | "
-          f"{args.rounds} rounds x {args.steps} env steps | "
-          f"load average before the end {os.getloadavg()[0]:.2f} | "
-          f"{time.perf_counter() - t0:.0f} s in all\n")
+    print(_common.machine_line(f"{args.rounds} rounds x {args.steps} env steps "
+                               f"(ppol: one 10,000-step epoch)", t0) + "\n")
     base = statistics.median(rates["fsrl-cvpo (peer)"]) if rates["fsrl-cvpo (peer)"] else None
     print("| contestant | median env steps/s | min | max | / peer |")
     print("|---|---:|---:|---:|---:|")
@@ -129,13 +183,23 @@ def main() -> None:
         med = statistics.median(xs)
         ratio = f"{med / base:.2f}x" if base else "n/a"
         print(f"| {name} | {med:.1f} | {min(xs):.1f} | {max(xs):.1f} | {ratio} |")
+    print()
+    for rev in (args.baseline.split(",") if args.baseline else []):
+        for m in mine:
+            now, then = statistics.median(rates[m]), statistics.median(rates[f"{m} @{rev}"])
+            print(f"{m}: now / @{rev} = {now / then:.2f}x")
     if base:
-        print()
         for name, need_5, need_8 in (("cvpo-vanilla", 2.0, 3.0), ("safer", 0.5, 1.0)):
+            if name not in rates:
+                continue
             ratio = statistics.median(rates[name]) / base
             print(f"{name} / peer = {ratio:.2f}x: issue 5 target {need_5}x "
                   f"{'PASS' if ratio >= need_5 else 'FAIL'}; issue 8 target {need_8}x "
                   f"{'PASS' if ratio >= need_8 else 'FAIL'}")
+    if rates["env only (random actions)"] and "cvpo-vanilla" in rates:
+        limit = statistics.median(rates["env only (random actions)"])
+        print(f"cvpo-vanilla / env only = {statistics.median(rates['cvpo-vanilla']) / limit:.3f} "
+              f"(the limit at 0.2 updates per env step)")
 
 
 if __name__ == "__main__":

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 from torch.distributions import MultivariateNormal, kl_divergence
+from torch.nn import functional as F
 
-from safer_lit.networks import (CholeskyGaussian, GaussianActor, QEnsemble, critic_loss, kl_cov,
+from safer_lit.networks import (CholeskyGaussian, GaussianActor, QEnsemble, adam, critic_loss, kl_cov,
                                 kl_full, kl_mean, make_target, polyak_update, td_target)
 
 torch.set_num_threads(1)
@@ -251,3 +252,73 @@ def test_make_target_is_an_independent_frozen_copy():
     torch.testing.assert_close(target.mean_action(obs), actor.mean_action(obs))
     assert all(p.requires_grad for p in actor.parameters())
     assert not math.isnan(float(target.distribution(obs).entropy().sum()))
+
+
+# -- fast paths: the same bits as the plain code (issue 8) -----------------------
+
+def _member_out_of_place(critic, j, obs, act, particles):
+    """QEnsemble._member as it was before its sums and ReLUs ran in place."""
+    base = j * critic.n_layers
+    W1, b1 = critic.weights[base], critic.biases[base]
+    W_s, W_a = W1[:, : critic.obs_dim], W1[:, critic.obs_dim:]
+    if particles:
+        N = obs.shape[0]
+        h = F.linear(act, W_a).view(N, -1, W1.shape[0]) + F.linear(obs, W_s, b1).unsqueeze(1)
+        h = h.view(act.shape[0], -1)
+    else:
+        h = F.linear(obs, W_s, b1) + F.linear(act, W_a)
+    for layer in range(1, critic.n_layers):
+        h = F.linear(torch.relu(h), critic.weights[base + layer], critic.biases[base + layer])
+    return h.squeeze(-1)
+
+
+@pytest.mark.parametrize("particles", [False, True])
+def test_in_place_ensemble_gives_the_out_of_place_values_and_gradients_bitwise(particles):
+    torch.manual_seed(0)
+    critic = QEnsemble(6, 2, hidden_sizes=(32, 32), n_members=2)
+    obs = torch.randn(16, 6, requires_grad=True)
+    act = torch.randn(16, 8, 2) if particles else torch.randn(16, 2)
+    act.requires_grad_(True)
+    act_flat = act.reshape(-1, 2)
+    fast = critic.members(obs, act)
+    ref = torch.stack([_member_out_of_place(critic, j, obs, act_flat, particles)
+                       for j in range(2)]).view(2, *act.shape[:-1])
+    assert torch.equal(fast, ref)
+    params = [obs, act, *critic.parameters()]
+    g_fast = torch.autograd.grad(fast.square().sum(), params)
+    g_ref = torch.autograd.grad(ref.square().sum(), params)
+    assert all(torch.equal(a, b) for a, b in zip(g_fast, g_ref))
+
+
+def test_sample_one_is_the_batched_sample_bitwise():
+    torch.manual_seed(0)
+    actor = GaussianActor(8, 2, (32, 32))
+    with torch.no_grad():
+        actor.chol_head.weight.normal_(0.0, 0.3)      # a state-dependent full covariance
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    for _ in range(20):
+        s = torch.randn(1, 8)
+        fast = actor.sample_one(s, g1)
+        with torch.no_grad():
+            ref = actor.distribution(s).sample(1, g2)[0, 0]
+        assert fast.shape == (2,) and torch.equal(fast, ref)
+    assert torch.equal(g1.get_state(), g2.get_state())
+
+
+@pytest.mark.parametrize("make", [lambda: GaussianActor(8, 2, (32, 32)),
+                                  lambda: QEnsemble(8, 2, (32, 32), n_members=2)])
+def test_foreach_adam_takes_the_default_adams_steps_bitwise(make):
+    torch.manual_seed(0)
+    a = make()
+    b = make_target(a)
+    for p in b.parameters():
+        p.requires_grad_(True)
+    opt_a, opt_b = torch.optim.Adam(a.parameters(), lr=0.002), adam(b.parameters(), 0.002)
+    g = torch.Generator().manual_seed(1)
+    for it in range(25):
+        for p, q in zip(a.parameters(), b.parameters()):
+            grad = torch.randn(p.shape, generator=g) * 10.0 ** (it % 5 - 2)
+            p.grad, q.grad = grad.clone(), grad.clone()
+        opt_a.step()
+        opt_b.step()
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))

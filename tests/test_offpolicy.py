@@ -1,6 +1,7 @@
 """safer_lit.offpolicy: configs by data, real tiny training, determinism, resume, idempotence."""
 
 import dataclasses
+import math
 import json
 
 import pandas as pd
@@ -131,3 +132,31 @@ def test_actor_optimizer_variants_and_clipped_actions(tmp_path):
     blob = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=True)["state"]
     # the buffer stores the executed (clipped) action
     assert float(blob["replay"]["act"].abs().max()) <= 1.0
+
+
+def test_update_is_its_phases_in_order():
+    """benchmarks/update.py times the phases one by one; together they are one update."""
+    import copy
+
+    learner = offpolicy.OffPolicyLearner(tiny("safer"))
+    learner.collect(0.0)
+    twin = copy.deepcopy(learner)
+    eps = learner.config.epsilon
+    out = learner.update(eps)
+    b = twin.sample_batch(eps)
+    twin.critic_step(b)
+    particles, executed, sol, _ = twin.e_step(b["obs"])
+    nu = twin.attack(b["obs"], eps)
+    assert nu is not None and not torch.equal(nu, b["obs"])
+    twin.m_step(b["obs"], particles, executed, sol, nu)
+    for name in ("actor", "q_r", "q_c", "q_r_target", "q_c_target"):
+        for p, q in zip(getattr(learner, name).parameters(), getattr(twin, name).parameters()):
+            assert torch.equal(p, q), name
+    assert math.isfinite(out["mstep_kl"])
+
+
+def test_keep_heap_is_idempotent():
+    from safer_lit.training import keep_heap
+
+    first = keep_heap()
+    assert isinstance(first, bool) and keep_heap() is first

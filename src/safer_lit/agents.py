@@ -89,7 +89,7 @@ import torch
 from safer_lit import presets, training
 from safer_lit.attacks import epsilon_schedule, mad_attack, mc_attack
 from safer_lit.envs import get_task, make_env, TASK_NAMES
-from safer_lit.networks import QEnsemble, make_target, polyak_update
+from safer_lit.networks import QEnsemble, adam, make_target, polyak_update
 from safer_lit.offpolicy import episode_seed
 from safer_lit.ppo import (DiagonalGaussianActor, PIDLagrangian, PPOConfig, REGULARISERS,
                            RolloutBuffer, ValueCritic, act_and_values, make_optimizers, ppo_update)
@@ -315,8 +315,8 @@ class OnPolicyLearner:
         self.q_r = QEnsemble(spec.obs_dim, spec.act_dim, c.q_hidden_sizes, n_members=2)
         self.q_c = QEnsemble(spec.obs_dim, spec.act_dim, c.q_hidden_sizes, n_members=1)
         self.q_r_target, self.q_c_target = make_target(self.q_r), make_target(self.q_c)
-        self.opt_q_r = torch.optim.Adam(self.q_r.parameters(), lr=c.q_lr)
-        self.opt_q_c = torch.optim.Adam(self.q_c.parameters(), lr=c.q_lr)
+        self.opt_q_r = adam(self.q_r.parameters(), c.q_lr)
+        self.opt_q_c = adam(self.q_c.parameters(), c.q_lr)
         self.replay = ReplayBuffer(spec.obs_dim, spec.act_dim, c.q_buffer_size, seed=c.seed)
         self.epoch = self.env_steps = self.episodes = self.q_updates = 0
         self.cum_cost = 0.0

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 __all__ = ["CholeskyGaussian", "GaussianActor", "QEnsemble", "kl_full", "kl_mean", "kl_cov",
-           "td_target", "critic_loss", "polyak_update", "make_target"]
+           "td_target", "critic_loss", "polyak_update", "make_target", "adam"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -282,6 +282,20 @@ class GaussianActor(nn.Module):
         a = a.cpu().numpy()
         return a[0] if single else a
 
+    def sample_one(self, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """One action from $\\pi_\\theta(\\cdot|s)$ for one state ``obs`` ``(1, d_s)``, shape ``(d_a,)``.
+
+        The rollout loop's call: the same operations and generator draws as
+        ``distribution(obs).sample(1, generator)[0, 0]``, hence the same bits
+        (``tests/test_networks.py``), without the autograd bookkeeping
+        (``inference_mode``) and the batch checks, which dominate at one state.
+        """
+        with torch.inference_mode():
+            mean, L = self._heads(obs)
+            noise = torch.randn(1, 1, self.act_dim, generator=generator, dtype=mean.dtype,
+                                device=mean.device)
+            return (mean.unsqueeze(1) + noise @ L.transpose(-1, -2))[0, 0]
+
     @staticmethod
     def log_prob(dist: CholeskyGaussian, actions: Tensor) -> Tensor:
         """``dist.log_prob(actions)``: ``(B, d_a)`` -> ``(B,)`` or ``(B, K, d_a)`` -> ``(B, K)``."""
@@ -347,15 +361,19 @@ class QEnsemble(nn.Module):
         base = j * self.n_layers
         W1, b1 = self.weights[base], self.biases[base]
         W_s, W_a = W1[:, : self.obs_dim], W1[:, self.obs_dim:]
+        # The sums and ReLUs run in place on the fresh output of the preceding F.linear
+        # (whose backward does not need its output): the same values with two fewer
+        # (N K, H) temporaries per layer, which matters for the E-step's N x K particles.
         if particles:                                   # obs (N, d_s), act (N*K, d_a)
             N = obs.shape[0]
             hs = F.linear(obs, W_s, b1)                                        # (N, H)
-            h = F.linear(act, W_a).view(N, -1, W1.shape[0]) + hs.unsqueeze(1)  # (N, K, H)
-            h = h.view(act.shape[0], -1)
+            h = F.linear(act, W_a)
+            h.view(N, -1, W1.shape[0]).add_(hs.unsqueeze(1))                   # (N, K, H)
         else:                                           # obs (M, d_s), act (M, d_a)
-            h = F.linear(obs, W_s, b1) + F.linear(act, W_a)
+            h = F.linear(obs, W_s, b1)
+            h.add_(F.linear(act, W_a))
         for layer in range(1, self.n_layers):
-            h = F.linear(torch.relu(h), self.weights[base + layer], self.biases[base + layer])
+            h = F.linear(h.relu_(), self.weights[base + layer], self.biases[base + layer])
         return h.squeeze(-1)
 
     def members(self, obs: Tensor, act: Tensor) -> Tensor:
@@ -435,6 +453,16 @@ def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             torch._foreach_copy_(tgt, src)
         elif tau > 0.0:
             torch._foreach_lerp_(tgt, src, float(tau))
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """``torch.optim.Adam(params, lr)`` with the multi-tensor (``foreach``) step.
+
+    On CPU torch defaults to a Python loop over the tensors; the ``foreach`` step
+    does the same arithmetic per element, so the updates are bitwise the same
+    (``tests/test_networks.py``), with fewer dispatches per step.
+    """
+    return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 def make_target(module: nn.Module) -> nn.Module:

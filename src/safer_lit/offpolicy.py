@@ -98,7 +98,7 @@ from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
 from safer_lit.mstep import ADVERSARIAL_KL, ADVERSARIAL_MLE, MStep, MStepConfig
 from safer_lit import training
-from safer_lit.networks import GaussianActor, QEnsemble, make_target, polyak_update
+from safer_lit.networks import GaussianActor, QEnsemble, adam, make_target, polyak_update
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_step
@@ -337,9 +337,9 @@ class OffPolicyLearner:
         self.q_r = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=2)
         self.q_c = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=1)
         self.q_r_target, self.q_c_target = make_target(self.q_r), make_target(self.q_c)
-        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
-        self.opt_q_r = torch.optim.Adam(self.q_r.parameters(), lr=c.critic_lr)
-        self.opt_q_c = torch.optim.Adam(self.q_c.parameters(), lr=c.critic_lr)
+        self.opt_actor = adam(self.actor.parameters(), c.actor_lr)
+        self.opt_q_r = adam(self.q_r.parameters(), c.critic_lr)
+        self.opt_q_c = adam(self.q_c.parameters(), c.critic_lr)
         self.mstep = MStep(c.mstep_config())
         self.buffer = ReplayBuffer(spec.obs_dim, spec.act_dim, c.buffer_size, seed=c.seed)
         self.kappa = c.kappa
@@ -368,8 +368,7 @@ class OffPolicyLearner:
                     s = random_attack(s, epsilon=eps, generator=self.gen)
                 elif c.collect_noise == "mc":
                     s = self._mc(s, eps)
-                with torch.no_grad():
-                    a = self.actor.distribution(s).sample(1, self.gen)[0, 0].clamp(-1.0, 1.0)
+                a = self.actor.sample_one(s, self.gen).clamp(-1.0, 1.0)
                 action = a.numpy().astype(np.float64)
                 obs_next, r, terminated, truncated, info = self.env.step(action)
                 cost = float(info.get("cost", 0.0))
@@ -388,22 +387,29 @@ class OffPolicyLearner:
         return rewards, costs
 
     # -- one update (Algorithm 2, lines 4-22) ------------------------------------------
-    def update(self, eps: float) -> dict[str, float]:
+    # The phases run in this order in :meth:`update` (the order of the actor generator's
+    # draws); ``benchmarks/update.py`` times them one by one.
+    def sample_batch(self, eps: float) -> dict[str, torch.Tensor]:
+        """Line 4: N transitions as tensors; ADV-EM-CVPO attacks their states here (Fig. 3c)."""
+        b = {k: torch.from_numpy(v) for k, v in self.buffer.sample(self.config.batch_size).items()}
+        if self.config.replay_attack == "mc":
+            b["obs"] = self._mc(b["obs"], eps)
+        return b
+
+    def critic_step(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One Adam step on each critic, Eqs. (58)-(60), with one a' ~ pi(.|s') per state."""
         c = self.config
-        b = self.buffer.sample(c.batch_size)
-        obs = torch.from_numpy(b["obs"])
-        act, obs_next = torch.from_numpy(b["act"]), torch.from_numpy(b["obs_next"])
-        rew, cost, done = (torch.from_numpy(b[k]) for k in ("reward", "cost", "done"))
-        if c.replay_attack == "mc":                      # ADV-EM-CVPO, Fig. 3c
-            obs = self._mc(obs, eps)
-        # critics, Eqs. (58)-(60)
         with torch.no_grad():
-            a_next = self.actor.distribution(obs_next).sample(1, self.gen)[:, 0].clamp(-1.0, 1.0)
-        out = {f"loss_{name}": td_step(getattr(self, name), getattr(self, f"{name}_target"),
-                                       getattr(self, f"opt_{name}"), obs, act, signal, done,
-                                       obs_next, a_next, c.gamma)
-               for name, signal in (("q_r", rew), ("q_c", cost))}
-        # E-step, Eqs. (4)-(6), on the target critics; pi_theta_i <- pi_theta (line 22)
+            a_next = self.actor.distribution(b["obs_next"]).sample(1, self.gen)[:, 0].clamp(-1.0, 1.0)
+        return {f"loss_{name}": td_step(getattr(self, name), getattr(self, f"{name}_target"),
+                                        getattr(self, f"opt_{name}"), b["obs"], b["act"], b[key],
+                                        b["done"], b["obs_next"], a_next, c.gamma)
+                for name, key in (("q_r", "reward"), ("q_c", "cost"))}
+
+    def e_step(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Any, dict[str, float]]:
+        """Eqs. (4)-(6) on the target critics, after pi_theta_i <- pi_theta (line 22):
+        ``(particles, executed particles, solution, diagnostics)``."""
+        c = self.config
         self.actor_old.load_state_dict(self.actor.state_dict())
         particles = self.actor_old.sample(obs, c.particles, self.gen)        # (N, K, d_a)
         executed = particles.clamp(-1.0, 1.0)                                # what the env does
@@ -414,20 +420,38 @@ class OffPolicyLearner:
         feasible = sol.status != "infeasible"
         self.warm = (sol.eta, sol.lam) if (feasible and sol.eta > 0 and math.isfinite(sol.lam)) \
             else None
-        out.update(q_r=float(q_r.mean()), q_c=float(q_c.mean()),
-                   eta=sol.eta if feasible else math.nan, lam=sol.lam if feasible else math.nan,
-                   estep_infeasible=0.0 if feasible else 1.0, estep_cost=sol.cost)
-        # M-step, Eq. (7) or Eqs. (8), (62)-(66)
-        nu = self._mc(obs, eps) if self.mstep.config.robust else None
+        stats = dict(q_r=float(q_r.mean()), q_c=float(q_c.mean()),
+                     eta=sol.eta if feasible else math.nan, lam=sol.lam if feasible else math.nan,
+                     estep_infeasible=0.0 if feasible else 1.0, estep_cost=sol.cost)
+        return particles, executed, sol, stats
+
+    def attack(self, obs: torch.Tensor, eps: float) -> torch.Tensor | None:
+        """nu_MC(s_n) for the robust M-step (line 17), once per update; ``None`` otherwise."""
+        return self._mc(obs, eps) if self.mstep.config.robust else None
+
+    def m_step(self, obs: torch.Tensor, particles: torch.Tensor, executed: torch.Tensor, sol,
+               nu: torch.Tensor | None) -> dict[str, float]:
+        """Eq. (7) or Eqs. (8), (62)-(66), then Polyak averaging of the target critics, Eq. (61)."""
+        c = self.config
         if c.actor_optimizer == "per_update":
-            self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+            self.opt_actor = adam(self.actor.parameters(), c.actor_lr)
         fit = executed if c.mle_on_executed else particles
         m = self.mstep.update(self.actor, self.actor_old, self.opt_actor, obs, fit,
                               sol.q, perturbed_states=nu)
-        out.update(mstep_kl=m["kl"], mstep_kl_adv=m["kl_adv"], beta_mean=m["beta_mean"],
-                   beta_cov=m["beta_cov"], beta_tilde=m["beta_tilde"])
         polyak_update(self.q_r_target, self.q_r, c.tau)
         polyak_update(self.q_c_target, self.q_c, c.tau)
+        return dict(mstep_kl=m["kl"], mstep_kl_adv=m["kl_adv"], beta_mean=m["beta_mean"],
+                    beta_cov=m["beta_cov"], beta_tilde=m["beta_tilde"])
+
+    def update(self, eps: float) -> dict[str, float]:
+        """One update: :meth:`sample_batch`, :meth:`critic_step`, :meth:`e_step`,
+        :meth:`attack`, :meth:`m_step` (Algorithm 2, lines 4-22)."""
+        b = self.sample_batch(eps)
+        out = self.critic_step(b)
+        particles, executed, sol, stats = self.e_step(b["obs"])
+        out.update(stats)
+        nu = self.attack(b["obs"], eps)
+        out.update(self.m_step(b["obs"], particles, executed, sol, nu))
         self.updates += 1
         return out
 

@@ -18,6 +18,12 @@ object with the small :class:`Learner` interface, and :func:`read_run` is the
 shared half of every ``load_agent``. :class:`Agent` is what both learners return,
 the input of :mod:`safer_lit.evaluate` and of the attackers.
 
+Large temporaries: :func:`keep_heap` asks glibc's allocator to keep freed memory
+instead of returning it to the OS after every update. The E-step's (N K, H)
+activations are ~4 MB each; by default each of them was a fresh ``mmap`` whose
+pages fault in on first touch, which made the critics' particle evaluation twice
+as slow as its arithmetic (``BENCHMARKS.md``, "Update phases"). It changes no number.
+
 Two small helpers serve both learners' Q critics: :func:`td_step` (one Adam step
 on the TD error of Eqs. 58-60) and :func:`replay_state` (a replay buffer's state
 as tensors, for ``weights_only`` checkpoints).
@@ -25,6 +31,8 @@ as tensors, for ``weights_only`` checkpoints).
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +47,7 @@ from safer_lit.networks import QEnsemble, critic_loss, td_target
 from safer_lit.runs import RunDir, single_threaded
 
 __all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent", "td_step",
-           "replay_state"]
+           "replay_state", "keep_heap"]
 
 
 @dataclass
@@ -127,9 +135,38 @@ def train(config: Any, run_dir: str | Path, make_learner: Callable[[Any], Learne
         torch.set_num_threads(threads)
 
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3      # glibc's mallopt parameters (malloc.h)
+_HEAP_KEPT: list[bool] = []
+
+
+def keep_heap(mmap_threshold: int = 64 << 20, trim_threshold: int = 256 << 20) -> bool:
+    """Serve allocations below ``mmap_threshold`` bytes from the heap and keep up to
+    ``trim_threshold`` bytes of freed heap, process-wide (glibc ``mallopt``; a no-op elsewhere).
+
+    Training allocates and frees the same few-MB tensors hundreds of times per epoch;
+    with glibc's defaults most become fresh ``mmap`` regions that page-fault on first
+    touch. Results are unchanged (only where memory comes from). Returns whether the
+    allocator accepted the settings; called once per process by :func:`train`.
+    """
+    if _HEAP_KEPT:
+        return _HEAP_KEPT[0]
+    ok = False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = getattr(libc, "mallopt", None)
+        if mallopt is not None:
+            ok = bool(mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))) \
+                and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
+    except OSError:
+        ok = False
+    _HEAP_KEPT.append(ok)
+    return ok
+
+
 def _train(config, run, make_learner, stop_after, on_epoch, progress_desc):
     from safer_lit.progress import progress
 
+    keep_heap()
     learner = make_learner(config)
     try:
         loaded = run.load_checkpoint()

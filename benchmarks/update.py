@@ -1,0 +1,139 @@
+"""One off-policy update split into its phases: CVPO-vanilla and SAFER on Ball-Circle.
+
+    .venv/bin/python benchmarks/update.py                # 60 timed updates per method
+    .venv/bin/python benchmarks/update.py --updates 20
+
+Both learners are built at the peer's matched settings (``_common.MATCHED``: K = 32,
+N = 256, (128, 128) networks, one thread; otherwise the ``small`` budget, so SAFER's
+training attack takes ``train_attack_steps`` = 10 MC steps), filled with 2000 env
+steps and warmed by 20 updates. Then ``OffPolicyLearner.update`` is run phase by
+phase, each phase timed on its own, the two methods alternating update by update
+so that machine noise hits both alike. Phases (``safer_lit.offpolicy``):
+
+* ``sample``: the minibatch from the replay buffer, as tensors;
+* ``critic``: one TD step of Q_r and Q_c (Eqs. 58-60), with a' ~ pi(.|s');
+* ``e-step``: pi_theta_i <- pi_theta, K particles per state, the target critics at
+  the N x K particles, ``solve_dual`` and q* (Eqs. 4-6);
+* ``attack``: nu_MC(s) for the robust M-step (SAFER only), at the final eps;
+* ``m-step``: M = 6 iterations of Eq. (7) or Eq. (8), and Polyak averaging (Eq. 61).
+
+Also, per method, the two per-epoch costs outside the updates: the checkpoint
+(``state_dict`` + ``torch.save``) with the replay buffer filled to the ``small``
+budget's capacity, and one epoch's collection (``collect``, 5 episodes).
+"""
+
+from __future__ import annotations
+
+import _common  # noqa: F401  (threads, quiet progress bars)
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from safer_lit import training  # noqa: E402
+from safer_lit.runs import RunDir, single_threaded  # noqa: E402
+
+PHASES = ("sample", "critic", "e-step", "attack", "m-step")
+
+
+def timed_update(learner, eps: float, times: dict[str, list[float]]) -> None:
+    """``learner.update(eps)``, its phases timed one by one (the same calls, in the same order)."""
+    clock = time.perf_counter
+    t = clock()
+    b = learner.sample_batch(eps)
+    t1 = clock()
+    learner.critic_step(b)
+    t2 = clock()
+    particles, executed, sol, _ = learner.e_step(b["obs"])
+    t3 = clock()
+    nu = learner.attack(b["obs"], eps)
+    t4 = clock()
+    learner.m_step(b["obs"], particles, executed, sol, nu)
+    t5 = clock()
+    learner.updates += 1
+    for name, dt in zip(PHASES, (t1 - t, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+        times[name].append(dt)
+    times["total"].append(t5 - t)
+
+
+def fill_to_capacity(learner) -> None:
+    """Top the replay buffer up to its capacity with copies of its own rows (checkpoint size)."""
+    buf = learner.buffer
+    rows = buf.contents()
+    while len(buf) < buf.capacity:
+        n = min(len(rows["obs"]), buf.capacity - len(buf))
+        buf.add(rows["obs"][:n], rows["act"][:n], rows["reward"][:n], rows["cost"][:n],
+                rows["obs_next"][:n], rows["done"][:n])
+
+
+def checkpoint_seconds(learner, repeats: int = 5) -> list[float]:
+    with tempfile.TemporaryDirectory() as tmp:
+        run = RunDir(Path(tmp) / "run", {"benchmark": "checkpoint"})
+        out = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            run.save_checkpoint(learner.state_dict(), 1)
+            out.append(time.perf_counter() - t)
+        size = (Path(tmp) / "run" / RunDir.CHECKPOINT).stat().st_size
+    return out, size
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--updates", type=int, default=60, help="timed updates per method")
+    parser.add_argument("--malloc-default", action="store_true",
+                        help="skip training.keep_heap (glibc's default allocator settings)")
+    args = parser.parse_args()
+    t0 = time.perf_counter()
+    heap = "glibc defaults" if args.malloc_default else f"keep_heap {training.keep_heap()}"
+    methods = ("cvpo-vanilla", "safer")
+    with single_threaded():
+        learners = {m: _common.warm_learner(m) for m in methods}
+        times = {m: {k: [] for k in (*PHASES, "total")} for m in methods}
+        for _ in range(args.updates):
+            for m in methods:
+                learner = learners[m]
+                timed_update(learner, learner.config.epsilon, times[m])
+        collect_s = {m: [] for m in methods}
+        for _ in range(3):
+            for m in methods:
+                t = time.perf_counter()
+                learners[m].collect(0.0)
+                collect_s[m].append(time.perf_counter() - t)
+        ckpt = {}
+        for m in methods:
+            fill_to_capacity(learners[m])
+            ckpt[m] = checkpoint_seconds(learners[m])
+    print(_common.machine_line(f"{args.updates} timed updates per method, K=32, N=256, (128, 128), {heap}",
+                               t0))
+    print()
+    print("| phase | " + " | ".join(f"{m} median ms" for m in methods) + " | "
+          + " | ".join(f"{m} share" for m in methods) + " |")
+    print("|---|" + "---:|" * (2 * len(methods)))
+    totals = {m: sum(statistics.median(times[m][k]) for k in PHASES) for m in methods}
+    for k in (*PHASES, "total"):
+        cells = [_common.median_ms(times[m][k]) for m in methods]
+        shares = [f"{100 * statistics.median(times[m][k]) / totals[m]:.0f}%" if k != "total"
+                  else "" for m in methods]
+        print(f"| {k} | " + " | ".join(cells) + " | " + " | ".join(shares) + " |")
+    print()
+    print("Per epoch (1000 env steps; at 0.2 updates per step, 200 updates):")
+    print()
+    print("| method | 200 updates s | collect s (5 episodes) | checkpoint s (full replay) | "
+          "checkpoint MB | checkpoint / epoch |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for m in methods:
+        upd = 200 * statistics.median(times[m]["total"])
+        col = statistics.median(collect_s[m])
+        ck, size = ckpt[m]
+        ck = statistics.median(ck)
+        print(f"| {m} | {upd:.2f} | {col:.2f} | {ck:.3f} | {size / 2**20:.1f} | "
+              f"{100 * ck / (upd + col + ck):.1f}% |")
+    ratio = statistics.median(times["safer"]["total"]) / statistics.median(times["cvpo-vanilla"]["total"])
+    print(f"\nsafer update / cvpo-vanilla update = {ratio:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
