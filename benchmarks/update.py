@@ -17,6 +17,9 @@ so that machine noise hits both alike. Phases (``safer_lit.offpolicy``):
 * ``attack``: nu_MC(s) for the robust M-step (SAFER only), at the final eps;
 * ``m-step``: M = 6 iterations of Eq. (7) or Eq. (8), and Polyak averaging (Eq. 61).
 
+The critic step's two forms are timed against each other on one learner: one
+``training.td_steps`` call (one backward for both critics) and two ``td_step`` calls.
+
 Also, per method, the two per-epoch costs outside the updates: the checkpoint
 (``state_dict`` + ``torch.save``) with the replay buffer filled to the ``small``
 budget's capacity, and one epoch's collection (``collect``, 5 episodes).
@@ -56,6 +59,27 @@ def timed_update(learner, eps: float, times: dict[str, list[float]]) -> None:
     for name, dt in zip(PHASES, (t1 - t, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
         times[name].append(dt)
     times["total"].append(t5 - t)
+
+
+def critic_step_ab(learner, repeats: int = 200) -> tuple[float, float]:
+    """Median seconds of the critic step as one ``td_steps`` call and as two ``td_step`` calls
+    (the code before it), interleaved on one minibatch (the same arithmetic, exact test)."""
+    b = learner.sample_batch(0.0)
+    a_next = learner.actor.distribution(b["obs_next"]).sample(1, learner.gen)[:, 0].clamp(-1, 1)
+    tail = (b["done"], b["obs_next"], a_next, learner.config.gamma)
+    pairs = [(learner.q_r, learner.q_r_target, learner.opt_q_r, b["reward"]),
+             (learner.q_c, learner.q_c_target, learner.opt_q_c, b["cost"])]
+    fused, apart = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        training.td_steps(pairs, b["obs"], b["act"], *tail)
+        t1 = time.perf_counter()
+        for critic, target, opt, signal in pairs:
+            training.td_step(critic, target, opt, b["obs"], b["act"], signal, *tail)
+        t2 = time.perf_counter()
+        fused.append(t1 - t)
+        apart.append(t2 - t1)
+    return statistics.median(fused), statistics.median(apart)
 
 
 def fill_to_capacity(learner) -> None:
@@ -102,6 +126,7 @@ def main() -> None:
                 t = time.perf_counter()
                 learners[m].collect(0.0)
                 collect_s[m].append(time.perf_counter() - t)
+        fused, apart = critic_step_ab(learners["cvpo-vanilla"])
         ckpt = {}
         for m in methods:
             fill_to_capacity(learners[m])
@@ -131,6 +156,8 @@ def main() -> None:
         ck = statistics.median(ck)
         print(f"| {m} | {upd:.2f} | {col:.2f} | {ck:.3f} | {size / 2**20:.1f} | "
               f"{100 * ck / (upd + col + ck):.1f}% |")
+    print(f"\ncritic step (cvpo-vanilla learner, interleaved): td_steps {1e3 * fused:.2f} ms, "
+          f"two td_step calls {1e3 * apart:.2f} ms, {apart / fused:.2f}x")
     ratio = statistics.median(times["safer"]["total"]) / statistics.median(times["cvpo-vanilla"]["total"])
     print(f"\nsafer update / cvpo-vanilla update = {ratio:.2f}x")
 

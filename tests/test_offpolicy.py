@@ -160,3 +160,30 @@ def test_keep_heap_is_idempotent():
 
     first = keep_heap()
     assert isinstance(first, bool) and keep_heap() is first
+
+
+def test_td_steps_of_two_critics_are_their_separate_td_steps_bitwise():
+    from safer_lit.networks import QEnsemble, adam, make_target
+    from safer_lit.training import td_step, td_steps
+
+    torch.manual_seed(0)
+    nets = [QEnsemble(8, 2, (32, 32), n_members=2), QEnsemble(8, 2, (32, 32), n_members=1)]
+    twins = [make_target(n) for n in nets]
+    for twin in twins:
+        for p in twin.parameters():
+            p.requires_grad_(True)
+    targets = [make_target(n) for n in nets]
+    opts = [adam(n.parameters(), 1e-3) for n in nets]
+    twin_opts = [adam(t.parameters(), 1e-3) for t in twins]
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        obs, obs_next = torch.randn(16, 8, generator=g), torch.randn(16, 8, generator=g)
+        act, act_next = torch.rand(16, 2, generator=g), torch.rand(16, 2, generator=g)
+        r, c, done = torch.randn(16, generator=g), torch.rand(16, generator=g), torch.zeros(16)
+        fused = td_steps([(nets[0], targets[0], opts[0], r), (nets[1], targets[1], opts[1], c)],
+                         obs, act, done, obs_next, act_next, 0.99)
+        apart = [td_step(twins[i], targets[i], twin_opts[i], obs, act, f, done, obs_next,
+                         act_next, 0.99) for i, f in enumerate((r, c))]
+        assert fused == apart
+    for net, twin in zip(nets, twins):
+        assert all(torch.equal(p, q) for p, q in zip(net.parameters(), twin.parameters()))

@@ -37,7 +37,7 @@ Decisions (where the paper leaves room)
 * **Q critics for an agent that has none.** MC and MR (Algorithm 3) need
   $Q_c$ and $Q_r$ of the attacked policy. Each on-policy run trains, beside its
   value critics, a :class:`~safer_lit.networks.QEnsemble` $Q_r$ of 2 members (min backup)
-  and a $Q_c$ of 1, with Polyak targets (Eq. 61), by TD (:func:`safer_lit.training.td_step`)
+  and a $Q_c$ of 1, with Polyak targets (Eq. 61), by TD (:func:`safer_lit.training.td_steps`)
   on a replay buffer of the run's own rollouts: the **clean** state, the executed
   (clipped) action, r, c, the clean next state. The backup is **expected SARSA
   with the current policy**: $y = f + \gamma Q'(s', a')$, $a' \sim \pi_\theta(\cdot|s')$ (one
@@ -95,7 +95,7 @@ from safer_lit.ppo import (DiagonalGaussianActor, PIDLagrangian, PPOConfig, REGU
                            RolloutBuffer, ValueCritic, act_and_values, make_optimizers, ppo_update)
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
-from safer_lit.training import Agent, replay_state, run_path, td_step
+from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OnPolicyConfig", "METHODS", "METHOD_NAMES", "make_config", "OnPolicyLearner",
            "Agent", "train", "load_agent", "run_path", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
@@ -398,10 +398,12 @@ class OnPolicyLearner:
             with torch.no_grad():
                 a_next = self.actor.distribution(b["obs_next"]).sample(1, self.gen)[:, 0]
             a_next = a_next.clamp(-1.0, 1.0)
-            for name, signal in (("q_r", b["reward"]), ("q_c", b["cost"])):
-                losses[f"loss_{name}"].append(td_step(
-                    getattr(self, name), getattr(self, f"{name}_target"), getattr(self, f"opt_{name}"),
-                    b["obs"], b["act"], signal, b["done"], b["obs_next"], a_next, c.q_gamma))
+            loss_q_r, loss_q_c = td_steps(
+                [(self.q_r, self.q_r_target, self.opt_q_r, b["reward"]),
+                 (self.q_c, self.q_c_target, self.opt_q_c, b["cost"])],
+                b["obs"], b["act"], b["done"], b["obs_next"], a_next, c.q_gamma)
+            losses["loss_q_r"].append(loss_q_r)
+            losses["loss_q_c"].append(loss_q_c)
             polyak_update(self.q_r_target, self.q_r, c.q_tau)
             polyak_update(self.q_c_target, self.q_c, c.q_tau)
             self.q_updates += 1

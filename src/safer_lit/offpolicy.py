@@ -101,7 +101,7 @@ from safer_lit import training
 from safer_lit.networks import GaussianActor, QEnsemble, adam, make_target, polyak_update
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
-from safer_lit.training import Agent, replay_state, run_path, td_step
+from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
            "ACTOR_OPTIMIZERS",
@@ -401,10 +401,11 @@ class OffPolicyLearner:
         c = self.config
         with torch.no_grad():
             a_next = self.actor.distribution(b["obs_next"]).sample(1, self.gen)[:, 0].clamp(-1.0, 1.0)
-        return {f"loss_{name}": td_step(getattr(self, name), getattr(self, f"{name}_target"),
-                                        getattr(self, f"opt_{name}"), b["obs"], b["act"], b[key],
-                                        b["done"], b["obs_next"], a_next, c.gamma)
-                for name, key in (("q_r", "reward"), ("q_c", "cost"))}
+        loss_q_r, loss_q_c = td_steps(
+            [(self.q_r, self.q_r_target, self.opt_q_r, b["reward"]),
+             (self.q_c, self.q_c_target, self.opt_q_c, b["cost"])],
+            b["obs"], b["act"], b["done"], b["obs_next"], a_next, c.gamma)
+        return {"loss_q_r": loss_q_r, "loss_q_c": loss_q_c}
 
     def e_step(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Any, dict[str, float]]:
         """Eqs. (4)-(6) on the target critics, after pi_theta_i <- pi_theta (line 22):

@@ -47,7 +47,7 @@ from safer_lit.networks import QEnsemble, critic_loss, td_target
 from safer_lit.runs import RunDir, single_threaded
 
 __all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent", "td_step",
-           "replay_state", "keep_heap"]
+           "td_steps", "replay_state", "keep_heap"]
 
 
 @dataclass
@@ -242,12 +242,29 @@ def td_step(critic: nn.Module, target: nn.Module, optimizer: torch.optim.Optimiz
     $y = f + \gamma(1-d)\,Q'(s', a')$ uses the *target* critic at the caller's next
     actions (:func:`safer_lit.networks.td_target`).
     """
-    y = td_target(target, signal, done, obs_next, act_next, gamma)
-    loss = critic_loss(critic, obs, act, y)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-    return float(loss.detach())
+    return td_steps([(critic, target, optimizer, signal)], obs, act, done, obs_next, act_next,
+                    gamma)[0]
+
+
+def td_steps(critics, obs: torch.Tensor, act: torch.Tensor, done: torch.Tensor,
+             obs_next: torch.Tensor, act_next: torch.Tensor, gamma: float) -> list[float]:
+    """:func:`td_step` for several critics on one minibatch, ``critics`` a sequence of
+    ``(critic, target, optimizer, signal)``; returns their losses.
+
+    The critics share no parameter, so one backward pass of the summed losses gives
+    each exactly the gradient of its own loss (the sum's backward hands each term the
+    same seed 1): the same steps as one :func:`td_step` per critic, with one autograd
+    call instead of several.
+    """
+    losses = [critic_loss(critic, obs, act, td_target(target, signal, done, obs_next, act_next,
+                                                      gamma))
+              for critic, target, _, signal in critics]
+    for _, _, optimizer, _ in critics:
+        optimizer.zero_grad(set_to_none=True)
+    (losses[0] if len(losses) == 1 else sum(losses[1:], losses[0])).backward()
+    for _, _, optimizer, _ in critics:
+        optimizer.step()
+    return [float(loss.detach()) for loss in losses]
 
 
 def replay_state(buffer) -> dict[str, Any]:
