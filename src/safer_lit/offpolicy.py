@@ -174,6 +174,11 @@ class OffPolicyConfig:
     adversarial_mle_form: str = "decoupled"
     """Form of the adversarial MLE of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_MLE``; the
     literal ``"full"`` form made SAFER's std explode, see ``safer_lit.mstep``)."""
+    adversarial_stop_gradient: bool = True
+    """The xi-tilde KL against ``sg[pi_theta(.|s)]`` instead of ``pi_theta_i(.|s)``, the
+    variant Appendix B.1 recommends "to pursue training stability" (``MStepConfig.stop_gradient``).
+    Measured: against pi_theta_i the constraint anchors pi_theta(.|nu(s)) to the *old*
+    policy, and SAFER did not learn at ``small`` (archived runs ``safer-beta-tilde-cap*``)."""
     adversarial_kl_form: str = "decoupled"
     """Form of the xi-tilde KL of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_KL``; the literal
     ``"full"`` KL can be lowered by widening the policy, see ``safer_lit.mstep``)."""
@@ -236,6 +241,9 @@ class OffPolicyConfig:
                               ("adversarial_kl_form", ADVERSARIAL_KL)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
+        for name in ("adversarial_stop_gradient", "mle_on_executed"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be a bool; got {getattr(self, name)!r}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
 
     @property
@@ -253,7 +261,8 @@ class OffPolicyConfig:
         if self.mstep == "vanilla":     # no adversarial term: adversarial_*_form unused
             return MStepConfig.cvpo(**common)
         return MStepConfig.ablation(self.mstep, adversarial_mle_form=self.adversarial_mle_form,
-                                    adversarial_kl_form=self.adversarial_kl_form, **common)
+                                    adversarial_kl_form=self.adversarial_kl_form,
+                                    stop_gradient=self.adversarial_stop_gradient, **common)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
