@@ -29,6 +29,10 @@ What is timed:
   lockstep, 10,000 env steps per epoch, 80 actor and critic iterations, its Q critics'
   TD steps), one epoch of 10,000 steps whatever ``--steps`` is. It is on-policy, so
   not matched to the peer; it is here for issue 8's table.
+* ``cvpo-vanilla-m1``: CVPO-vanilla with 1 M-step iteration instead of Table 4's 6,
+  the peer's default (``fast-safe-rl`` 0.1.0: ``mstep_iter_num=1``; its E-step is one
+  Adam step on (eta, lambda), ours an exact Newton solve). Not our method's setting: it
+  shows what the matched settings leave unmatched.
 * ``fsrl-cvpo``: the peer's ``learn()`` wall time (it writes no checkpoint).
 """
 
@@ -50,7 +54,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PEER_PYTHON = ROOT / ".venv-peer" / "bin" / "python"
 TASK = _common.TASK
 MATCHED = _common.MATCHED
-OURS = ("cvpo-vanilla", "safer", "ppol")
+OURS = ("cvpo-vanilla", "safer", "ppol", "cvpo-vanilla-m1")
+PEER_WORK = dict(mstep_iterations=1)
+"""What ``cvpo-vanilla-m1`` changes: the peer's M-step iterations (FSRL's ``mstep_iter_num``
+default is 1; Table 4's M, our default, is 6)."""
 
 
 def env_only(steps: int, seed: int = 0) -> float:
@@ -84,7 +91,9 @@ def ours(method: str, steps: int, seed: int = 0) -> float:
     else:
         module = offpolicy
         epochs = max(2, steps // (envs.get_task(TASK).horizon * 5))
-        config = offpolicy.make_config(method, TASK, seed, budget, epochs=epochs, **MATCHED)
+        extra = PEER_WORK if method == "cvpo-vanilla-m1" else {}
+        config = offpolicy.make_config(method.removesuffix("-m1"), TASK, seed, budget,
+                                       epochs=epochs, **MATCHED, **extra)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         agent = module.train(config, Path(tmp) / "run")
@@ -139,7 +148,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--baseline", metavar="REV[,REV...]",
                         help="also time safer-lit at these git revisions")
-    parser.add_argument("--only", help="comma-separated subset of cvpo-vanilla,safer,ppol")
+    parser.add_argument("--only", help="comma-separated subset of " + ",".join(OURS))
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--expect-src", help=argparse.SUPPRESS)
     args = parser.parse_args()
