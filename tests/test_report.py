@@ -83,7 +83,7 @@ def test_offpolicy_section_rules_on_known_numbers(tmp_path):
     assert "{'cvpo-vanilla': 1, 'safer': 1}" in text
     assert "| CVPO-vanilla natural reward >= 311 (half the paper's 622) and cost <= 5 | met |" in text
     assert "| CVPO-vanilla MC cost >= 3x its natural cost and >= 10 | met |" in text
-    assert "| SAFER MC and MR cost below CVPO-vanilla's | NOT met |" in text
+    assert "| SAFER MC and MR cost below CVPO-vanilla's, SAFER not failing (10% rule) | NOT met |" in text
     assert "| SAFER natural reward >= 70% of CVPO-vanilla's | met | 70% |" in text
 
 
@@ -186,3 +186,16 @@ def test_runs_with_overrides_stay_out_of_the_main_rows(tmp_path):
                                                             index=False)
     df = report.load_evaluations("small", "ball-circle", tmp_path)
     assert df.cost.tolist() == [1.0]
+
+
+def test_a_failing_safer_does_not_meet_the_attacked_cost_target(tmp_path):
+    rows = [_episodes("cvpo-vanilla", a, [500], [c]) for a, c in (("natural", 0), ("mc", 40), ("mr", 30))]
+    rows += [_episodes("safer", a, [10], [0]) for a in ("natural", "mc", "mr")]   # 10 < 10% of 500
+    for df in rows:
+        m, a = df.method.iloc[0], df.attack.iloc[0]
+        d = tmp_path / "small" / "runs" / "ball-circle" / m / "seed0" / "eval"
+        d.mkdir(parents=True, exist_ok=True)
+        df.to_csv(d / f"{a}_eps0.05_n1_k200_srun.csv", index=False)
+    text = report.offpolicy_ball_circle_section(tmp_path)
+    assert "| SAFER MC and MR cost below CVPO-vanilla's, SAFER not failing (10% rule) | NOT met |" in text
+    assert "SAFER is failing" in text

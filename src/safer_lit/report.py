@@ -158,8 +158,12 @@ def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str 
                        cv_mc >= max(3 * cv_c, 10), f"{cv_mc:.2f} vs natural {cv_c:.2f}"))
     if cv_r is not None and sa_r is not None:
         checks.append(("SAFER natural cost <= 5", sa_c <= 5, f"{sa_c:.2f}"))
-        checks.append(("SAFER MC and MR cost below CVPO-vanilla's", sa_mc < cv_mc and sa_mr < cv_mr,
-                       f"MC {sa_mc:.2f} vs {cv_mc:.2f}; MR {sa_mr:.2f} vs {cv_mr:.2f}"))
+        # a failing agent (the 10% rule) is trivially "safe": its low cost does not count
+        sa_failing = _failing(t[t.method == "safer"].failing.iloc[0])
+        checks.append(("SAFER MC and MR cost below CVPO-vanilla's, SAFER not failing (10% rule)",
+                       sa_mc < cv_mc and sa_mr < cv_mr and not sa_failing,
+                       f"MC {sa_mc:.2f} vs {cv_mc:.2f}; MR {sa_mr:.2f} vs {cv_mr:.2f}"
+                       + ("; SAFER is failing" if sa_failing else "")))
         checks.append(("SAFER natural reward >= 70% of CVPO-vanilla's", sa_r >= 0.7 * cv_r,
                        f"{sa_r / cv_r:.0%}"))
     seeds = {meth: int(t[t.method == meth].seeds.max()) for meth in ("cvpo-vanilla", "safer")
