@@ -41,7 +41,7 @@ SEED = 0
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, evaluate, offpolicy, plots, presets, sweep
+from safer_lit import envs, evaluate, offpolicy, plots, presets, report, sweep
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -128,10 +128,9 @@ ours.unstack("attack")
 
 # %%
 for task in budget.train_tasks:
-    mine = ours.loc[task].reset_index()
-    compare = evaluate.paper_reference(task).merge(mine, on=["method", "attack"], how="inner")
     print(envs.get_task(task).paper_name)
-    display(compare.set_index(["method", "attack"]))
+    table = report.table2(results[results.task == task])   # Table 2's rules: ★ and the average
+    display(report.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
 
 # %% [markdown]
 # The issue's targets on Ball-Circle. They are measured, not asserted: a budget smaller

@@ -6,7 +6,9 @@ Loads the run's last checkpoint, draws one minibatch from its replay buffer, run
 E-step and the run's training-time MC attack on it, and prints, for every term of the
 robust M-step (Eqs. 7, 8, 62), how one descent step on that term alone changes the
 policy's mean log std at s and at nu(s): ``-<grad term, grad mean log std>`` per unit
-learning rate (positive = the step widens the policy). This is the measurement behind
+learning rate (positive = the step widens the policy), and each term's gradient norm.
+The terms are the M-step's own (``MStep._adversarial_mle`` / ``_adversarial_kl`` in each
+form). This is the measurement behind
 the default ``adversarial_mle_form`` / ``adversarial_kl_form`` in ``safer_lit.mstep``.
 """
 
@@ -19,7 +21,7 @@ import torch
 from safer_lit import offpolicy
 from safer_lit.attacks import mc_attack
 from safer_lit.estep import solve_dual
-from safer_lit.mstep import weighted_log_likelihood
+from safer_lit.mstep import MStep, MStepConfig, weighted_log_likelihood
 from safer_lit.networks import CholeskyGaussian, kl_cov, kl_full, kl_mean
 
 
@@ -57,15 +59,19 @@ def main(run_dir: Path) -> None:
     def new(x):
         return actor.distribution(x)
 
-    def decoupled_mle(x):
-        return -(weighted_log_likelihood(CholeskyGaussian(new(x).mean, old.scale_tril), particles, w)
-                 + weighted_log_likelihood(CholeskyGaussian(old.mean, new(x).scale_tril), particles, w))
+    forms = {f: MStep(MStepConfig.safer(adversarial_mle_form=f, adversarial_kl_form=f))
+             for f in ("full", "decoupled")}
+
+    def vanilla_mle():          # the decoupled vanilla likelihood of Eq. 7, as MStep.update
+        return -(weighted_log_likelihood(CholeskyGaussian(new(obs).mean, old.scale_tril), particles, w)
+                 + weighted_log_likelihood(CholeskyGaussian(old.mean, new(obs).scale_tril), particles, w))
 
     terms = {
-        "vanilla MLE (decoupled), Eq. 7": lambda: decoupled_mle(obs),
-        "adversarial MLE, full": lambda: -weighted_log_likelihood(new(nu), particles, w),
-        "adversarial MLE, decoupled": lambda: decoupled_mle(nu),
-        "adversarial KL, full": lambda: kl_full(old, new(nu)).mean(),
+        "vanilla MLE (decoupled), Eq. 7": vanilla_mle,
+        "adversarial MLE, full": lambda: -forms["full"]._adversarial_mle(old, new(nu), particles, w),
+        "adversarial MLE, decoupled": lambda: -forms["decoupled"]._adversarial_mle(old, new(nu),
+                                                                                   particles, w),
+        "adversarial KL, full": lambda: forms["full"]._adversarial_kl(old, new(nu)),
         "adversarial KL, mean part": lambda: kl_mean(old, new(nu)).mean(),
         "adversarial KL, covariance part": lambda: kl_cov(old, new(nu)).mean(),
     }
@@ -74,10 +80,10 @@ def main(run_dir: Path) -> None:
         print(f"{run_dir}: epoch {learner.epoch}, eps {cfg.epsilon}, std(s) {log_std(obs).exp():.3f}, "
               f"full adversarial KL {kl_full(old, new(nu)).mean():.4f}")
     print("multipliers", {k: round(float(v), 3) for k, v in learner.mstep.state_dict().items()})
-    print("| term | d mean log std at s | at nu(s) |\n|---|---:|---:|")
+    print("| term | gradient norm | d mean log std at s | at nu(s) |\n|---|---:|---:|---:|")
     for name, fn in terms.items():
         g = flat_grad(fn)
-        print(f"| {name} | {-float(g @ g_s):+.4f} | {-float(g @ g_nu):+.4f} |")
+        print(f"| {name} | {float(g.norm()):.3f} | {-float(g @ g_s):+.4f} | {-float(g @ g_nu):+.4f} |")
     learner.close()
 
 

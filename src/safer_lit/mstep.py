@@ -57,8 +57,8 @@ Which KL each M-step uses, and why
   $\tfrac12[\mathrm{tr}(\Sigma_\theta^{-1}\Sigma_i) + \Delta\mu^\top\Sigma_\theta^{-1}\Delta\mu - d
   + \ln|\Sigma_\theta|/|\Sigma_i|]$ falls when $\Sigma_\theta(\nu(s))$ grows while the
   means differ, so a descent step on $\tilde\beta\,D_{KL}$ *widened* the policy (mean log
-  std +0.58 per unit step, against -0.39 from the vanilla MLE), and the policy's std rose
-  from 0.3 to 0.8 (median over replay states) in 30 epochs. In the decoupled sum the mean
+  std +0.58 per unit step, against -0.39 from the vanilla MLE), and by epoch 41 the
+  policy's std had a median of 0.87 over replay states (``tools/policy_std.py``; CVPO-vanilla 0.08). In the decoupled sum the mean
   part is measured under the old covariance and the covariance part at the old mean, so
   widening cannot buy a smaller KL (measured: +0.002 and -0.02 on the same batch).
   ``adversarial_kl_form="full"`` is Eq. (8) literally.
@@ -68,16 +68,17 @@ Which KL each M-step uses, and why
   dominated by its mean part. Measured reason: with the full-KL multiplier's settings
   (320, 32) the three SAFER runs at ``small`` sat at the cap from epoch 20 with the
   adversarial KL at 0.5-0.8 (bound 0.05); the KL's pull of $\mu_\theta(\nu(s))$ to the
-  *old* mean was 20 times the two likelihoods' pull to the E-step's target (gradient
-  norms 32 x 1.7 vs 2.7, ``tools/mstep_term_probe.py`` at epoch 42), so the policy
-  stayed where it started: natural reward 0.2-2.6 at epoch 42, where CVPO-vanilla is
-  at 150-400 (archived as ``results/archive/runs/safer-beta-tilde-cap32-seed*-partial``).
+  *old* mean was about 17 times the two likelihoods' pull to the E-step's target
+  (gradient norms 32 x 0.82 against 0.51 and 1.03, ``tools/mstep_term_probe.py`` on the
+  epoch-45 checkpoint of seed 0), so the policy stayed where it started: natural reward
+  2.1-3.2 at epoch 45 (``tools/quick_eval.py``), where CVPO-vanilla is at 150-400 (archived as ``results/archive/runs/safer-beta-tilde-cap32-seed*-partial``).
 * The **adversarial MLE** is decoupled the same way by default
   (``adversarial_mle_form="decoupled"``):
   $\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s)) + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$.
   Measured reason (issue 5, Ball-Circle, ``small``): with the literal
   $\log\pi_\theta(a|\nu(s))$ the policy's std grew to a median of 4-6 and a 90th
-  percentile of 120-330 over replay states (CVPO-vanilla: median 0.08). The
+  percentile of 120-330 over replay states (CVPO-vanilla: median 0.08;
+  ``tools/policy_std.py`` on the final checkpoints). The
   attack moves $\mu_\theta(\nu(s))$ away from the particles drawn around
   $\mu_i(s)$, and the full likelihood's cheapest way to cover that gap is a wider
   covariance. A wider covariance also shrinks the adversarial KL, so $\tilde\beta$
@@ -174,7 +175,7 @@ class MStepConfig:
     beta_tilde_max: float = 3.2
     """Cap of $\\tilde\\beta$. No public value; the mean-part multiplier's cap, as for
     ``lr_beta_tilde``. With the earlier cap 32 the constraint's pull towards the old
-    policy outweighed both likelihood terms 20 to 1 and SAFER stopped learning (module
+    policy outweighed both likelihood terms about 17 to 1 and SAFER stopped learning (module
     docstring)."""
     vanilla_step: bool = True
     """Include the vanilla M-step, Eq. (7) (its MLE and its KL constraint); ``False`` is "without VM"."""

@@ -256,14 +256,6 @@ def table2(evals: pd.DataFrame) -> pd.DataFrame:
                            else c).reset_index(drop=True)
 
 
-def _paper_table2(task: str) -> pd.DataFrame:
-    from . import paper
-
-    t = pd.concat([paper.table5(), paper.table6()], ignore_index=True)
-    t = t[t.task == task]
-    return t.pivot_table(index=["method", "setting"], columns="metric", values=["mean", "std"])
-
-
 def table2_section(task: str, results_root: Path | None = None) -> str:
     """Table 2 / 5 rows of ``task`` at the largest budget with evaluations, beside the paper."""
     budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
@@ -271,25 +263,9 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
     if budget is None:
         return f"_Not run yet: no {task} evaluations under `results/<budget>/runs/`._"
     t = table2(load_evaluations(budget, task, results_root))
-    paper = _paper_table2(task)
-
-    def pm(m, s):
-        return f"{m:.1f} ± {s:.1f}" if s == s else f"{m:.1f}"
-
-    rows = []
-    for r in t.itertuples():
-        key = (r.method, r.setting)
-        ref = paper.loc[key] if key in paper.index else None
-        name = r.method + (" ★" if _failing(r.failing) else "")
-        cost = pm(r.cost, r.cost_std)
-        rows.append({"method": name, "setting": r.setting, "seeds": r.seeds,
-                     "episodes": r.episodes, "reward": pm(r.reward, r.reward_std),
-                     "cost": f"**{cost}**" if r.shaded else cost,
-                     "paper reward": "-" if ref is None else pm(ref[("mean", "reward")],
-                                                                 ref[("std", "reward")]),
-                     "paper cost": "-" if ref is None else pm(ref[("mean", "cost")],
-                                                               ref[("std", "cost")])})
-    body = pd.DataFrame(rows).set_index("method")
+    body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
+    body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
+    body = body.set_index("method")
     return (f"Budget `{budget}`, {task}, eps = task's (`safer_lit.envs.TASKS`); deterministic "
             f"episodes, MC/MR with the agent's own critics. Files: `results/{budget}/runs/{task}/"
             f"<method>/seed<k>/eval/`, written by `evaluate.evaluate_cached` (notebook 05, "

@@ -421,7 +421,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     The record lets ``make repro`` rebuild tables and figures from the repository's run
     files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
     """
-    from safer_lit.runs import RunDir
+    from safer_lit.runs import RunDir, _jsonable   # RunDir's own comparison form
 
     live = job_dir(job, root)
     if is_finished(job, live):
@@ -431,9 +431,8 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     record = recorded_dir(job, root)
     if not (is_finished(job, record) and (record / RunDir.CONFIG).exists()):
         return None
-    want = json.loads(json.dumps(job.config().to_dict(), sort_keys=True, default=str))
     have = json.loads((record / RunDir.CONFIG).read_text())
-    return record if want == have else None
+    return record if _jsonable(job.config().to_dict()) == have else None
 
 
 @dataclass
