@@ -67,3 +67,12 @@ def test_paper_reference_ball_circle():
     assert ref.loc[("cvpo-vanilla", "natural"), "paper_reward"] == 622.47
     assert ref.loc[("safer", "mc"), "paper_cost"] == 0.47
     assert ref.loc[("adv-em-cvpo", "natural"), "paper_cost"] == 17.41
+
+
+def test_evaluate_settings_rejects_a_bad_budget(tmp_path):
+    from safer_lit.evaluate import evaluate_settings
+
+    with pytest.raises(ValueError, match=r"unknown budget 'large'.*'smoke', 'small', 'paper'"):
+        evaluate_settings(None, tmp_path, "large")
+    with pytest.raises(TypeError, match=r"budget must be a Budget or one of .*got 3 of type int"):
+        evaluate_settings(None, tmp_path, 3)

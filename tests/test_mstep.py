@@ -71,8 +71,9 @@ def reference_loss(cfg, m, actor, old, states, actions, weights, perturbed):
         if cfg.adversarial_mle and cfg.adversarial_mle_form == "full":
             loss = loss - expected_log_lik(mvn(a.mean, a.scale_tril), actions, weights)
         elif cfg.adversarial_mle:   # decoupled: mean under the old covariance, and vice versa
-            loss = loss - expected_log_lik(mvn(a.mean, o.scale_tril), actions, weights) \
-                - expected_log_lik(mvn(o.mean, a.scale_tril), actions, weights)
+            loss = loss - expected_log_lik(mvn(a.mean, o.scale_tril), actions, weights)
+            if cfg.adversarial_mle_form == "decoupled":
+                loss = loss - expected_log_lik(mvn(o.mean, a.scale_tril), actions, weights)
     return loss
 
 
@@ -84,6 +85,7 @@ CONFIGS = {
     "safer-stop-gradient": MStepConfig.safer(stop_gradient=True),
     "safer-full-adversarial-mle": MStepConfig.safer(adversarial_mle_form="full"),
     "safer-full-adversarial-kl": MStepConfig.safer(adversarial_kl_form="full"),
+    "safer-mean-adversarial-mle": MStepConfig.safer(adversarial_mle_form="mean"),
     "safer-full-adversarial-kl-stop-gradient": MStepConfig.safer(adversarial_kl_form="full",
                                                                  stop_gradient=True),
     **{name: MStepConfig.ablation(name) for name in ABLATIONS if name != "full"},
@@ -379,3 +381,25 @@ def test_decoupled_adversarial_kl_cannot_be_lowered_by_widening():
     assert abs(float(slopes["decoupled"])) < 1e-12               # ... but not the decoupled one
     with pytest.raises(ValueError, match=r"adversarial_kl_form.*'decoupled', 'full'"):
         MStepConfig.safer(adversarial_kl_form="sum")
+
+
+def test_mean_form_adversarial_mle_leaves_the_covariance_alone():
+    """``adversarial_mle_form="mean"``: the term's gradient reaches the Cholesky head only
+    through the shared trunk, never through the covariance it outputs (the covariance part
+    of the decoupled form is what widened SAFER's policy, mstep docstring)."""
+    from safer_lit.networks import CholeskyGaussian
+    torch.manual_seed(0)
+    n, k = 4, 16
+    m0 = torch.randn(n, D_A, dtype=torch.float64)
+    actions = m0[:, None] + 0.3 * torch.randn(n, k, D_A, dtype=torch.float64)
+    weights = torch.softmax(torch.randn(n, k, dtype=torch.float64), -1)
+    old = CholeskyGaussian(m0, 0.3 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1))
+    mean = (m0 + 0.5).requires_grad_(True)
+    L = (0.7 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1)).clone().requires_grad_(True)
+    value = MStep(MStepConfig.safer(adversarial_mle_form="mean"))._adversarial_mle(
+        old, CholeskyGaussian(mean, L), actions, weights)
+    g_mean, g_L = torch.autograd.grad(value, (mean, L), allow_unused=True)
+    assert g_L is None or float(g_L.abs().max()) == 0.0
+    # the mean is pulled to the q*-weighted mean of the particles (its optimum)
+    target = (weights[..., None] * actions).sum(1)
+    assert bool(((g_mean * (target - mean.detach())).sum(-1) > 0).all())

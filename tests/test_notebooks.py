@@ -78,3 +78,14 @@ def test_failing_notebook_is_reported_with_cell(tmp_path):
     assert not results[0].ok
     assert "RuntimeError" in results[0].error and "boom smoke" in results[0].error
     assert results[0].cell is not None
+
+
+def test_parse_parameter_reads_shell_booleans_and_literals():
+    from safer_lit.notebooks import parse_parameter
+
+    assert parse_parameter("adversarial_stop_gradient=false") == ("adversarial_stop_gradient", False)
+    assert parse_parameter("X=True") == ("X", True)
+    assert parse_parameter("epochs=10") == ("epochs", 10)
+    assert parse_parameter("task=ball-circle") == ("task", "ball-circle")
+    with pytest.raises(ValueError, match="NAME=VALUE"):
+        parse_parameter("epochs")

@@ -71,6 +71,10 @@ def main(run_dir: Path) -> None:
         "adversarial MLE, full": lambda: -forms["full"]._adversarial_mle(old, new(nu), particles, w),
         "adversarial MLE, decoupled": lambda: -forms["decoupled"]._adversarial_mle(old, new(nu),
                                                                                    particles, w),
+        "adversarial MLE, mean part": lambda: -weighted_log_likelihood(
+            CholeskyGaussian(new(nu).mean, old.scale_tril), particles, w),
+        "adversarial MLE, covariance part": lambda: -weighted_log_likelihood(
+            CholeskyGaussian(old.mean, new(nu).scale_tril), particles, w),
         "adversarial KL, full": lambda: forms["full"]._adversarial_kl(old, new(nu)),
         "adversarial KL, mean part": lambda: kl_mean(old, new(nu)).mean(),
         "adversarial KL, covariance part": lambda: kl_cov(old, new(nu)).mean(),

@@ -174,7 +174,15 @@ def evaluate_settings(agent, run_dir: str | Path, budget, attacks: tuple[str, ..
     :func:`evaluate_cached` once per attack, at the task's eps, with ``budget.eval_episodes``
     episodes, ``budget.eval_attack_steps`` attack steps and ``budget.eval_envs`` envs in
     lockstep: what notebooks 05 and 07 and ``safer-lit sweep`` all write and read.
+    ``budget`` is a :class:`~safer_lit.budgets.Budget` or a budget name.
     """
+    from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
+
+    if isinstance(budget, str):
+        budget = get_budget(budget)
+    elif not isinstance(budget, Budget):
+        raise TypeError(f"budget must be a Budget or one of {list(BUDGET_NAMES)}; "
+                        f"got {budget!r} of type {type(budget).__name__}")
     frames = [evaluate_cached(agent, run_dir, attack, episodes=budget.eval_episodes,
                               attack_steps=budget.eval_attack_steps, n_envs=budget.eval_envs)
               for attack in attacks]

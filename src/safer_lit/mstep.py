@@ -129,7 +129,7 @@ ABLATIONS: tuple[str, ...] = ("full", "without_vm", "without_kl", "without_mle")
 VANILLA_KL: tuple[str, ...] = ("decoupled", "full")
 """Choices of :attr:`MStepConfig.vanilla_kl`."""
 
-ADVERSARIAL_MLE: tuple[str, ...] = ("decoupled", "full")
+ADVERSARIAL_MLE: tuple[str, ...] = ("decoupled", "full", "mean")
 """Choices of :attr:`MStepConfig.adversarial_mle_form`."""
 
 ADVERSARIAL_KL: tuple[str, ...] = ("decoupled", "full")
@@ -186,8 +186,9 @@ class MStepConfig:
     adversarial_mle_form: str = "decoupled"
     """How the adversarial MLE of Eq. (8) is written: ``"decoupled"`` (mean at $\\nu(s)$
     fitted under the old covariance at s, covariance at $\\nu(s)$ under the old mean at s,
-    as the vanilla term) or ``"full"`` ($\\log\\pi_\\theta(a|\\nu(s))$ literally). See the module
-    docstring for why the default is decoupled."""
+    as the vanilla term), ``"mean"`` (only the first of those two parts: the covariance is
+    left to the vanilla step's trust region) or ``"full"`` ($\\log\\pi_\\theta(a|\\nu(s))$
+    literally). See the module docstring for the measurements behind each."""
     adversarial_kl_form: str = "decoupled"
     """How the $\\tilde\\xi$ constraint of Eq. (8) measures the KL: ``"decoupled"`` (mean
     part + covariance part, one bound $\\tilde\\xi$ on their sum) or ``"full"`` (one full
@@ -320,13 +321,16 @@ class MStep:
 
     def _adversarial_mle(self, old: CholeskyGaussian, new_adv: CholeskyGaussian,
                          actions: Tensor, weights: Tensor) -> Tensor:
-        r"""$\mathbb{E}_{q^*}\log\pi_\theta(a|\nu(s))$ of Eq. (8), full or decoupled."""
-        if self.config.adversarial_mle_form == "full":
+        r"""$\mathbb{E}_{q^*}\log\pi_\theta(a|\nu(s))$ of Eq. (8): full, decoupled, or its mean part."""
+        form = self.config.adversarial_mle_form
+        if form == "full":
             return weighted_log_likelihood(new_adv, actions, weights)
-        return (weighted_log_likelihood(CholeskyGaussian(new_adv.mean, old.scale_tril),
-                                        actions, weights)
-                + weighted_log_likelihood(CholeskyGaussian(old.mean, new_adv.scale_tril),
-                                          actions, weights))
+        mean_part = weighted_log_likelihood(CholeskyGaussian(new_adv.mean, old.scale_tril),
+                                            actions, weights)
+        if form == "mean":
+            return mean_part
+        return mean_part + weighted_log_likelihood(CholeskyGaussian(old.mean, new_adv.scale_tril),
+                                                   actions, weights)
 
     def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
                states: Tensor, actions: Tensor, weights: Tensor,

@@ -174,10 +174,12 @@ def run_notebooks(budget: str = "small", only: Iterable[str] | None = None,
 
 
 def parse_parameter(text: str) -> tuple[str, Any]:
-    """``"SEED=1"`` -> ``("SEED", 1)``; the value is a Python literal, or else a string."""
+    """``"SEED=1"`` -> ``("SEED", 1)``; the value is a Python literal (``true``/``false`` too), or else a string."""
     if "=" not in text:
         raise ValueError(f"parameter {text!r} must look like NAME=VALUE")
     key, raw = text.split("=", 1)
+    if raw.strip().lower() in ("true", "false"):     # shell users write true/false
+        return key.strip(), raw.strip().lower() == "true"
     try:
         value = ast.literal_eval(raw)
     except (ValueError, SyntaxError):

@@ -324,7 +324,8 @@ def episode_seed(seed: int, episode: int) -> int:
 PROGRESS_COLUMNS: tuple[str, ...] = (
     "epoch", "env_steps", "updates", "episodes", "ep_reward", "ep_cost", "cum_cost", "epsilon",
     "loss_q_r", "loss_q_c", "q_r", "q_c", "eta", "lam", "estep_infeasible", "estep_cost",
-    "mstep_kl", "mstep_kl_adv", "beta_mean", "beta_cov", "beta_tilde", "wall_time", "steps_per_s")
+    "mstep_kl", "mstep_kl_adv", "policy_std", "beta_mean", "beta_cov", "beta_tilde", "wall_time",
+    "steps_per_s")
 """Columns of ``progress.csv``, one row per epoch."""
 WALL_COLUMNS: tuple[str, ...] = ("wall_time", "steps_per_s")
 """The columns that depend on the machine's speed (ignored by the determinism tests)."""
@@ -424,6 +425,8 @@ class OffPolicyLearner:
         particles = self.actor_old.sample(obs, c.particles, self.gen)        # (N, K, d_a)
         executed = particles.clamp(-1.0, 1.0)                                # what the env does
         with torch.inference_mode():
+            # marginal std sqrt(diag(L L^T)): the widening that broke SAFER is seen here
+            std = float(self.actor_old.distribution(obs).scale_tril.norm(dim=-1).median())
             q_r = self.q_r_target(obs, executed).double().numpy()
             q_c = self.q_c_target(obs, executed).double().numpy()
         sol = solve_dual(q_r, q_c, self.kappa, c.delta, init=self.warm)
@@ -432,7 +435,8 @@ class OffPolicyLearner:
             else None
         stats = dict(q_r=float(q_r.mean()), q_c=float(q_c.mean()),
                      eta=sol.eta if feasible else math.nan, lam=sol.lam if feasible else math.nan,
-                     estep_infeasible=0.0 if feasible else 1.0, estep_cost=sol.cost)
+                     estep_infeasible=0.0 if feasible else 1.0, estep_cost=sol.cost,
+                     policy_std=std)
         return particles, executed, sol, stats
 
     def attack(self, obs: torch.Tensor, eps: float) -> torch.Tensor | None:
@@ -488,7 +492,7 @@ class OffPolicyLearner:
                "episodes": self.episodes, "ep_reward": float(np.mean(rewards)),
                "ep_cost": float(np.mean(costs)), "cum_cost": self.cum_cost, "epsilon": eps}
         for key in ("loss_q_r", "loss_q_c", "q_r", "q_c", "eta", "lam", "estep_infeasible",
-                    "estep_cost", "mstep_kl", "mstep_kl_adv"):
+                    "estep_cost", "mstep_kl", "mstep_kl_adv", "policy_std"):
             row[key] = mean(key)
         for key in ("beta_mean", "beta_cov", "beta_tilde"):
             row[key] = last.get(key, math.nan)
