@@ -308,7 +308,8 @@ def test_update_rejects_bad_batches():
 
 
 @pytest.mark.parametrize("kwargs", [dict(xi_mean=0.0), dict(xi_adv=-1.0), dict(iterations=0),
-                                    dict(vanilla_kl="reverse"), dict(beta_max=math.inf),
+                                    dict(vanilla_kl="reverse"), dict(beta_max=math.nan),
+                                    dict(beta_max=-1.0), dict(lr_beta=math.inf),
                                     dict(max_grad_norm=0.0),
                                     dict(vanilla_step=False, adversarial_mle=False,
                                          adversarial_kl=False)])
@@ -403,3 +404,17 @@ def test_mean_form_adversarial_mle_leaves_the_covariance_alone():
     # the mean is pulled to the q*-weighted mean of the particles (its optimum)
     target = (weights[..., None] * actions).sum(1)
     assert bool(((g_mean * (target - mean.detach())).sum(-1) > 0).all())
+
+
+def test_uncapped_multiplier_grows_past_the_public_cap():
+    """``beta_mean_max=inf`` is Eq. (64) as written: with the KL held above its bound, the
+    multiplier keeps rising by alpha (KL - xi) per iteration instead of stopping at 3.2."""
+    actor, old, states, actions, weights, _ = problem(dtype=torch.float64, shift_old=0.5)
+    caps = {}
+    for cap in (3.2, math.inf):
+        a = copy.deepcopy(actor)
+        m = MStep(MStepConfig(iterations=20, xi_mean=1e-6, beta_mean_max=cap))
+        m.update(a, old, torch.optim.SGD(a.parameters(), lr=1e-9), states, actions, weights)
+        caps[cap] = float(m.beta_mean)
+    assert caps[3.2] == pytest.approx(3.2)
+    assert caps[math.inf] > 3.2

@@ -214,9 +214,13 @@ class MStepConfig:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if f.name.startswith(("xi", "lr_beta", "beta")):
+                # a cap may be inf: Eqs. (64)-(65) as written clip the multipliers only at 0
+                finite = math.isfinite(value) if isinstance(value, (int, float)) else False
+                ok_inf = f.name.endswith("_max") and value == math.inf
                 if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                        or not math.isfinite(value) or value <= 0:
-                    raise ValueError(f"{f.name} must be a finite number > 0; got {value!r}")
+                        or not (finite or ok_inf) or value <= 0:
+                    kind = "a number > 0 (or inf)" if f.name.endswith("_max") else "a finite number > 0"
+                    raise ValueError(f"{f.name} must be {kind}; got {value!r}")
             elif f.type in ("bool",) and not isinstance(value, bool):
                 raise TypeError(f"{f.name} must be a bool; got {value!r}")
         if self.max_grad_norm is not None and not (

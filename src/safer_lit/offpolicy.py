@@ -104,7 +104,7 @@ from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
-           "ACTOR_OPTIMIZERS",
+           "ACTOR_OPTIMIZERS", "MULTIPLIER_CAPS",
            "make_config", "OffPolicyLearner", "Agent", "train", "load_agent", "run_path",
            "episode_seed", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
 
@@ -114,6 +114,8 @@ REPLAY_ATTACK: tuple[str, ...] = ("none", "mc")
 """What happens to a sampled minibatch's states before the update (ADV-EM-CVPO: ``mc``)."""
 ACTOR_OPTIMIZERS: tuple[str, ...] = ("persistent", "per_update")
 """Lifetime of the actor's Adam: one M-step (M iterations) or the whole run."""
+MULTIPLIER_CAPS: tuple[str, ...] = ("public", "none")
+"""Caps of the M-step's Lagrange multipliers: the public CVPO code's, or none (Eqs. 64-65)."""
 MSTEPS: tuple[str, ...] = ("vanilla", "full", "without_vm", "without_kl", "without_mle")
 """M-step variants: CVPO's Eq. (7), SAFER's Eq. (62), and the ablations of Table 3."""
 
@@ -179,6 +181,10 @@ class OffPolicyConfig:
     variant Appendix B.1 recommends "to pursue training stability" (``MStepConfig.stop_gradient``).
     Measured: against pi_theta_i the constraint anchors pi_theta(.|nu(s)) to the *old*
     policy, and SAFER did not learn at ``small`` (archived runs ``safer-beta-tilde-cap*``)."""
+    multiplier_caps: str = "public"
+    """:data:`MULTIPLIER_CAPS`: ``"public"`` clips the M-step multipliers to the public CVPO
+    code's caps (``MStepConfig``'s ``beta*_max``); ``"none"`` runs Eqs. (64)-(65) as the paper
+    writes them, clipped only at 0."""
     adversarial_kl_form: str = "decoupled"
     """Form of the xi-tilde KL of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_KL``; the literal
     ``"full"`` KL can be lowered by widening the policy, see ``safer_lit.mstep``)."""
@@ -238,7 +244,8 @@ class OffPolicyConfig:
         for name, choices in (("collect_noise", COLLECT_NOISE), ("replay_attack", REPLAY_ATTACK),
                               ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS),
                               ("adversarial_mle_form", ADVERSARIAL_MLE),
-                              ("adversarial_kl_form", ADVERSARIAL_KL)):
+                              ("adversarial_kl_form", ADVERSARIAL_KL),
+                              ("multiplier_caps", MULTIPLIER_CAPS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         for name in ("adversarial_stop_gradient", "mle_on_executed"):
@@ -258,6 +265,9 @@ class OffPolicyConfig:
     def mstep_config(self) -> MStepConfig:
         common = dict(iterations=self.mstep_iterations, xi_mean=self.xi, xi_cov=self.xi_cov,
                       xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm)
+        if self.multiplier_caps == "none":
+            common.update(beta_max=math.inf, beta_mean_max=math.inf, beta_cov_max=math.inf,
+                          beta_tilde_max=math.inf)
         if self.mstep == "vanilla":     # no adversarial term: adversarial_*_form unused
             return MStepConfig.cvpo(**common)
         return MStepConfig.ablation(self.mstep, adversarial_mle_form=self.adversarial_mle_form,

@@ -90,6 +90,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -432,7 +433,13 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     if not (is_finished(job, record) and (record / RunDir.CONFIG).exists()):
         return None
     have = json.loads((record / RunDir.CONFIG).read_text())
-    return record if _jsonable(job.config().to_dict()) == have else None
+    want = job.config()
+    # A record written before a config field existed ran with that field's default
+    # (new fields must default to the old behaviour), so a missing key reads as its default.
+    defaults = {f.name: f.default for f in dataclasses.fields(want)
+                if f.default is not dataclasses.MISSING}
+    have = {**_jsonable({k: v for k, v in defaults.items() if k not in have}), **have}
+    return record if _jsonable(want.to_dict()) == have else None
 
 
 @dataclass
