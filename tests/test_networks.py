@@ -322,3 +322,31 @@ def test_foreach_adam_takes_the_default_adams_steps_bitwise(make):
         opt_a.step()
         opt_b.step()
     assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+
+
+def test_separate_trunk_keeps_a_mean_loss_off_the_covariance():
+    """One SGD step on a loss of the mean alone changes the covariance through a shared
+    trunk, and leaves it bitwise unchanged with shared_trunk=False."""
+    from safer_lit.networks import GaussianActor
+    obs = torch.randn(16, 5)
+    changed = {}
+    for shared in (True, False):
+        torch.manual_seed(0)
+        actor = GaussianActor(5, 2, (8, 8), shared_trunk=shared)
+        with torch.no_grad():
+            actor.chol_head.weight.normal_()        # a trained head, not the zero init
+        before = actor.distribution(obs).scale_tril.detach().clone()
+        opt = torch.optim.SGD(actor.parameters(), lr=0.1)
+        actor.distribution(obs).mean.pow(2).sum().backward()
+        opt.step()
+        changed[shared] = float((actor.distribution(obs).scale_tril - before).abs().max())
+    assert changed[True] > 1e-4
+    assert changed[False] == 0.0
+    torch.manual_seed(0)
+    a = GaussianActor(5, 2, (8, 8))
+    torch.manual_seed(0)
+    b = GaussianActor(5, 2, (8, 8), shared_trunk=False)
+    assert torch.equal(a.distribution(obs).mean, b.distribution(obs).mean)   # same draws
+    assert torch.equal(a.distribution(obs).scale_tril, b.distribution(obs).scale_tril)
+    with pytest.raises(TypeError, match="shared_trunk"):
+        GaussianActor(5, 2, (8, 8), shared_trunk="no")

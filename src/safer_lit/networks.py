@@ -219,10 +219,15 @@ class GaussianActor(nn.Module):
     the ``d_a (d_a + 1) / 2`` entries of the lower-triangular Cholesky factor,
     whose diagonal is ``softplus(.) + min_std``. The Cholesky head starts at zero
     weight, so the initial policy has covariance ``init_std**2 * I`` in every state.
+
+    ``shared_trunk=False`` gives the Cholesky head its own trunk (same sizes), so a loss
+    on the mean alone cannot move the covariance through shared features. SAFER's
+    smoothing terms act on the mean at perturbed states; through a shared trunk their
+    large gradients widened the covariance (``safer_lit.offpolicy``, ``actor_trunk``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int] = (256, 256),
-                 init_std: float = 0.5, min_std: float = 1e-3):
+                 init_std: float = 0.5, min_std: float = 1e-3, shared_trunk: bool = True):
         super().__init__()
         hidden = _check_sizes(obs_dim, act_dim, hidden_sizes)
         if not (math.isfinite(min_std) and math.isfinite(init_std) and 0 < min_std < init_std):
@@ -242,11 +247,15 @@ class GaussianActor(nn.Module):
             # inverse softplus, so that softplus(bias) + min_std = init_std on the diagonal
             bias[rows == cols] = math.log(math.expm1(init_std - min_std))
             self.chol_head.bias.copy_(bias)
+        if not isinstance(shared_trunk, bool):
+            raise TypeError(f"shared_trunk must be a bool; got {shared_trunk!r}")
+        # built last, so the shared parts start from the same draws as a shared-trunk actor
+        self.chol_trunk = None if shared_trunk else _mlp((self.obs_dim, *hidden))
 
     def _heads(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         h = self.trunk(obs)
         mean = torch.tanh(self.mean_head(h))
-        raw = self.chol_head(h)
+        raw = self.chol_head(h if self.chol_trunk is None else self.chol_trunk(obs))
         raw = torch.where(self._is_diag, F.softplus(raw) + self.min_std, raw)
         L = raw.new_zeros(raw.shape[0], self.act_dim * self.act_dim)
         L = L.index_copy(1, self._tril_flat, raw).view(-1, self.act_dim, self.act_dim)

@@ -104,7 +104,7 @@ from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
-           "ACTOR_OPTIMIZERS", "MULTIPLIER_CAPS",
+           "ACTOR_OPTIMIZERS", "ACTOR_TRUNKS", "MULTIPLIER_CAPS",
            "make_config", "OffPolicyLearner", "Agent", "train", "load_agent", "run_path",
            "episode_seed", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
 
@@ -114,6 +114,8 @@ REPLAY_ATTACK: tuple[str, ...] = ("none", "mc")
 """What happens to a sampled minibatch's states before the update (ADV-EM-CVPO: ``mc``)."""
 ACTOR_OPTIMIZERS: tuple[str, ...] = ("persistent", "per_update")
 """Lifetime of the actor's Adam: one M-step (M iterations) or the whole run."""
+ACTOR_TRUNKS: tuple[str, ...] = ("shared", "separate")
+"""Whether the actor's mean and Cholesky heads share one trunk."""
 MULTIPLIER_CAPS: tuple[str, ...] = ("public", "none")
 """Caps of the M-step's Lagrange multipliers: the public CVPO code's, or none (Eqs. 64-65)."""
 MSTEPS: tuple[str, ...] = ("vanilla", "full", "without_vm", "without_kl", "without_mle")
@@ -181,6 +183,9 @@ class OffPolicyConfig:
     variant Appendix B.1 recommends "to pursue training stability" (``MStepConfig.stop_gradient``).
     Measured: against pi_theta_i the constraint anchors pi_theta(.|nu(s)) to the *old*
     policy, and SAFER did not learn at ``small`` (archived runs ``safer-beta-tilde-cap*``)."""
+    actor_trunk: str = "shared"
+    """:data:`ACTOR_TRUNKS`: one ReLU trunk under the mean and Cholesky heads (``"shared"``)
+    or one trunk each (``"separate"``, ``networks.GaussianActor(shared_trunk=False)``)."""
     multiplier_caps: str = "public"
     """:data:`MULTIPLIER_CAPS`: ``"public"`` clips the M-step multipliers to the public CVPO
     code's caps (``MStepConfig``'s ``beta*_max``); ``"none"`` runs Eqs. (64)-(65) as the paper
@@ -245,7 +250,8 @@ class OffPolicyConfig:
                               ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS),
                               ("adversarial_mle_form", ADVERSARIAL_MLE),
                               ("adversarial_kl_form", ADVERSARIAL_KL),
-                              ("multiplier_caps", MULTIPLIER_CAPS)):
+                              ("multiplier_caps", MULTIPLIER_CAPS),
+                              ("actor_trunk", ACTOR_TRUNKS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         for name in ("adversarial_stop_gradient", "mle_on_executed"):
@@ -352,7 +358,8 @@ class OffPolicyLearner:
         seed_everything(c.seed)
         self.env = make_env(c.task, seed=c.seed, horizon=c.horizon_)
         self.gen = torch.Generator().manual_seed(c.seed)
-        self.actor = GaussianActor(spec.obs_dim, spec.act_dim, c.hidden_sizes)
+        self.actor = GaussianActor(spec.obs_dim, spec.act_dim, c.hidden_sizes,
+                                   shared_trunk=c.actor_trunk == "shared")
         self.actor_old = make_target(self.actor)
         self.q_r = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=2)
         self.q_c = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=1)
@@ -582,4 +589,5 @@ def load_agent(run_dir: str | Path) -> Agent:
 
 def _make_actor(config: OffPolicyConfig) -> GaussianActor:
     spec = get_task(config.task)
-    return GaussianActor(spec.obs_dim, spec.act_dim, config.hidden_sizes)
+    return GaussianActor(spec.obs_dim, spec.act_dim, config.hidden_sizes,
+                         shared_trunk=config.actor_trunk == "shared")
