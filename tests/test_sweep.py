@@ -343,3 +343,50 @@ def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch
     assert sweep.finished_dir(job, runs) is None
     with pytest.raises(ValueError, match="not finished"):
         sweep.collect([job])
+
+
+_ORPHAN_PARENT = r"""
+import multiprocessing, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from safer_lit import sweep
+if __name__ == "__main__":
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=sweep._init_worker,
+                               initargs=(os.getpid(),))
+    pool.submit(time.sleep, 120)
+    while not pool._processes:
+        time.sleep(0.05)
+    print(next(iter(pool._processes)), flush=True)
+    time.sleep(120)
+"""
+
+
+def test_local_workers_exit_when_the_sweep_is_killed(tmp_path):
+    """A sweep killed with SIGKILL leaves no worker training on (the pool cannot clean up)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+
+    def alive(pid):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split()[2] != "Z"
+        except FileNotFoundError:
+            return False
+
+    for _ in range(300):                       # a liveness wait, not a speed check
+        if not alive(worker):
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(worker, signal.SIGKILL)
+        pytest.fail(f"worker {worker} outlived its killed sweep")

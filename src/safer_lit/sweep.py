@@ -521,11 +521,28 @@ def run_job(job: Job, root: str | os.PathLike) -> JobResult:
 # Executors
 # -----------------------------------------------------------------------------
 
-def _init_worker() -> None:
+def _exit_with_parent(parent: int, every: float = 1.0) -> None:
+    """Daemon-thread loop: end this worker once the sweep that spawned it is gone.
+
+    A sweep killed by a signal cannot shut its pool down, and its workers would train on
+    unseen (measured: four orphans held both cores for 30 minutes). Their runs
+    checkpoint every epoch, so the next sweep resumes them.
+    """
+    while os.getppid() == parent:
+        time.sleep(every)
+    os._exit(1)
+
+
+def _init_worker(parent: int | None = None) -> None:
     # Before torch is imported in the fresh (spawned) process: one BLAS thread.
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     os.environ["SAFER_LIT_QUIET"] = "1"
+    import threading
+
+    # the sweep passes its pid: by the time this runs it may already be dead
+    threading.Thread(target=_exit_with_parent, args=(parent or os.getppid(),), daemon=True,
+                     name="exit-with-parent").start()
 
 
 def _collect(future, job: Job, root: str) -> JobResult:
@@ -544,7 +561,7 @@ def _collect(future, job: Job, root: str) -> JobResult:
 def _run_local(jobs: list[Job], roots: dict[str, str], workers: int) -> Iterator[JobResult]:
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
-                             initializer=_init_worker) as pool:
+                             initializer=_init_worker, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(run_job, job, roots[job.budget]): job for job in jobs}
         for future in as_completed(futures):
             yield _collect(future, futures[future], roots[futures[future].budget])
