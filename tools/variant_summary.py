@@ -4,7 +4,7 @@
 
 For each run folder (live or archived: ``config.json``, ``progress.csv``, optional ``eval/``)
 prints a markdown row: the config fields that differ from ``make_config("safer", ...)`` at
-the ``small`` budget, the epochs run, the training reward before the eps ramp starts (best
+the ``small`` budget (and the fields the run predates), the epochs run, the training reward before the eps ramp starts (best
 epoch) and over the last 10 epochs, the largest vanilla M-step KL and adversarial KL of an
 epoch, the last ``policy_std`` (if logged), and the natural / MC / MR reward and cost of the
 deterministic evaluation if it exists. The table in docs/offpolicy_findings.md, "Session 3".
@@ -24,6 +24,9 @@ def row(run: Path) -> str:
     cfg = json.loads((run / "config.json").read_text())
     base = offpolicy.make_config("safer", cfg["task"], cfg["seed"], get_budget("small")).to_dict()
     changed = {k: v for k, v in cfg.items() if k in base and base[k] != v and k != "hidden_sizes"}
+    missing = sorted(set(base) - set(cfg))      # fields added after the run was made
+    if missing:
+        changed["not recorded"] = missing
     p = pd.read_csv(run / "progress.csv")
     before = p[p.epsilon == 0]
     std = f"{p.policy_std.iloc[-1]:.3g}" if "policy_std" in p else "-"
@@ -35,7 +38,8 @@ def row(run: Path) -> str:
             ev.append(f"{e.reward.mean():.1f} / {e.cost.mean():.1f}")
         else:
             ev.append("-")
-    return (f"| {run.parent.name} | {cfg['seed']} | {changed or 'defaults'} | {len(p)} | "
+    name = run.parent.name if run.name.startswith("seed") else run.name
+    return (f"| {name} | {cfg['seed']} | {changed or 'defaults'} | {len(p)} | "
             f"{before.ep_reward.max() if len(before) else float('nan'):.0f} | "
             f"{p.ep_reward.tail(10).mean():.0f} | {p.mstep_kl.max():.3g} | "
             f"{p.mstep_kl_adv.max():.3g} | {std} | " + " | ".join(ev) + " |")

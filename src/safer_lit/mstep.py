@@ -43,51 +43,49 @@ Which KL each M-step uses, and why
   shrink its variance to fit the weights. That collapse is what MPO introduced the
   split to prevent. ``vanilla_kl="full"`` gives Eq. (7) literally: one full KL
   with bound ``xi``, the single "VM-step KL threshold" of Table 4.
-* The **adversarial KL** has one bound ``xi_adv`` ($\tilde\xi$, Table 4 "KL threshold
-  in Eq. (8)"), as the paper gives one threshold, and one multiplier $\tilde\beta$. By
-  default it is the **sum of the decoupled parts**
-  (``adversarial_kl_form="decoupled"``),
-  $D_{KL}(\mathcal N(\mu_i(s),\Sigma_i(s))\|\mathcal N(\mu_\theta(\nu(s)),\Sigma_i(s)))
-  + D_{KL}(\mathcal N(\mu_i(s),\Sigma_i(s))\|\mathcal N(\mu_i(s),\Sigma_\theta(\nu(s))))$.
-  Both parts are zero exactly when $\pi_\theta(\cdot|\nu(s)) = \pi_{\theta_i}(\cdot|s)$, as
-  the full KL is, so the constraint asks for the same smoothing. The reason is measured
-  (issue 5, Ball-Circle, ``small``: ``tools/mstep_term_probe.py`` on the epoch-40
-  checkpoint of the run archived as
-  ``results/archive/runs/safer-full-adversarial-kl-seed0-partial``): the full KL
-  $\tfrac12[\mathrm{tr}(\Sigma_\theta^{-1}\Sigma_i) + \Delta\mu^\top\Sigma_\theta^{-1}\Delta\mu - d
-  + \ln|\Sigma_\theta|/|\Sigma_i|]$ falls when $\Sigma_\theta(\nu(s))$ grows while the
-  means differ, so a descent step on $\tilde\beta\,D_{KL}$ *widened* the policy (mean log
-  std +0.58 per unit step, against -0.39 from the vanilla MLE), and by epoch 41 the
-  policy's std had a median of 0.87 over replay states (``tools/policy_std.py``; CVPO-vanilla 0.08). In the decoupled sum the mean
-  part is measured under the old covariance and the covariance part at the old mean, so
-  widening cannot buy a smaller KL (measured: +0.002 and -0.02 on the same batch).
-  ``adversarial_kl_form="full"`` is Eq. (8) literally.
-* **The adversarial multiplier** $\tilde\beta$ has no public setting. It takes the
-  mean-part multiplier's rate and cap (``lr_beta_tilde`` 32, ``beta_tilde_max`` 3.2,
-  the public code's 1.0 and 0.1 times K = 32), because the decoupled adversarial KL is
-  dominated by its mean part. Measured reason: with the full-KL multiplier's settings
-  (320, 32) the three SAFER runs at ``small`` sat at the cap from epoch 20 with the
-  adversarial KL at 0.5-0.8 (bound 0.05); the KL's pull of $\mu_\theta(\nu(s))$ to the
-  *old* mean was about 17 times the two likelihoods' pull to the E-step's target
-  (gradient norms 32 x 0.82 against 0.51 and 1.03, ``tools/mstep_term_probe.py`` on the
-  epoch-45 checkpoint of seed 0), so the policy stayed where it started: natural reward
-  2.1-3.2 at epoch 45 (``tools/quick_eval.py``), where CVPO-vanilla is at 150-400 (archived as ``results/archive/runs/safer-beta-tilde-cap32-seed*-partial``).
-* The **adversarial MLE** is decoupled the same way by default
-  (``adversarial_mle_form="decoupled"``):
-  $\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s)) + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$.
-  Measured reason (issue 5, Ball-Circle, ``small``): with the literal
-  $\log\pi_\theta(a|\nu(s))$ the policy's std grew to a median of 4-6 and a 90th
-  percentile of 120-330 over replay states (CVPO-vanilla: median 0.08;
-  ``tools/policy_std.py`` on the final checkpoints). The
-  attack moves $\mu_\theta(\nu(s))$ away from the particles drawn around
-  $\mu_i(s)$, and the full likelihood's cheapest way to cover that gap is a wider
-  covariance. A wider covariance also shrinks the adversarial KL, so $\tilde\beta$
-  stayed at 0 and nothing pushed back. Decoupled, the mismatch in the mean can only
-  be reduced by moving the mean, which is the smoothing Eq. (8) asks for, and the
-  covariance term fits the particles around the benign mean.
-* ``stop_gradient=True`` is the variant in Appendix B.1. It replaces the adversarial KL by
-  $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)] \| \pi_\theta(\cdot|\nu(s)))$, so the
-  gradient flows only through the corrupted path.
+* The **adversarial step** is Eq. (8) as written by default: the full likelihood
+  $\log\pi_\theta(a|\nu(s))$ (``adversarial_mle_form="full"``) and one full KL
+  $D_{KL}(\pi_{\theta_i}(\cdot|s)\|\pi_\theta(\cdot|\nu(s)))$ with bound ``xi_adv``
+  ($\tilde\xi$) and multiplier $\tilde\beta$ (``adversarial_kl_form="full"``,
+  ``stop_gradient=False``). $\tilde\beta$ has no public setting; it takes the full-KL
+  multiplier's rate and cap (320, 32).
+
+Defaults, and what the other forms did (issue 5, Ball-Circle, ``small``)
+-------------------------------------------------------------------------
+Every form below was trained and evaluated; the runs are archived with their configs
+under ``results/archive/runs/`` and summarised by ``tools/variant_summary.py``
+(``docs/offpolicy_findings.md``, "Session 3"). The literal form is the default because it
+is the paper's and it was the only one whose trust regions held (largest per-epoch M-step
+KL 0.02-0.04 and adversarial KL 0.05-0.06) and whose deterministic policy learned on both
+seeds tried (archived ``safer-full-adversarial-mle-seed{0,1}``). Its policy's std still
+grows (median 4-6 over replay states; ``tools/policy_std.py``): the full likelihood at
+$\nu(s)$ covers the mean mismatch the attack creates with a wider covariance, and the
+full KL falls when the covariance grows.
+
+* ``adversarial_mle_form="decoupled"`` ($\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s))
+  + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$), with the decoupled KL
+  (``adversarial_kl_form="decoupled"``, the sum of the mean and covariance parts under one
+  bound), the stop-gradient KL and $\tilde\beta$ at the mean multiplier's settings (32, 3.2):
+  the session-2 defaults. All three seeds failed (natural reward about 0); on seeds 0 and 1
+  the std's median grew to 31.5 and 35.3, with the mean at the action bound on 96% and 98%
+  of states. ``tools/mstep_term_probe.py``
+  on that checkpoint: the covariance part of this likelihood is the widening term (+0.0066
+  mean log std per unit step, against -0.0017 from the vanilla likelihood), because it fits
+  $\Sigma_\theta(\nu(s))$ with no trust region.
+* ``adversarial_mle_form="mean"`` (only the mean part): std median 3.1 instead of 31.5 on
+  seed 0 and a policy that moves (natural reward 79, cost 0 under MC and MR), but seed 1
+  failed.
+* ``stop_gradient=True``: Appendix B.1's $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)]\|
+  \pi_\theta(\cdot|\nu(s)))$. With the decoupled forms above it did not learn.
+* Uncapped multipliers (``OffPolicyConfig.multiplier_caps="none"``, Eqs. 64-65 as written)
+  grew to 10^4 and the std exploded (to 122 and 316 by epochs 94 and 88).
+
+What breaks the non-literal forms is measured by ``tools/policy_sensitivity.py``: a trained
+CVPO-vanilla policy already pays an adversarial KL of 0.44 at eps = 0.003 (9x
+$\tilde\xi$ = 0.05) and 70 at eps = 0.05, so when the eps ramp of Eq. (67) starts the
+adversarial terms dominate the M-step. In the failed runs the M-step KL (an epoch's mean
+over updates) rose to 0.12-7.8 against its bound 0.02 while the capped multipliers sat at
+their caps.
 
 The likelihood is the paper's expectation $\sum_k q^*_k \log\pi_\theta(a_k|s)$ (rows of
 $q^*$ sum to 1). The public code takes the *mean* over the K particles, which is
@@ -162,37 +160,35 @@ class MStepConfig:
     """Rate of the mean-part multiplier (public code 1.0, times 32)."""
     lr_beta_cov: float = 3200.0
     """Rate of the covariance-part multiplier (public code 100, times 32)."""
-    lr_beta_tilde: float = 32.0
-    """$\\alpha_{\\tilde\\beta}$ of Eq. (65). No public value; the mean-part multiplier's
-    rate, because the decoupled adversarial KL is dominated by its mean part (module
-    docstring). The earlier default, 320 (``lr_beta``'s), froze learning (measured)."""
+    lr_beta_tilde: float = 320.0
+    """$\\alpha_{\\tilde\\beta}$ of Eq. (65). No public value; the full-KL multiplier's rate
+    (``lr_beta``), because the default adversarial KL is the full KL. The mean-part
+    multiplier's rate (32) was measured worse (module docstring, "Defaults")."""
     beta_max: float = 32.0
     """Cap of $\\beta$ for the full vanilla KL (public discrete-action code: 1, times 32)."""
     beta_mean_max: float = 3.2
     """Cap of the mean-part multiplier (public code 0.1, times 32)."""
     beta_cov_max: float = 320.0
     """Cap of the covariance-part multiplier (public code 10, times 32)."""
-    beta_tilde_max: float = 3.2
-    """Cap of $\\tilde\\beta$. No public value; the mean-part multiplier's cap, as for
-    ``lr_beta_tilde``. With the earlier cap 32 the constraint's pull towards the old
-    policy outweighed both likelihood terms about 17 to 1 and SAFER stopped learning (module
-    docstring)."""
+    beta_tilde_max: float = 32.0
+    """Cap of $\\tilde\\beta$. No public value; the full-KL multiplier's cap (``beta_max``),
+    as for ``lr_beta_tilde``."""
     vanilla_step: bool = True
     """Include the vanilla M-step, Eq. (7) (its MLE and its KL constraint); ``False`` is "without VM"."""
     adversarial_mle: bool = False
     """Include the adversarial MLE $\\mathbb{E}_{q^*}\\log\\pi_\\theta(a|\\nu(s))$ of Eq. (8); ``False`` in "without MLE"."""
     adversarial_kl: bool = False
     """Include the $\\tilde\\xi$ constraint of Eq. (8); ``False`` in "without KL"."""
-    adversarial_mle_form: str = "decoupled"
+    adversarial_mle_form: str = "full"
     """How the adversarial MLE of Eq. (8) is written: ``"decoupled"`` (mean at $\\nu(s)$
     fitted under the old covariance at s, covariance at $\\nu(s)$ under the old mean at s,
     as the vanilla term), ``"mean"`` (only the first of those two parts: the covariance is
     left to the vanilla step's trust region) or ``"full"`` ($\\log\\pi_\\theta(a|\\nu(s))$
     literally). See the module docstring for the measurements behind each."""
-    adversarial_kl_form: str = "decoupled"
+    adversarial_kl_form: str = "full"
     """How the $\\tilde\\xi$ constraint of Eq. (8) measures the KL: ``"decoupled"`` (mean
     part + covariance part, one bound $\\tilde\\xi$ on their sum) or ``"full"`` (one full
-    KL). See the module docstring for why the default is decoupled."""
+    KL, Eq. 8 as written). See the module docstring for why the default is the full KL."""
     stop_gradient: bool = False
     """Adversarial KL against ``sg[pi_theta(.|s)]`` instead of $\\pi_{\\theta_i}(\\cdot|s)$ (Appendix B.1)."""
     max_grad_norm: float | None = None

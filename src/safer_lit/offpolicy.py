@@ -175,14 +175,16 @@ class OffPolicyConfig:
     """Covariance bound of the decoupled KL (public CVPO code)."""
     xi_adv: float = 0.05
     r"""$\tilde\xi$ of Eq. (8) (Table 4)."""
-    adversarial_mle_form: str = "decoupled"
-    """Form of the adversarial MLE of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_MLE``; the
-    literal ``"full"`` form made SAFER's std explode, see ``safer_lit.mstep``)."""
-    adversarial_stop_gradient: bool = True
+    adversarial_mle_form: str = "full"
+    """Form of the adversarial MLE of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_MLE``); the
+    default is Eq. (8) as written. The other forms and what they did: ``safer_lit.mstep``."""
+    adversarial_stop_gradient: bool = False
     """The xi-tilde KL against ``sg[pi_theta(.|s)]`` instead of ``pi_theta_i(.|s)``, the
-    variant Appendix B.1 recommends "to pursue training stability" (``MStepConfig.stop_gradient``).
-    Measured: against pi_theta_i the constraint anchors pi_theta(.|nu(s)) to the *old*
-    policy, and SAFER did not learn at ``small`` (archived runs ``safer-beta-tilde-cap*``)."""
+    variant of Appendix B.1 (``MStepConfig.stop_gradient``). Off by default: with it (and
+    the decoupled forms) SAFER did not learn at ``small`` (``safer_lit.mstep``)."""
+    adversarial_kl_form: str = "full"
+    """Form of the xi-tilde KL of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_KL``); the default
+    is the full KL of Eq. (8)."""
     actor_trunk: str = "shared"
     """:data:`ACTOR_TRUNKS`: one ReLU trunk under the mean and Cholesky heads (``"shared"``)
     or one trunk each (``"separate"``, ``networks.GaussianActor(shared_trunk=False)``)."""
@@ -190,9 +192,6 @@ class OffPolicyConfig:
     """:data:`MULTIPLIER_CAPS`: ``"public"`` clips the M-step multipliers to the public CVPO
     code's caps (``MStepConfig``'s ``beta*_max``); ``"none"`` runs Eqs. (64)-(65) as the paper
     writes them, clipped only at 0."""
-    adversarial_kl_form: str = "decoupled"
-    """Form of the xi-tilde KL of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_KL``; the literal
-    ``"full"`` KL can be lowered by widening the policy, see ``safer_lit.mstep``)."""
     actor_lr: float = 0.002
     """alpha_theta of Eq. (66) (Table 4)."""
     max_grad_norm: float | None = None
