@@ -55,10 +55,10 @@ Defaults, and what the other forms did (issue 5, Ball-Circle, ``small``)
 Every form below was trained and evaluated; the runs are archived with their configs
 under ``results/archive/runs/`` and summarised by ``tools/variant_summary.py``
 (``docs/offpolicy_findings.md``, "Session 3"). The literal form is the default because it
-is the paper's and it was the only one whose trust regions held (largest per-epoch M-step
-KL 0.02-0.04 and adversarial KL 0.05-0.06) and whose deterministic policy learned on both
-seeds tried (archived ``safer-full-adversarial-mle-seed{0,1}``). Its policy's std still
-grows (median 4-6 over replay states; ``tools/policy_std.py``): the full likelihood at
+is the paper's and it was the only one whose trust regions held (largest epoch-mean M-step
+KL 0.02-0.04, adversarial KL 0.05-0.07) and whose deterministic policy learned on two of
+three seeds (``results/small/runs/ball-circle/safer``). Its policy's std still grows
+(median 3.7-15 over replay states; ``tools/policy_std.py``): the full likelihood at
 $\nu(s)$ covers the mean mismatch the attack creates with a wider covariance, and the
 full KL falls when the covariance grows.
 
@@ -84,7 +84,7 @@ What breaks the non-literal forms is measured by ``tools/policy_sensitivity.py``
 CVPO-vanilla policy already pays an adversarial KL of 0.44 at eps = 0.003 (9x
 $\tilde\xi$ = 0.05) and 70 at eps = 0.05, so when the eps ramp of Eq. (67) starts the
 adversarial terms dominate the M-step. In the failed runs the M-step KL (an epoch's mean
-over updates) rose to 0.12-7.8 against its bound 0.02 while the capped multipliers sat at
+over updates) rose to 0.095-7.8 against its bound 0.02 while the capped multipliers sat at
 their caps.
 
 The likelihood is the paper's expectation $\sum_k q^*_k \log\pi_\theta(a_k|s)$ (rows of
