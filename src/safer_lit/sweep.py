@@ -525,7 +525,7 @@ def _exit_with_parent(parent: int, every: float = 1.0) -> None:
     """Daemon-thread loop: end this worker once the sweep that spawned it is gone.
 
     A sweep killed by a signal cannot shut its pool down, and its workers would train on
-    unseen (measured: four orphans held both cores for 30 minutes). Their runs
+    unseen (seen: four orphaned workers trained on for 5 to 45 minutes). Their runs
     checkpoint every epoch, so the next sweep resumes them.
     """
     while os.getppid() == parent:
