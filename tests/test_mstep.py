@@ -335,18 +335,24 @@ def test_adversarial_mle_form_is_validated():
         MStepConfig.safer(adversarial_mle_form="both")
 
 
+def _particles_around(n: int, k: int):
+    """n benign means m0, k particles around each (sd 0.3), softmax weights, the old policy."""
+    from safer_lit.networks import CholeskyGaussian
+    torch.manual_seed(0)
+    m0 = torch.randn(n, D_A, dtype=torch.float64)
+    actions = m0[:, None] + 0.3 * torch.randn(n, k, D_A, dtype=torch.float64)
+    weights = torch.softmax(torch.randn(n, k, dtype=torch.float64), -1)
+    old = CholeskyGaussian(m0, 0.3 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1))
+    return m0, actions, weights, old
+
+
 def test_decoupled_adversarial_mle_cannot_buy_likelihood_with_a_wider_covariance():
     """The failure the decoupled form fixes, checked at a known optimum: with the mean at
     nu(s) off the particles' centre by d, the full adversarial MLE is maximised by the
     weighted scatter around the *shifted* mean (which contains d d^T), the decoupled one
     by the scatter around the benign mean, which does not grow with d."""
     from safer_lit.networks import CholeskyGaussian
-    torch.manual_seed(0)
-    n, k = 4, 64
-    m0 = torch.randn(n, D_A, dtype=torch.float64)
-    actions = m0[:, None] + 0.3 * torch.randn(n, k, D_A, dtype=torch.float64)
-    weights = torch.softmax(torch.randn(n, k, dtype=torch.float64), -1)
-    old = CholeskyGaussian(m0, 0.3 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1))
+    m0, actions, weights, old = _particles_around(4, 64)
     m1 = m0 + torch.tensor([2.0, -1.0], dtype=torch.float64)      # the attack moved the mean
 
     def scatter(centre):
@@ -389,12 +395,8 @@ def test_mean_form_adversarial_mle_leaves_the_covariance_alone():
     through the shared trunk, never through the covariance it outputs (the covariance part
     of the decoupled form is what widened SAFER's policy, mstep docstring)."""
     from safer_lit.networks import CholeskyGaussian
-    torch.manual_seed(0)
-    n, k = 4, 16
-    m0 = torch.randn(n, D_A, dtype=torch.float64)
-    actions = m0[:, None] + 0.3 * torch.randn(n, k, D_A, dtype=torch.float64)
-    weights = torch.softmax(torch.randn(n, k, dtype=torch.float64), -1)
-    old = CholeskyGaussian(m0, 0.3 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1))
+    n = 4
+    m0, actions, weights, old = _particles_around(n, 16)
     mean = (m0 + 0.5).requires_grad_(True)
     L = (0.7 * torch.eye(D_A, dtype=torch.float64).expand(n, -1, -1)).clone().requires_grad_(True)
     value = MStep(MStepConfig.safer(adversarial_mle_form="mean"))._adversarial_mle(

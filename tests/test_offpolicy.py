@@ -55,6 +55,9 @@ def test_presets_and_budgets_flow_into_config():
     (dict(task="nope"), r"'nope'.*ball-circle"),
     (dict(epsilon=-0.1), r"epsilon"),
     (dict(bogus=1), r"bogus"),
+    (dict(actor_trunk="split"), r"actor_trunk.*'shared', 'separate'.*'split'"),
+    (dict(multiplier_caps="paper"), r"multiplier_caps.*'public', 'none'.*'paper'"),
+    (dict(adversarial_mle_form="half"), r"adversarial_mle_form.*'decoupled', 'full', 'mean'"),
 ])
 def test_bad_names_raise_with_choices(kwargs, match):
     args = {"method": "safer", "task": "ball-circle", **kwargs}
@@ -187,3 +190,22 @@ def test_td_steps_of_two_critics_are_their_separate_td_steps_bitwise():
         assert fused == apart
     for net, twin in zip(nets, twins):
         assert all(torch.equal(p, q) for p, q in zip(net.parameters(), twin.parameters()))
+
+
+def test_load_learner_restores_the_whole_learner(tmp_path):
+    """offpolicy.load_learner: the checkpoint's actor (as load_agent's), multipliers, counters
+    and replay buffer, ready for the probes in tools/."""
+    cfg = tiny("safer")
+    agent = train(cfg, tmp_path / "run")
+    learner = offpolicy.load_learner(tmp_path / "run")
+    try:
+        assert learner.config == cfg
+        for p, q in zip(learner.actor.parameters(), agent.actor.parameters()):
+            assert torch.equal(p, q)
+        assert learner.epoch == cfg.epochs
+        assert len(learner.buffer) == learner.env_steps > 0
+        assert float(learner.mstep.beta_cov) == _progress(tmp_path / "run").beta_cov.iloc[-1]
+    finally:
+        learner.close()
+    with pytest.raises(FileNotFoundError):
+        offpolicy.load_learner(tmp_path / "missing")

@@ -339,6 +339,16 @@ def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch
     # a different config (here: another epoch count) does not match the record
     assert sweep.finished_dir(Job("ball-circle", "cvpo-vanilla", 0, "smoke", {"epochs": 2}),
                               runs) is None
+    # a record written before a field existed (the key is absent) reads it as its default ...
+    config_file = record / "config.json"
+    recorded = json.loads(config_file.read_text())
+    assert recorded.pop("actor_trunk") == "shared"
+    config_file.write_text(json.dumps(recorded))
+    assert sweep.finished_dir(job, runs) == record
+    # ... but a present key that differs still does not match
+    config_file.write_text(json.dumps({**recorded, "multiplier_caps": "none"}))
+    assert sweep.finished_dir(job, runs) is None
+    config_file.write_text(json.dumps(recorded))
     monkeypatch.setenv("SAFER_LIT_RECORDED", "0")
     assert sweep.finished_dir(job, runs) is None
     with pytest.raises(ValueError, match="not finished"):

@@ -12,7 +12,6 @@ form). This is the measurement behind
 the default ``adversarial_mle_form`` / ``adversarial_kl_form`` in ``safer_lit.mstep``.
 """
 
-import json
 import sys
 from pathlib import Path
 
@@ -27,11 +26,8 @@ from safer_lit.networks import CholeskyGaussian, kl_cov, kl_full, kl_mean
 
 def main(run_dir: Path) -> None:
     torch.set_num_threads(1)
-    raw = json.loads((run_dir / "config.json").read_text())
-    raw["hidden_sizes"] = tuple(raw["hidden_sizes"])
-    cfg = offpolicy.OffPolicyConfig(**raw)
-    learner = offpolicy.OffPolicyLearner(cfg)
-    learner.load_state_dict(torch.load(run_dir / "checkpoint.pt", weights_only=True)["state"])
+    learner = offpolicy.load_learner(run_dir)
+    cfg = learner.config
     actor = learner.actor
     batch = learner.buffer.sample(cfg.batch_size)
     obs = torch.from_numpy(batch["obs"])

@@ -9,7 +9,6 @@ xi-tilde; then the mean |d mu / d s_j| per observation dimension. The measuremen
 the "why SAFER collapses at the start of the eps ramp" finding in docs/offpolicy_findings.md.
 """
 
-import json
 import sys
 from pathlib import Path
 
@@ -23,11 +22,8 @@ from safer_lit.networks import kl_full
 def main(run: Path, eps_list: list[float]) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    raw = json.loads((run / "config.json").read_text())
-    raw["hidden_sizes"] = tuple(raw["hidden_sizes"])
-    cfg = offpolicy.OffPolicyConfig(**raw)
-    learner = offpolicy.OffPolicyLearner(cfg)
-    learner.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=True)["state"])
+    learner = offpolicy.load_learner(run)
+    cfg = learner.config
     obs = torch.from_numpy(learner.buffer.sample(2048)["obs"])
     actor = learner.actor
     with torch.no_grad():

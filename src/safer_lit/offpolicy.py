@@ -105,7 +105,8 @@ from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
            "ACTOR_OPTIMIZERS", "ACTOR_TRUNKS", "MULTIPLIER_CAPS",
-           "make_config", "OffPolicyLearner", "Agent", "train", "load_agent", "run_path",
+           "make_config", "OffPolicyLearner", "Agent", "train", "load_agent", "load_learner",
+           "run_path",
            "episode_seed", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
 
 COLLECT_NOISE: tuple[str, ...] = ("none", "random", "mc")
@@ -357,8 +358,7 @@ class OffPolicyLearner:
         seed_everything(c.seed)
         self.env = make_env(c.task, seed=c.seed, horizon=c.horizon_)
         self.gen = torch.Generator().manual_seed(c.seed)
-        self.actor = GaussianActor(spec.obs_dim, spec.act_dim, c.hidden_sizes,
-                                   shared_trunk=c.actor_trunk == "shared")
+        self.actor = _make_actor(c)
         self.actor_old = make_target(self.actor)
         self.q_r = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=2)
         self.q_c = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=1)
@@ -438,11 +438,13 @@ class OffPolicyLearner:
         ``(particles, executed particles, solution, diagnostics)``."""
         c = self.config
         self.actor_old.load_state_dict(self.actor.state_dict())
-        particles = self.actor_old.sample(obs, c.particles, self.gen)        # (N, K, d_a)
+        with torch.no_grad():       # = actor_old.sample(obs, K, gen), keeping the distribution
+            old = self.actor_old.distribution(obs)
+            particles = old.sample(c.particles, self.gen)                    # (N, K, d_a)
         executed = particles.clamp(-1.0, 1.0)                                # what the env does
+        # marginal std sqrt(diag(L L^T)): the widening that broke SAFER is seen here
+        std = float(old.scale_tril.norm(dim=-1).median())
         with torch.inference_mode():
-            # marginal std sqrt(diag(L L^T)): the widening that broke SAFER is seen here
-            std = float(self.actor_old.distribution(obs).scale_tril.norm(dim=-1).median())
             q_r = self.q_r_target(obs, executed).double().numpy()
             q_c = self.q_c_target(obs, executed).double().numpy()
         sol = solve_dual(q_r, q_c, self.kappa, c.delta, init=self.warm)
@@ -584,6 +586,15 @@ def train(config: OffPolicyConfig, run_dir: str | Path, *, stop_after: int | Non
 def load_agent(run_dir: str | Path) -> Agent:
     """The agent of the last checkpoint in ``run_dir`` (the final one once the run is done)."""
     return training.load_agent(run_dir, OffPolicyConfig, _make_actor, lambda c: c.hidden_sizes)
+
+
+def load_learner(run_dir: str | Path) -> OffPolicyLearner:
+    """The whole learner of the last checkpoint in ``run_dir``: networks, optimisers,
+    multipliers and replay buffer, for probing a run (``tools/``). Call ``close()`` after."""
+    values, state, _ = training.read_run(run_dir)
+    learner = OffPolicyLearner(training.config_from_dict(OffPolicyConfig, values))
+    learner.load_state_dict(state)
+    return learner
 
 
 def _make_actor(config: OffPolicyConfig) -> GaussianActor:
