@@ -104,6 +104,24 @@ def checkpoint_seconds(learner, repeats: int = 5) -> list[float]:
     return out, size
 
 
+def particle_gemm_gflops(learner, repeats: int = 50) -> tuple[int, int, float]:
+    """GFLOP/s of one ``F.linear`` at the shape of the E-step critics' hidden layer (N K x H x H)."""
+    import torch
+    from torch.nn import functional as F
+
+    c = learner.config
+    h = c.hidden_sizes[-1]
+    x = torch.randn(c.batch_size * c.particles, c.hidden_sizes[0])
+    w, b = torch.randn(h, c.hidden_sizes[0]), torch.randn(h)
+    for _ in range(5):
+        F.linear(x, w, b)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        F.linear(x, w, b)
+    dt = (time.perf_counter() - t) / repeats
+    return x.shape[0], h, 2 * x.shape[0] * x.shape[1] * h / dt / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=60, help="timed updates per method")
@@ -160,6 +178,16 @@ def main() -> None:
           f"two td_step calls {1e3 * apart:.2f} ms, {apart / fused:.2f}x")
     ratio = statistics.median(times["safer"]["total"]) / statistics.median(times["cvpo-vanilla"]["total"])
     print(f"\nsafer update / cvpo-vanilla update = {ratio:.2f}x")
+    # The floor: what CVPO-vanilla's loop would reach if its M-step cost nothing.
+    cv = times["cvpo-vanilla"]
+    rest = sum(statistics.median(cv[k]) for k in ("sample", "critic", "e-step"))
+    per_step = 0.2 * rest + statistics.median(collect_s["cvpo-vanilla"]) / 1000
+    gflops = particle_gemm_gflops(learners["cvpo-vanilla"])
+    print(f"\nfloor: with a free M-step, CVPO-vanilla at 0.2 updates per env step would run at "
+          f"{1 / per_step:.0f} env steps/s (sample + critic + e-step {1e3 * rest:.2f} ms per "
+          f"update, collection {1e3 * per_step - 200 * rest:.2f} ms per env step)")
+    print(f"the E-step's hidden-layer GEMM (N K = {gflops[0]} particles, {gflops[1]} x {gflops[1]}) "
+          f"runs at {gflops[2]:.0f} GFLOP/s on this thread")
 
 
 if __name__ == "__main__":

@@ -58,11 +58,25 @@ def test_presets_and_budgets_flow_into_config():
     (dict(actor_trunk="split"), r"actor_trunk.*'shared', 'separate'.*'split'"),
     (dict(multiplier_caps="paper"), r"multiplier_caps.*'public', 'none'.*'paper'"),
     (dict(adversarial_mle_form="half"), r"adversarial_mle_form.*'decoupled', 'full', 'mean'"),
+    (dict(lr_beta_tilde=-1.0), r"lr_beta_tilde.*-1.0"),
+    (dict(beta_tilde_max=float("nan")), r"beta_tilde_max.*nan"),
 ])
 def test_bad_names_raise_with_choices(kwargs, match):
     args = {"method": "safer", "task": "ball-circle", **kwargs}
     with pytest.raises(ValueError, match=match):
         make_config(args.pop("method"), args.pop("task"), 0, **args)
+
+
+def test_beta_tilde_rate_and_cap_are_recorded_and_reach_the_mstep():
+    cfg = make_config("safer", "ball-circle", 0, lr_beta_tilde=32.0, beta_tilde_max=3.2)
+    assert cfg.to_dict()["lr_beta_tilde"] == 32.0 and cfg.to_dict()["beta_tilde_max"] == 3.2
+    m = cfg.mstep_config()
+    assert (m.lr_beta_tilde, m.beta_tilde_max) == (32.0, 3.2)
+    default = make_config("safer", "ball-circle", 0).mstep_config()
+    assert (default.lr_beta_tilde, default.beta_tilde_max) == (320.0, 32.0)
+    # multiplier_caps="none" lifts this cap as it lifts the others
+    uncapped = make_config("safer", "ball-circle", 0, beta_tilde_max=3.2, multiplier_caps="none")
+    assert uncapped.mstep_config().beta_tilde_max == float("inf")
 
 
 def _progress(path):
@@ -209,3 +223,13 @@ def test_load_learner_restores_the_whole_learner(tmp_path):
         learner.close()
     with pytest.raises(FileNotFoundError):
         offpolicy.load_learner(tmp_path / "missing")
+
+
+def test_a_run_dir_in_training_is_not_trained_twice(tmp_path):
+    from safer_lit.runs import RunBusy, RunDir
+
+    cfg = tiny("cvpo-vanilla", epochs=1)
+    with RunDir(tmp_path / "r", cfg.to_dict()).exclusive():
+        with pytest.raises(RunBusy, match="another process"):
+            train(cfg, tmp_path / "r")
+    assert train(cfg, tmp_path / "r") is not None     # free again once the holder is done

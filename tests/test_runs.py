@@ -1,13 +1,15 @@
 """safer_lit.runs: config, progress log, atomic checkpoints, resume, RNG state."""
 
 import json
+import os
 import random
 
 import numpy as np
 import pytest
 import torch
 
-from safer_lit.runs import ConfigMismatch, RunDir, rng_state, seed_everything, set_rng_state
+from safer_lit.runs import (ConfigMismatch, RunBusy, RunDir, rng_state, seed_everything,
+                             set_rng_state)
 
 
 def test_config_written_once_and_checked(tmp_path):
@@ -79,3 +81,28 @@ def test_single_threaded_limits_and_restores():
         assert torch.get_num_threads() == 1
         assert all(pool["num_threads"] == 1 for pool in threadpool_info())
     assert torch.get_num_threads() == before
+
+
+def test_one_trainer_per_run_dir_and_the_lock_dies_with_its_holder(tmp_path):
+    import subprocess
+    import sys
+    import textwrap
+
+    run = RunDir(tmp_path / "r", {"a": 1})
+    with run.exclusive():
+        with pytest.raises(RunBusy, match=rf"{os.getpid()}"):
+            with RunDir(tmp_path / "r", {"a": 1}).exclusive():
+                pass
+    with run.exclusive():          # released on exit, so it can be taken again
+        pass
+    # a holder that is killed (here: exits without releasing) frees the folder
+    code = textwrap.dedent(f"""
+        import os
+        from safer_lit.runs import RunDir
+        cm = RunDir({str(tmp_path / 'r')!r}, {{"a": 1}}).exclusive()
+        cm.__enter__()
+        os._exit(0)
+    """)
+    subprocess.run([sys.executable, "-c", code], check=True)
+    with run.exclusive():
+        pass

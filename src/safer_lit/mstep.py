@@ -406,7 +406,7 @@ class MStep:
         params = [p for p in actor.parameters() if p.requires_grad]
         nan = float("nan")
         loss_value = mle_value = mle_adv_value = nan
-        for _ in range(cfg.iterations):
+        for it in range(cfg.iterations):
             new, new_adv = forward()
             loss = new.mean.new_zeros(())
             # -- vanilla M-step, Eq. (7) -------------------------------------
@@ -437,15 +437,17 @@ class MStep:
             if cfg.adversarial_mle:
                 mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
                 loss = loss - mle_adv
-                mle_adv_value = float(mle_adv.detach())
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
-            loss_value = float(loss.detach())
-            with torch.no_grad():
-                mle_value = float(weighted_log_likelihood(new, actions, weights))
+            if it == cfg.iterations - 1:   # diagnostics of the last iteration only
+                loss_value = float(loss.detach())
+                if cfg.adversarial_mle:
+                    mle_adv_value = float(mle_adv.detach())
+                with torch.no_grad():
+                    mle_value = float(weighted_log_likelihood(new, actions, weights))
 
         with torch.no_grad():
             new, new_adv = forward()

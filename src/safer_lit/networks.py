@@ -137,15 +137,16 @@ def _check_pair(p: CholeskyGaussian, q: CholeskyGaussian) -> None:
                          f"and {tuple(q.mean.shape)}")
 
 
-def _kl_parts(p: CholeskyGaussian, q: CholeskyGaussian) -> tuple[Tensor, Tensor]:
-    """Covariance part of KL(p || q) and the Mahalanobis term under Sigma_q."""
-    d = p.act_dim
+def _kl_cov_part(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
+    """Covariance part of KL(p || q): 0.5 [tr(Sigma_q^-1 Sigma_p) - d + log |Sigma_q| / |Sigma_p|]."""
     trace = _solve_lower(q.scale_tril, p.scale_tril).square().sum((-1, -2))  # tr(Sq^-1 Sp)
     log_det = 2.0 * (_half_log_det(q.scale_tril) - _half_log_det(p.scale_tril))
-    cov = 0.5 * (trace - d + log_det)
-    delta = (q.mean - p.mean).unsqueeze(-1)
-    maha_q = _solve_lower(q.scale_tril, delta).square().sum((-1, -2))
-    return cov, 0.5 * maha_q
+    return 0.5 * (trace - p.act_dim + log_det)
+
+
+def _half_maha(L: Tensor, delta_mean: Tensor) -> Tensor:
+    """0.5 dmu^T (L L^T)^-1 dmu per state, for ``delta_mean`` (B, d)."""
+    return 0.5 * _solve_lower(L, delta_mean.unsqueeze(-1)).square().sum((-1, -2))
 
 
 def kl_full(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
@@ -158,8 +159,7 @@ def kl_full(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
     $\pi_\theta$, the order of Eqs. (7) and (8).
     """
     _check_pair(p, q)
-    cov, mean_under_q = _kl_parts(p, q)
-    return cov + mean_under_q
+    return _kl_cov_part(p, q) + _half_maha(q.scale_tril, q.mean - p.mean)
 
 
 def kl_mean(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
@@ -169,8 +169,7 @@ def kl_mean(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
     measured with the *old* covariance. Shape ``(B,)``.
     """
     _check_pair(p, q)
-    delta = (q.mean - p.mean).unsqueeze(-1)
-    return 0.5 * _solve_lower(p.scale_tril, delta).square().sum((-1, -2))
+    return _half_maha(p.scale_tril, q.mean - p.mean)
 
 
 def kl_cov(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
@@ -185,7 +184,7 @@ def kl_cov(p: CholeskyGaussian, q: CholeskyGaussian) -> Tensor:
     means do), and otherwise differ by that cross term.
     """
     _check_pair(p, q)
-    return _kl_parts(p, q)[0]
+    return _kl_cov_part(p, q)
 
 
 # -----------------------------------------------------------------------------

@@ -189,6 +189,13 @@ class OffPolicyConfig:
     actor_trunk: str = "shared"
     """:data:`ACTOR_TRUNKS`: one ReLU trunk under the mean and Cholesky heads (``"shared"``)
     or one trunk each (``"separate"``, ``networks.GaussianActor(shared_trunk=False)``)."""
+    lr_beta_tilde: float = 320.0
+    r"""$\alpha_{\tilde\beta}$ of Eq. (65), the rate of the $\tilde\xi$ multiplier
+    (``MStepConfig.lr_beta_tilde``: the full-KL multiplier's rate, as the default adversarial
+    KL is the full KL; session-2 runs used the mean-part multiplier's 32)."""
+    beta_tilde_max: float = 32.0
+    r"""Cap of $\tilde\beta$ under ``multiplier_caps="public"`` (``MStepConfig.beta_tilde_max``;
+    session-2 runs used 3.2)."""
     multiplier_caps: str = "public"
     """:data:`MULTIPLIER_CAPS`: ``"public"`` clips the M-step multipliers to the public CVPO
     code's caps (``MStepConfig``'s ``beta*_max``); ``"none"`` runs Eqs. (64)-(65) as the paper
@@ -236,7 +243,7 @@ class OffPolicyConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"{name} must be a positive int; got {v!r}")
         for name in ("critic_lr", "actor_lr", "delta", "xi", "xi_cov", "xi_adv", "train_attack_lr",
-                     "cost_limit"):
+                     "cost_limit", "lr_beta_tilde", "beta_tilde_max"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a finite number > 0; got {v!r}")
@@ -270,7 +277,8 @@ class OffPolicyConfig:
 
     def mstep_config(self) -> MStepConfig:
         common = dict(iterations=self.mstep_iterations, xi_mean=self.xi, xi_cov=self.xi_cov,
-                      xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm)
+                      xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm,
+                      lr_beta_tilde=self.lr_beta_tilde, beta_tilde_max=self.beta_tilde_max)
         if self.multiplier_caps == "none":
             common.update(beta_max=math.inf, beta_mean_max=math.inf, beta_cov_max=math.inf,
                           beta_tilde_max=math.inf)

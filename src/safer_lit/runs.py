@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
@@ -29,7 +30,7 @@ import numpy as np
 import torch
 
 __all__ = ["seed_everything", "single_threaded", "rng_state", "set_rng_state", "RunDir",
-           "ConfigMismatch"]
+           "ConfigMismatch", "RunBusy"]
 
 
 def seed_everything(seed: int) -> None:
@@ -91,6 +92,10 @@ def _to_tuples(obj):
 
 class ConfigMismatch(ValueError):
     """A run directory already holds a run with a different configuration."""
+
+
+class RunBusy(RuntimeError):
+    """Another process is training in this run directory (:meth:`RunDir.exclusive`)."""
 
 
 def _jsonable(config: dict[str, Any]) -> dict[str, Any]:
@@ -206,6 +211,33 @@ class RunDir:
         blob = torch.load(path, weights_only=True)
         self._truncate_progress(blob["epochs_done"])
         return blob["epochs_done"], blob["state"]
+
+    # -- one trainer at a time ----------------------------------------------------
+    LOCK = ".lock"
+
+    @contextlib.contextmanager
+    def exclusive(self):
+        """Hold this folder's lock while training in it; raise :class:`RunBusy` if another
+        process holds it. Two trainers on one folder would interleave their progress rows
+        and overwrite each other's checkpoints. The lock is an ``flock`` on ``.lock``, so
+        the kernel releases it when its holder dies: a killed run never blocks its resume."""
+        path = self.path / self.LOCK
+        with path.open("a+") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                holder = f.read().strip() or "unknown"
+                raise RunBusy(f"{self.path} is being trained by another process (pid {holder}); "
+                              f"wait for it to finish or stop it") from None
+            f.seek(0)
+            f.truncate()
+            f.write(f"{os.getpid()}\n")
+            f.flush()
+            try:
+                yield self
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     # -- completion --------------------------------------------------------------
     def mark_done(self, summary: dict[str, Any] | None = None) -> None:

@@ -118,21 +118,25 @@ def train(config: Any, run_dir: str | Path, make_learner: Callable[[Any], Learne
       marking the run done (as if killed after that epoch's checkpoint); a later
       call resumes. For tests and for time-sliced runs.
     * ``on_epoch(row)`` is called after each epoch's row and checkpoint are written.
+    * A directory another process is training in raises :class:`~safer_lit.runs.RunBusy`.
 
     ``make_learner(config)`` builds a fresh :class:`Learner`.
     """
     run = RunDir(run_dir, config.to_dict())
     if run.done:
         return load_agent(run_dir)
-    if config.torch_threads == 1:      # torch and BLAS on one thread (runs.single_threaded)
-        with single_threaded():
+    with run.exclusive():
+        if run.done:                   # finished by the process that held the lock before us
+            return load_agent(run_dir)
+        if config.torch_threads == 1:  # torch and BLAS on one thread (runs.single_threaded)
+            with single_threaded():
+                return _train(config, run, make_learner, stop_after, on_epoch, progress_desc)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(config.torch_threads)
+        try:
             return _train(config, run, make_learner, stop_after, on_epoch, progress_desc)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.torch_threads)
-    try:
-        return _train(config, run, make_learner, stop_after, on_epoch, progress_desc)
-    finally:
-        torch.set_num_threads(threads)
+        finally:
+            torch.set_num_threads(threads)
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3      # glibc's mallopt parameters (malloc.h)
