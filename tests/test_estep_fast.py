@@ -75,3 +75,28 @@ def test_small_eta_uses_the_max_shift_and_stays_exact():
     np.testing.assert_allclose(sol.q.sum(axis=1), 1.0, rtol=1e-12)
     if sol.status == "optimal":
         assert math.isclose(sol.kl, 2.5, rel_tol=1e-7)
+
+
+@pytest.mark.parametrize("prior", ["uniform", "random"])
+def test_hessian_near_the_exp_limit_does_not_overflow(prior):
+    """Just below _EXP_SAFE the unshifted exp(u) is ~1e303, and exp(u) u^2 overflows a
+    float64; the Hessian must still be the covariance of (u, c) under q (Eq. 5)."""
+    inst = random_instance(16, 8, seed=4, prior=prior)
+    prob = _problem(inst, inst.weights)
+    eta = float(prob.R.max()) / (estep._EXP_SAFE - 0.5)   # lam = 0: the top u is 699.5, no shift
+    u = prob.R / eta
+    log_p = prob.logP if prior == "random" else np.zeros_like(u)
+    z = u + log_p
+    # the largest term of the unshifted sum, exp(z) u^2, is beyond a float64 (in logs)
+    assert (z + 2 * np.log(np.abs(u) + 1e-300)).max() > np.log(np.finfo(float).max)
+    with np.errstate(over="raise", invalid="raise"):   # no overflow warning escapes either
+        ev = prob.evaluate(eta, 0.0, hessian=True)
+    q = np.exp(z - z.max(axis=1, keepdims=True))
+    q /= q.sum(axis=1, keepdims=True)
+    var_u = (q * u * u).sum(1) - (q * u).sum(1) ** 2
+    var_c = (q * prob.C * prob.C).sum(1) - (q * prob.C).sum(1) ** 2
+    cov = (q * u * prob.C).sum(1) - (q * u).sum(1) * (q * prob.C).sum(1)
+    n = u.shape[0]
+    assert math.isclose(ev.h_ee, var_u.sum() / (n * eta), rel_tol=1e-6)
+    assert math.isclose(ev.h_ll, var_c.sum() / (n * eta), rel_tol=1e-6, abs_tol=1e-12)
+    assert math.isclose(ev.h_el, cov.sum() / (n * eta), rel_tol=1e-6, abs_tol=1e-12)

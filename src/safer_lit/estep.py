@@ -627,10 +627,17 @@ class _Problem:
         W, n = self.W, self.n
         E = S * inv                                      # per state E_q[c], E_q[u]
         (cc, cu), (_, uu) = (E @ E.T).tolist()           # sums over states of their products
-        var_c = float(np.vecdot(W, self.C2) @ inv) - cc
-        np.multiply(W, self.U, out=W)
-        self._w_stale = True
-        sum_uc, sum_uu = (np.vecdot(W, self.CU) @ inv).tolist()
+        with np.errstate(over="ignore", invalid="ignore"):
+            var_c = float(np.vecdot(W, self.C2) @ inv) - cc
+            np.multiply(W, self.U, out=W)
+            self._w_stale = True
+            sum_uc, sum_uu = (np.vecdot(W, self.CU) @ inv).tolist()
+        if not (math.isfinite(var_c) and math.isfinite(sum_uc) and math.isfinite(sum_uu)):
+            # Unshifted exp(u) may reach exp(700) ~ 1e304 (_EXP_SAFE), and times u^2 that
+            # overflows. The same sums from q = exp(u) / S0 (entries <= 1) cannot.
+            q = np.exp(self.U if self.uniform else np.add(self.U, self.logP)) * inv[:, None]
+            var_c = float(np.vecdot(q, self.C2).sum()) - cc
+            sum_uc, sum_uu = np.vecdot(q * self.U, self.CU).sum(axis=1).tolist()
         var_u = sum_uu - uu
         cov_uc = sum_uc - cu
         ev.h_ee = max(var_u, 0.0) / (n * eta)
