@@ -178,14 +178,18 @@ def main() -> None:
           f"two td_step calls {1e3 * apart:.2f} ms, {apart / fused:.2f}x")
     ratio = statistics.median(times["safer"]["total"]) / statistics.median(times["cvpo-vanilla"]["total"])
     print(f"\nsafer update / cvpo-vanilla update = {ratio:.2f}x")
-    # The floor: what CVPO-vanilla's loop would reach if its M-step cost nothing.
-    cv = times["cvpo-vanilla"]
-    rest = sum(statistics.median(cv[k]) for k in ("sample", "critic", "e-step"))
-    per_step = 0.2 * rest + statistics.median(collect_s["cvpo-vanilla"]) / 1000
+    # The floor: what each loop would reach at 0.2 updates per env step if its M-step cost nothing.
+    print()
+    for m in methods:
+        rest = sum(statistics.median(times[m][k]) for k in PHASES if k != "m-step")
+        collect = statistics.median(collect_s[m]) / 1000
+        per_step = 0.2 * rest + collect
+        now = 0.2 * (rest + statistics.median(times[m]["m-step"])) + collect
+        print(f"floor: with a free M-step, {m} at 0.2 updates per env step would run at "
+              f"{1 / per_step:.0f} env steps/s, {now / per_step:.2f}x its rate with the M-step "
+              f"(the other phases {1e3 * rest:.2f} ms per update, collection "
+              f"{1e3 * collect:.2f} ms per env step)")
     gflops = particle_gemm_gflops(learners["cvpo-vanilla"])
-    print(f"\nfloor: with a free M-step, CVPO-vanilla at 0.2 updates per env step would run at "
-          f"{1 / per_step:.0f} env steps/s (sample + critic + e-step {1e3 * rest:.2f} ms per "
-          f"update, collection {1e3 * per_step - 200 * rest:.2f} ms per env step)")
     print(f"the E-step's hidden-layer GEMM (N K = {gflops[0]} particles, {gflops[1]} x {gflops[1]}) "
           f"runs at {gflops[2]:.0f} GFLOP/s on this thread")
 
