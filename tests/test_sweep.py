@@ -177,6 +177,12 @@ def test_plan(runs, capsys):
         row, = sweep.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[])
         cfg = Job("ball-circle", "ppol", 0, "smoke").config()
         assert row["env_steps"] == cfg.epochs * cfg.steps_per_epoch
+        # no updates_per_step to scale by: the method's runs at other settings give the rate
+        other = {"method": "ppol", "task": "ball-circle", "steps_per_s": 2000.0,
+                 "config": {**cfg.to_dict(), "train_attack_steps": cfg.train_attack_steps + 5}}
+        row, = sweep.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[other])
+        assert row["steps_per_s"] == pytest.approx(2000.0)
+        assert row["basis"].startswith("measured at other settings")
 
 
 # -- running ----------------------------------------------------------------------

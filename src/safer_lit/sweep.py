@@ -73,7 +73,8 @@ measured where possible, from the ``done.json`` (``steps_per_s``) of finished ru
 speed-relevant fields (:data:`SPEED_FIELDS`), then the same method and fields on
 another task, then any run of the method with its seconds per step scaled by the ratio
 of ``updates_per_step`` (the module docstring of ``safer_lit.offpolicy``: that ratio
-sets the wall time). Without any run of the method, :data:`DEFAULT_STEPS_PER_S` is
+sets the wall time), then any run of the method as it is (on-policy methods have no
+``updates_per_step``). Without any run of the method, :data:`DEFAULT_STEPS_PER_S` is
 used (scaled the same way). Network size and the training-attack steps are not modelled, so for the
 ``paper`` budget (256x256 networks, 200-step training attacks) the estimate is a
 lower bound. Evaluation uses :data:`EVAL_STEPS_PER_S`.
@@ -751,6 +752,10 @@ def _rate(config: dict[str, Any], speeds: list[dict[str, Any]]) -> tuple[float, 
         near = [s for s in scalable if s["task"] == task] or scalable
         rates = [s["steps_per_s"] * s["config"]["updates_per_step"] / u for s in near]
         return _mean(rates), f"scaled from {near[0]['task']} (updates_per_step)"
+    if same:   # e.g. an on-policy method (no updates_per_step) at other attack steps
+        near = [s for s in same if s["task"] == task] or same
+        return _mean([s["steps_per_s"] for s in near]), \
+            f"measured at other settings ({len(near)} runs, {near[0]['task']})"
     rate, at = DEFAULT_STEPS_PER_S
     return (rate * at / u if u else rate), "default (never run here)"
 
