@@ -62,12 +62,15 @@ def reference_loss(cfg, m, actor, old, states, actions, weights, perturbed):
         if cfg.adversarial_kl:
             r_mean, r_L = (n.mean.detach(), n.scale_tril.detach()) if cfg.stop_gradient \
                 else (o.mean, o.scale_tril)
+            k_mean = kl_divergence(mvn(r_mean, r_L), mvn(a.mean, r_L)).mean()
+            k_cov = kl_divergence(mvn(r_mean, r_L), mvn(r_mean, a.scale_tril)).mean()
             if cfg.adversarial_kl_form == "full":
                 k = kl_divergence(mvn(r_mean, r_L), mvn(a.mean, a.scale_tril)).mean()
-            else:   # decoupled: mean part under the reference covariance + covariance part
-                k = kl_divergence(mvn(r_mean, r_L), mvn(a.mean, r_L)).mean() \
-                    + kl_divergence(mvn(r_mean, r_L), mvn(r_mean, a.scale_tril)).mean()
-            loss = loss + float(m.beta_tilde) * k
+                loss = loss + float(m.beta_tilde) * k
+            elif cfg.adversarial_kl_form == "decoupled":   # both parts under one multiplier
+                loss = loss + float(m.beta_tilde) * (k_mean + k_cov)
+            else:                                          # separate: one multiplier each
+                loss = loss + float(m.beta_tilde) * k_mean + float(m.beta_tilde_cov) * k_cov
         if cfg.adversarial_mle and cfg.adversarial_mle_form == "full":
             loss = loss - expected_log_lik(mvn(a.mean, a.scale_tril), actions, weights)
         elif cfg.adversarial_mle:   # decoupled: mean under the old covariance, and vice versa
@@ -86,6 +89,8 @@ CONFIGS = {
     "safer-full-adversarial-mle": MStepConfig.safer(adversarial_mle_form="full"),
     "safer-full-adversarial-kl": MStepConfig.safer(adversarial_kl_form="full"),
     "safer-mean-adversarial-mle": MStepConfig.safer(adversarial_mle_form="mean"),
+    "safer-separate-adversarial-kl": MStepConfig.safer(adversarial_kl_form="separate",
+                                                       adversarial_mle_form="mean"),
     "safer-full-adversarial-kl-stop-gradient": MStepConfig.safer(adversarial_kl_form="full",
                                                                  stop_gradient=True),
     **{name: MStepConfig.ablation(name) for name in ABLATIONS if name != "full"},
@@ -101,7 +106,8 @@ def test_policy_step_is_the_gradient_of_eq_62(name):
     actor, old, states, actions, weights, perturbed = problem(dtype=torch.float64, shift_old=0.05)
     m = MStep(cfg)
     m.load_state_dict({"beta": torch.tensor(2.0), "beta_mean": torch.tensor(0.7),
-                       "beta_cov": torch.tensor(5.0), "beta_tilde": torch.tensor(3.0)})
+                       "beta_cov": torch.tensor(5.0), "beta_tilde": torch.tensor(3.0),
+                       "beta_tilde_cov": torch.tensor(4.0)})
     ref_actor = copy.deepcopy(actor)
     loss = reference_loss(cfg, m, ref_actor, old, states, actions, weights,
                           perturbed if cfg.robust else None)
@@ -192,6 +198,30 @@ def test_beta_tilde_moves_with_the_adversarial_constraint_violation(stop_gradien
     assert out["beta_tilde"] == 0.0
 
 
+def test_separate_adversarial_kl_bounds_each_part_with_its_own_multiplier():
+    """adversarial_kl_form="separate": the mean part against xi_adv moves beta_tilde, the
+    covariance part against xi_cov moves beta_tilde_cov (Eqs. 64-65, one step each)."""
+    from safer_lit.networks import kl_cov, kl_mean
+
+    actor, old, states, actions, weights, perturbed = problem(shift_old=0.05)
+    far = states + 2.0
+    with torch.no_grad():
+        ref, adv = old.distribution(states), actor.distribution(far)
+        k_mean, k_cov = float(kl_mean(ref, adv).mean()), float(kl_cov(ref, adv).mean())
+    cfg = MStepConfig.safer(iterations=1, adversarial_kl_form="separate", xi_adv=1e-4,
+                            xi_cov=1e-6, beta_tilde_max=math.inf, beta_cov_max=math.inf)
+    assert k_mean > cfg.xi_adv and k_cov > cfg.xi_cov
+    m = MStep(cfg)
+    out = m.update(actor, old, torch.optim.SGD(actor.parameters(), lr=0.0), states, actions,
+                   weights, far)
+    assert out["beta_tilde"] == pytest.approx(cfg.lr_beta_tilde * (k_mean - cfg.xi_adv), rel=1e-5)
+    assert out["beta_tilde_cov"] == pytest.approx(cfg.lr_beta_cov * (k_cov - cfg.xi_cov), rel=1e-5)
+    # the other forms never touch beta_tilde_cov
+    out = MStep(MStepConfig.safer(iterations=1)).update(
+        actor, old, torch.optim.SGD(actor.parameters(), lr=0.0), states, actions, weights, far)
+    assert out["beta_tilde_cov"] == 0.0
+
+
 def test_ablations_leave_unused_multipliers_alone():
     actor, old, states, actions, weights, perturbed = problem(shift_old=0.05)
     for name, untouched in (("without_vm", ("beta_mean", "beta_cov")),
@@ -273,8 +303,9 @@ def test_multipliers_round_trip_through_torch_weights_only():
     blob.seek(0)
     m2 = MStep(MStepConfig.safer())
     m2.load_state_dict(torch.load(blob, weights_only=True))
+    # a checkpoint written before beta_tilde_cov existed reads it as 0
     assert {k: float(v) for k, v in m2.state_dict().items()} == \
-        {"beta": 1.5, "beta_mean": 0.25, "beta_cov": 7.0, "beta_tilde": 2.0}
+        {"beta": 1.5, "beta_mean": 0.25, "beta_cov": 7.0, "beta_tilde": 2.0, "beta_tilde_cov": 0.0}
     m2.reset()
     assert all(float(v) == 0 for v in m2.state_dict().values())
     with pytest.raises(ValueError, match="beta_tilde"):
@@ -386,7 +417,7 @@ def test_decoupled_adversarial_kl_cannot_be_lowered_by_widening():
         (slopes[form],) = torch.autograd.grad(kl, log_scale)
     assert float(slopes["full"]) < -0.1                          # widening lowers the full KL
     assert abs(float(slopes["decoupled"])) < 1e-12               # ... but not the decoupled one
-    with pytest.raises(ValueError, match=r"adversarial_kl_form.*'decoupled', 'full'"):
+    with pytest.raises(ValueError, match=r"adversarial_kl_form.*'decoupled', 'full', 'separate'"):
         MStepConfig.safer(adversarial_kl_form="sum")
 
 

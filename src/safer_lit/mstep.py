@@ -130,8 +130,12 @@ VANILLA_KL: tuple[str, ...] = ("decoupled", "full")
 ADVERSARIAL_MLE: tuple[str, ...] = ("decoupled", "full", "mean")
 """Choices of :attr:`MStepConfig.adversarial_mle_form`."""
 
-ADVERSARIAL_KL: tuple[str, ...] = ("decoupled", "full")
-"""Choices of :attr:`MStepConfig.adversarial_kl_form`."""
+ADVERSARIAL_KL: tuple[str, ...] = ("decoupled", "full", "separate")
+r"""Choices of :attr:`MStepConfig.adversarial_kl_form`: ``full`` (Eq. 8 as written),
+``decoupled`` (mean part + covariance part under the one bound $\tilde\xi$) and ``separate``
+(the vanilla term's MPO split applied to Eq. 8: the mean part bounded by $\tilde\xi$ with
+$\tilde\beta$, the covariance part by ``xi_cov`` with its own multiplier
+``beta_tilde_cov`` at the vanilla covariance multiplier's rate and cap)."""
 
 
 @dataclass(frozen=True)
@@ -279,12 +283,16 @@ class MStep:
     """Runs M-steps with persistent Lagrange multipliers (``beta*``), Eqs. (62)-(66).
 
     Multipliers: ``beta`` (full vanilla KL), ``beta_mean`` and ``beta_cov``
-    (decoupled vanilla KL), ``beta_tilde`` (adversarial KL). All start at 0 and
+    (decoupled vanilla KL), ``beta_tilde`` (adversarial KL, or its mean part under
+    ``adversarial_kl_form="separate"``) and ``beta_tilde_cov`` (its covariance part
+    under ``"separate"``). All start at 0 and
     are 0-dimensional tensors; :meth:`state_dict` / :meth:`load_state_dict`
     checkpoint them.
     """
 
-    MULTIPLIERS: tuple[str, ...] = ("beta", "beta_mean", "beta_cov", "beta_tilde")
+    MULTIPLIERS: tuple[str, ...] = ("beta", "beta_mean", "beta_cov", "beta_tilde", "beta_tilde_cov")
+    LATER: tuple[str, ...] = ("beta_tilde_cov",)
+    """Multipliers added after checkpoints were first written; a state without them reads them as 0."""
 
     def __init__(self, config: MStepConfig | None = None):
         config = MStepConfig() if config is None else config
@@ -302,6 +310,7 @@ class MStep:
         return {name: getattr(self, name).clone() for name in self.MULTIPLIERS}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        state = {**{name: torch.zeros((), dtype=torch.float64) for name in self.LATER}, **state}
         missing = set(self.MULTIPLIERS) - set(state)
         if missing:
             raise ValueError(f"state lacks multipliers {sorted(missing)}")
@@ -317,7 +326,7 @@ class MStep:
         r"""The KL of the $\tilde\xi$ constraint of Eq. (8), full or decoupled, mean over states."""
         if self.config.adversarial_kl_form == "full":
             return kl_full(ref, new_adv).mean()
-        return kl_mean(ref, new_adv).mean() + kl_cov(ref, new_adv).mean()
+        return kl_mean(ref, new_adv).mean() + kl_cov(ref, new_adv).mean()   # decoupled, separate
 
     def _adversarial_mle(self, old: CholeskyGaussian, new_adv: CholeskyGaussian,
                          actions: Tensor, weights: Tensor) -> Tensor:
@@ -430,10 +439,20 @@ class MStep:
             # -- adversarial step, Eq. (8) -----------------------------------
             if cfg.adversarial_kl:
                 ref = new.detach() if cfg.stop_gradient else old
-                k_adv = self._adversarial_kl(ref, new_adv)
-                self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
-                             cfg.beta_tilde_max)
-                loss = loss + float(self.beta_tilde) * k_adv
+                if cfg.adversarial_kl_form == "separate":
+                    k_adv_mean = kl_mean(ref, new_adv).mean()
+                    k_adv_cov = kl_cov(ref, new_adv).mean()
+                    self._ascend("beta_tilde", k_adv_mean, cfg.xi_adv, cfg.lr_beta_tilde,
+                                 cfg.beta_tilde_max)
+                    self._ascend("beta_tilde_cov", k_adv_cov, cfg.xi_cov, cfg.lr_beta_cov,
+                                 cfg.beta_cov_max)
+                    loss = loss + float(self.beta_tilde) * k_adv_mean \
+                        + float(self.beta_tilde_cov) * k_adv_cov
+                else:
+                    k_adv = self._adversarial_kl(ref, new_adv)
+                    self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
+                                 cfg.beta_tilde_max)
+                    loss = loss + float(self.beta_tilde) * k_adv
             if cfg.adversarial_mle:
                 mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
                 loss = loss - mle_adv
