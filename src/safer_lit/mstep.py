@@ -75,6 +75,12 @@ full KL falls when the covariance grows.
 * ``adversarial_mle_form="mean"`` (only the mean part): std median 3.1 instead of 31.5 on
   seed 0 and a policy that moves (natural reward 79, cost 0 under MC and MR), but seed 1
   failed.
+* ``adversarial_kl_form="separate"`` with the mean form (session 4): the vanilla term's
+  split applied to Eq. (8), the covariance part held at ``xi_cov``. The std grew faster
+  than under the literal form (28 by epoch 31, 170 at 119) and the vanilla KL reached 0.092
+  (bound 0.02): the mean part's gradient, scaled by the sharp policy's inverse covariance,
+  moves the covariance head through the shared trunk (``docs/offpolicy_findings.md``,
+  "Session 4").
 * ``stop_gradient=True``: Appendix B.1's $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)]\|
   \pi_\theta(\cdot|\nu(s)))$. With the decoupled forms above it did not learn.
 * Uncapped multipliers (``OffPolicyConfig.multiplier_caps="none"``, Eqs. 64-65 as written)
