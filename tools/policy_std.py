@@ -16,11 +16,13 @@ from safer_lit import offpolicy
 if __name__ == "__main__":
     torch.set_num_threads(1)
     for run in sys.argv[1:]:
-        replay = torch.load(f"{run}/checkpoint.pt", weights_only=True)["state"]["replay"]
-        obs = torch.as_tensor(replay["obs"][: replay.get("size", len(replay["obs"]))][-5000:],
-                              dtype=torch.float32)
-        with torch.no_grad():
-            dist = offpolicy.load_agent(run).actor.distribution(obs)
+        learner = offpolicy.load_learner(run)      # one read of the checkpoint: actor and replay
+        try:
+            obs = torch.as_tensor(learner.buffer.state_dict()["obs"][-5000:], dtype=torch.float32)
+            with torch.no_grad():
+                dist = learner.actor.distribution(obs)
+        finally:
+            learner.close()
         std = torch.linalg.diagonal(dist.scale_tril)
         print(f"{run}: std median {std.median():.3g}, p90 {std.quantile(0.9):.3g}, "
               f"max {std.max():.3g}; |mean| > 0.95 on {(dist.mean.abs() > 0.95).float().mean():.0%}")
