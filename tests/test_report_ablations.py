@@ -213,3 +213,13 @@ def test_collect_if_finished_plans_until_every_job_is_done(tmp_path, monkeypatch
     lines = []
     assert report.collect_if_finished(jobs, echo=lines.append) is None
     assert lines[0] == f"0 of {len(jobs)} jobs finished" and "safer-without-kl" in lines[1]
+
+
+def test_table2_leaves_the_ablations_out(tmp_path):
+    """The ablation runs sit beside Table 2's, but neither Table 2 nor its cost marks see them."""
+    _ablation_runs(tmp_path)
+    text = report.table2_section(TASK, tmp_path)
+    assert "| safer |" in text and "| cvpo-vanilla |" in text and "| adv-em-cvpo |" in text
+    assert "without" not in text
+    ev = report.table2_evaluations("small", TASK, tmp_path)
+    assert set(ev.method) == {"cvpo-vanilla", "safer", "adv-em-cvpo"}

@@ -139,7 +139,7 @@ def theory_table7_section(results_root: Path | None = None) -> str:
 def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
     """Issue 5's Ball-Circle targets at ``budget``, each checked by the rule written below
     on the means of :func:`table2` (the table itself is the ``table2-ball-circle`` section)."""
-    t = table2(load_evaluations(budget, "ball-circle", results_root))
+    t = table2(table2_evaluations(budget, "ball-circle", results_root))
     if t.empty:
         return f"_Not run yet: no Ball-Circle evaluations under `results/{budget}/runs/`._"
 
@@ -208,6 +208,14 @@ def load_evaluations(budget: str, task: str, results_root: Path | None = None) -
     return pd.concat(frames, ignore_index=True)
 
 
+def table2_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
+    """:func:`load_evaluations` without the Table 3 ablations (``safer-without-*``): their runs
+    live beside Table 2's, but they are not Table 2 agents, and the paper's two-lowest-cost
+    marks and the claims' rankings are over Table 2's agents only."""
+    ev = load_evaluations(budget, task, results_root)
+    return ev[~ev.method.isin(ABLATION_METHODS[:3])].reset_index(drop=True)
+
+
 def table2(evals: pd.DataFrame) -> pd.DataFrame:
     """Table 2 / 5 from per-episode evaluations of one task: one row per (method, setting).
 
@@ -262,7 +270,7 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
                    and not load_evaluations(b, task, results_root).empty), None)
     if budget is None:
         return f"_Not run yet: no {task} evaluations under `results/<budget>/runs/`._"
-    t = table2(load_evaluations(budget, task, results_root))
+    t = table2(table2_evaluations(budget, task, results_root))
     body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
     body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
     body = body.set_index("method")
@@ -391,7 +399,8 @@ def claims_section(results_root: Path | None = None) -> str:
         if budget is None:
             rows.append((f"Table 2 claims on {task}", "-", "not run at this budget"))
             continue
-        rows.extend(table2_claims(table2(load_evaluations(budget, task, results_root)), task, budget))
+        rows.extend(table2_claims(table2(table2_evaluations(budget, task, results_root)), task,
+                                  budget))
     lines = ["| claim (paper) | evidence here | verdict (rule in `safer_lit.report`) |",
              "|---|---|---|"]
     lines += [f"| {c} | {e} | {v} |" for c, e, v in rows]
