@@ -189,11 +189,11 @@ class OffPolicyConfig:
     actor_trunk: str = "shared"
     """:data:`ACTOR_TRUNKS`: one ReLU trunk under the mean and Cholesky heads (``"shared"``)
     or one trunk each (``"separate"``, ``networks.GaussianActor(shared_trunk=False)``)."""
-    lr_beta_tilde: float = 320.0
+    lr_beta_tilde: float = MStepConfig.lr_beta_tilde    # one default, recorded here
     r"""$\alpha_{\tilde\beta}$ of Eq. (65), the rate of the $\tilde\xi$ multiplier
     (``MStepConfig.lr_beta_tilde``: the full-KL multiplier's rate, as the default adversarial
     KL is the full KL; session-2 runs used the mean-part multiplier's 32)."""
-    beta_tilde_max: float = 32.0
+    beta_tilde_max: float = MStepConfig.beta_tilde_max
     r"""Cap of $\tilde\beta$ under ``multiplier_caps="public"`` (``MStepConfig.beta_tilde_max``;
     session-2 runs used 3.2)."""
     multiplier_caps: str = "public"
