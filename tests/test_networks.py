@@ -8,8 +8,8 @@ import torch
 from torch.distributions import MultivariateNormal, kl_divergence
 from torch.nn import functional as F
 
-from safer_lit.networks import (CholeskyGaussian, GaussianActor, QEnsemble, adam, critic_loss, kl_cov,
-                                kl_full, kl_mean, make_target, polyak_update, td_target)
+from safer_lit.networks import (INIT_STD, CholeskyGaussian, GaussianActor, QEnsemble, adam,
+                                critic_loss, kl_cov, kl_full, kl_mean, make_target, polyak_update, td_target)
 
 torch.set_num_threads(1)
 
@@ -350,3 +350,36 @@ def test_separate_trunk_keeps_a_mean_loss_off_the_covariance():
     assert torch.equal(a.distribution(obs).scale_tril, b.distribution(obs).scale_tril)
     with pytest.raises(TypeError, match="shared_trunk"):
         GaussianActor(5, 2, (8, 8), shared_trunk="no")
+
+
+@pytest.mark.parametrize("max_std", [0.6, 2.0])
+def test_max_std_bounds_every_cholesky_entry_and_keeps_the_initial_covariance(max_std):
+    """With ``max_std`` the initial covariance is still ``INIT_STD**2 I``; heads driven far
+    in either direction keep the diagonal in [min_std, max_std] and the off-diagonal within
+    ``max_std``; an unbounded actor under the same push is not bounded."""
+    torch.manual_seed(0)
+    obs = torch.randn(64, 5)
+    actor = GaussianActor(5, 3, (8, 8), max_std=max_std)
+    L = actor.distribution(obs).scale_tril
+    torch.testing.assert_close(L, torch.eye(3).expand_as(L) * INIT_STD)
+    for push in (-1e3, 1e3):
+        with torch.no_grad():
+            actor.chol_head.bias.fill_(push)
+            actor.chol_head.weight.normal_(0.0, 10.0)
+        L = actor.distribution(obs).scale_tril
+        diag = L.diagonal(dim1=-2, dim2=-1)
+        assert torch.all(diag >= actor.min_std) and torch.all(diag <= max_std)
+        assert torch.all(L.tril(-1).abs() <= max_std) and torch.all(L.triu(1) == 0)
+        # std of dimension i is at most sqrt(i + 1) * max_std
+        std = actor.distribution(obs).covariance.diagonal(dim1=-2, dim2=-1).sqrt()
+        assert torch.all(std <= torch.arange(1, 4).sqrt() * max_std + 1e-6)
+    unbounded = GaussianActor(5, 3, (8, 8))
+    with torch.no_grad():
+        unbounded.chol_head.bias.fill_(1e3)
+    assert unbounded.distribution(obs).scale_tril.diagonal(dim1=-2, dim2=-1).min() > 100
+
+
+@pytest.mark.parametrize("bad", [0.5, 0.3, -1.0, float("nan"), float("inf"), True, "1"])
+def test_max_std_rejects_values_at_or_below_the_initial_std(bad):
+    with pytest.raises(ValueError, match="max_std"):
+        GaussianActor(5, 2, (8, 8), max_std=bad)

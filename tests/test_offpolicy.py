@@ -60,11 +60,20 @@ def test_presets_and_budgets_flow_into_config():
     (dict(adversarial_mle_form="half"), r"adversarial_mle_form.*'decoupled', 'full', 'mean'"),
     (dict(lr_beta_tilde=-1.0), r"lr_beta_tilde.*-1.0"),
     (dict(beta_tilde_max=float("nan")), r"beta_tilde_max.*nan"),
+    (dict(max_policy_std=0.4), r"max_policy_std.*0.5.*0.4"),
+    (dict(max_policy_std="1"), r"max_policy_std.*'1'"),
 ])
 def test_bad_names_raise_with_choices(kwargs, match):
     args = {"method": "safer", "task": "ball-circle", **kwargs}
     with pytest.raises(ValueError, match=match):
         make_config(args.pop("method"), args.pop("task"), 0, **args)
+
+
+def test_max_policy_std_is_recorded_and_bounds_the_learner_actor():
+    cfg = make_config("safer", "ball-circle", 0, hidden_sizes=(8, 8), max_policy_std=0.8)
+    assert cfg.to_dict()["max_policy_std"] == 0.8
+    assert offpolicy._make_actor(cfg).max_std == 0.8
+    assert offpolicy._make_actor(make_config("safer", "ball-circle", 0)).max_std is None
 
 
 def test_beta_tilde_rate_and_cap_are_recorded_and_reach_the_mstep():

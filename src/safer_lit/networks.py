@@ -210,6 +210,10 @@ def _check_sizes(obs_dim: int, act_dim: int, hidden_sizes: Sequence[int]) -> tup
     return tuple(int(h) for h in hidden)
 
 
+INIT_STD = 0.5
+"""The actor's initial std in every state and action dimension."""
+
+
 class GaussianActor(nn.Module):
     r"""$\pi_\theta(\cdot|s) = \mathcal{N}(\tanh(f_\mu(h)),\, L(h) L(h)^\top)$, $h$ = MLP(s).
 
@@ -223,16 +227,29 @@ class GaussianActor(nn.Module):
     on the mean alone cannot move the covariance through shared features. SAFER's
     smoothing terms act on the mean at perturbed states; through a shared trunk their
     large gradients widened the covariance (``safer_lit.offpolicy``, ``actor_trunk``).
+
+    ``max_std`` (default ``None``: unbounded) bounds the covariance: the diagonal of L is
+    ``min_std + (max_std - min_std) * sigmoid(.)`` and each off-diagonal entry is
+    ``max_std * tanh(. / max_std)``, so every entry of L lies within ``max_std`` and the
+    std of action dimension i is at most ``sqrt(i + 1) * max_std``. Not in the paper: an
+    option measured against SAFER's widening policy (``safer_lit.offpolicy``,
+    ``max_policy_std``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int] = (256, 256),
-                 init_std: float = 0.5, min_std: float = 1e-3, shared_trunk: bool = True):
+                 init_std: float = INIT_STD, min_std: float = 1e-3, shared_trunk: bool = True,
+                 max_std: float | None = None):
         super().__init__()
         hidden = _check_sizes(obs_dim, act_dim, hidden_sizes)
         if not (math.isfinite(min_std) and math.isfinite(init_std) and 0 < min_std < init_std):
             raise ValueError(f"need 0 < min_std < init_std; got min_std={min_std}, "
                              f"init_std={init_std}")
+        if max_std is not None and (isinstance(max_std, bool) or not isinstance(max_std, (int, float))
+                                    or not math.isfinite(max_std) or not init_std < max_std):
+            raise ValueError(f"max_std must be None or a finite number > init_std={init_std}; "
+                             f"got {max_std!r}")
         self.obs_dim, self.act_dim, self.min_std = int(obs_dim), int(act_dim), float(min_std)
+        self.max_std = None if max_std is None else float(max_std)
         self.trunk = _mlp((self.obs_dim, *hidden))
         self.mean_head = nn.Linear(hidden[-1], self.act_dim)
         n_tril = self.act_dim * (self.act_dim + 1) // 2
@@ -243,8 +260,12 @@ class GaussianActor(nn.Module):
         with torch.no_grad():
             self.chol_head.weight.zero_()
             bias = torch.zeros(n_tril)
-            # inverse softplus, so that softplus(bias) + min_std = init_std on the diagonal
-            bias[rows == cols] = math.log(math.expm1(init_std - min_std))
+            if self.max_std is None:
+                # inverse softplus, so that softplus(bias) + min_std = init_std on the diagonal
+                bias[rows == cols] = math.log(math.expm1(init_std - min_std))
+            else:   # inverse sigmoid of the same diagonal
+                frac = (init_std - min_std) / (self.max_std - min_std)
+                bias[rows == cols] = math.log(frac / (1.0 - frac))
             self.chol_head.bias.copy_(bias)
         if not isinstance(shared_trunk, bool):
             raise TypeError(f"shared_trunk must be a bool; got {shared_trunk!r}")
@@ -255,7 +276,12 @@ class GaussianActor(nn.Module):
         h = self.trunk(obs)
         mean = torch.tanh(self.mean_head(h))
         raw = self.chol_head(h if self.chol_trunk is None else self.chol_trunk(obs))
-        raw = torch.where(self._is_diag, F.softplus(raw) + self.min_std, raw)
+        if self.max_std is None:
+            raw = torch.where(self._is_diag, F.softplus(raw) + self.min_std, raw)
+        else:
+            span = self.max_std - self.min_std
+            raw = torch.where(self._is_diag, torch.sigmoid(raw) * span + self.min_std,
+                              torch.tanh(raw / self.max_std) * self.max_std)
         L = raw.new_zeros(raw.shape[0], self.act_dim * self.act_dim)
         L = L.index_copy(1, self._tril_flat, raw).view(-1, self.act_dim, self.act_dim)
         return mean, L

@@ -98,7 +98,7 @@ from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
 from safer_lit.mstep import ADVERSARIAL_KL, ADVERSARIAL_MLE, MStep, MStepConfig
 from safer_lit import training
-from safer_lit.networks import GaussianActor, QEnsemble, adam, make_target, polyak_update
+from safer_lit.networks import INIT_STD, GaussianActor, QEnsemble, adam, make_target, polyak_update
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps
@@ -189,6 +189,11 @@ class OffPolicyConfig:
     actor_trunk: str = "shared"
     """:data:`ACTOR_TRUNKS`: one ReLU trunk under the mean and Cholesky heads (``"shared"``)
     or one trunk each (``"separate"``, ``networks.GaussianActor(shared_trunk=False)``)."""
+    max_policy_std: float | None = None
+    """Bound on the entries of the actor's Cholesky factor (``networks.GaussianActor``,
+    ``max_std``); ``None`` (default) leaves the covariance unbounded, as in the paper and the
+    public CVPO code. An option, not the paper: it was measured against the widening policy
+    of the robust M-step (``docs/offpolicy_findings.md``, "Session 5")."""
     lr_beta_tilde: float = MStepConfig.lr_beta_tilde    # one default, recorded here
     r"""$\alpha_{\tilde\beta}$ of Eq. (65), the rate of the $\tilde\xi$ multiplier
     (``MStepConfig.lr_beta_tilde``: the full-KL multiplier's rate, as the default adversarial
@@ -261,6 +266,11 @@ class OffPolicyConfig:
                               ("actor_trunk", ACTOR_TRUNKS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
+        if self.max_policy_std is not None and (
+                isinstance(self.max_policy_std, bool) or not isinstance(self.max_policy_std, (int, float))
+                or not math.isfinite(self.max_policy_std) or self.max_policy_std <= INIT_STD):
+            raise ValueError(f"max_policy_std must be None or a finite number > {INIT_STD} (the "
+                             f"actor's initial std); got {self.max_policy_std!r}")
         for name in ("adversarial_stop_gradient", "mle_on_executed"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool; got {getattr(self, name)!r}")
@@ -608,4 +618,4 @@ def load_learner(run_dir: str | Path) -> OffPolicyLearner:
 def _make_actor(config: OffPolicyConfig) -> GaussianActor:
     spec = get_task(config.task)
     return GaussianActor(spec.obs_dim, spec.act_dim, config.hidden_sizes,
-                         shared_trunk=config.actor_trunk == "shared")
+                         shared_trunk=config.actor_trunk == "shared", max_std=config.max_policy_std)
