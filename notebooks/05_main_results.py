@@ -94,20 +94,25 @@ speed_table
 # %% [markdown]
 # The table above is measured wall time: environment steps per second of training,
 # including the updates (one torch thread). Learning curves (training episodes, which use
-# the stochastic policy and, for the noisy baselines, the noisy observations), mean ± sd
-# over seeds:
+# the stochastic policy and, for the noisy baselines, the noisy observations), each run
+# smoothed by a running mean over 5 epochs, then mean ± sd over seeds:
 
 # %%
+SMOOTH_EPOCHS = 5
+smooth = curves.sort_values("epoch").groupby(["task", "method", "seed"], group_keys=False)[
+    ["ep_reward", "ep_cost"]].transform(lambda x: x.rolling(SMOOTH_EPOCHS, min_periods=1).mean())
+smoothed = curves.assign(**smooth)
 for task in budget.train_tasks:
     spec = envs.get_task(task)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
-    sub = curves[curves.task == task]
+    sub = smoothed[smoothed.task == task]
     for ax, y in zip(axes, ("ep_reward", "ep_cost")):
         sns.lineplot(sub, x="env_steps", y=y, hue="method", errorbar="sd", ax=ax)
         ax.set(title=f"{spec.paper_name}: training {y[3:]}", xlabel="env steps")
     axes[1].axhline(spec.cost_limit, color="k", ls="--", lw=1)
     axes[1].set_yscale("symlog")
-    fig.tight_layout()
+    axes[1].set_ylim(bottom=0)      # costs are >= 0; the sd band may not be
+    plots.legend_outside(fig, axes)
     save_figure(fig, f"05_main_results_curves_{task}", budget.name)
 
 # %% [markdown]
@@ -161,7 +166,9 @@ fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
 for ax, y in zip(axes, ("reward", "cost")):
     sns.barplot(results, x="attack", y=y, hue="method", errorbar="sd", ax=ax)
     ax.set(title=f"evaluation {y} ({', '.join(budget.train_tasks)})")
-fig.tight_layout()
+axes[1].axhline(envs.get_task(budget.train_tasks[0]).cost_limit, color="k", ls="--", lw=1)
+axes[1].set_ylim(bottom=0)
+plots.legend_outside(fig, axes)
 save_figure(fig, "05_main_results_table2", budget.name)
 
 # %% [markdown]

@@ -131,7 +131,7 @@ for ax, y in zip(axes, ("reward", "cost")):
                 hue_order=ablation_methods, errorbar="sd", ax=ax)
     ax.set(title=f"ablations: evaluation {y} ({', '.join(budget.train_tasks)})")
 axes[1].axhline(envs.get_task(budget.train_tasks[0]).cost_limit, color="k", ls="--", lw=1)
-fig.tight_layout()
+plots.legend_outside(fig, axes)
 save_figure(fig, "06_ablations_table3", budget.name)
 
 # %% [markdown]

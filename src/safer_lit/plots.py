@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["set_style", "plot_trajectory", "plot_policy_classes", "training_cost_frame",
+__all__ = ["set_style", "legend_outside", "plot_trajectory", "plot_policy_classes", "training_cost_frame",
            "training_cost_curves", "cost_to_reach", "plot_training_cost"]
 
 SAFE = "#4c9f70"
@@ -20,6 +20,21 @@ def set_style() -> None:
     import seaborn as sns
 
     sns.set_theme(style="whitegrid", context="notebook")
+
+
+def legend_outside(fig, axes, title: str | None = None):
+    """One legend for panels that share their hues, right of the panels, so that it
+    covers no bar or curve; the panels' own legends are removed. Returns the legend."""
+    axes = list(np.ravel(axes))
+    handles, labels = axes[0].get_legend_handles_labels()
+    if title is None and axes[0].get_legend() is not None:
+        title = axes[0].get_legend().get_title().get_text()
+    for ax in axes:
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
+    fig.tight_layout(rect=(0, 0, 0.84, 1))
+    return fig.legend(handles, labels, title=title, loc="center left", bbox_to_anchor=(0.84, 0.5),
+                      frameon=False)
 
 
 def plot_trajectory(ax, spec, geometry: dict, episode: dict, title: str | None = None):
