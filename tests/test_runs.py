@@ -20,6 +20,22 @@ def test_config_written_once_and_checked(tmp_path):
         RunDir(tmp_path / "r", {"lr": 0.2, "sizes": [256, 256]})
 
 
+def test_a_field_added_since_the_run_started_reads_as_its_default(tmp_path):
+    """A config.json written before a field existed resumes when the new config has that
+    field at its default (and is then rewritten whole); a non-default value, or a field
+    without a known default, is still a mismatch."""
+    RunDir(tmp_path / "r", {"lr": 0.1})
+    with pytest.raises(ConfigMismatch, match="cap"):
+        RunDir(tmp_path / "r", {"lr": 0.1, "cap": None})            # no defaults given
+    with pytest.raises(ConfigMismatch, match="cap"):
+        RunDir(tmp_path / "r", {"lr": 0.1, "cap": 0.6}, defaults={"cap": None})
+    with pytest.raises(ConfigMismatch, match="lr"):                 # defaults fill gaps only
+        RunDir(tmp_path / "r", {"lr": 0.2, "cap": None}, defaults={"lr": 0.2, "cap": None})
+    assert json.loads((tmp_path / "r" / "config.json").read_text()) == {"lr": 0.1}
+    RunDir(tmp_path / "r", {"lr": 0.1, "cap": None}, defaults={"cap": None, "lr": 0.5})
+    assert json.loads((tmp_path / "r" / "config.json").read_text()) == {"lr": 0.1, "cap": None}
+
+
 def test_progress_rows_and_columns(tmp_path):
     run = RunDir(tmp_path, {})
     run.log({"epoch": 1, "reward": 0.1 + 0.2})

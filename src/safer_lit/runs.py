@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import fcntl
 import json
 import math
@@ -121,6 +122,13 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def field_defaults(config: Any) -> dict[str, Any]:
+    """``{name: default}`` of a config dataclass's fields that have a plain default (the
+    values a record written before a field existed ran with; :class:`RunDir`)."""
+    return {f.name: f.default for f in dataclasses.fields(config)
+            if f.default is not dataclasses.MISSING}
+
+
 class RunDir:
     """One run's folder. Creating it on an existing folder resumes that run.
 
@@ -132,6 +140,11 @@ class RunDir:
         The run's full configuration (JSON-serialisable). If the folder already
         holds a ``config.json``, the two must agree, or :class:`ConfigMismatch`
         names the keys that differ: a resume never silently changes a run.
+    defaults:
+        Field defaults of the config. A key that the folder's ``config.json`` lacks (the
+        run was started before the field existed) reads as its default; new fields must
+        default to the old behaviour. When that makes the two agree, ``config.json`` is
+        rewritten whole, so the record names every field.
     """
 
     CONFIG = "config.json"
@@ -139,15 +152,21 @@ class RunDir:
     CHECKPOINT = "checkpoint.pt"
     DONE = "done.json"
 
-    def __init__(self, path: str | Path, config: dict[str, Any]):
+    def __init__(self, path: str | Path, config: dict[str, Any],
+                 defaults: dict[str, Any] | None = None):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.config = _jsonable(config)
         existing = self.path / self.CONFIG
         if existing.exists():
             old = json.loads(existing.read_text())
+            absent = {k: v for k, v in _jsonable(defaults or {}).items() if k not in old}
+            if absent and {**old, **absent} == self.config:
+                old = self.config
+                _atomic_write_text(existing, json.dumps(self.config, indent=2, sort_keys=True) + "\n")
             if old != self.config:
-                keys = sorted(k for k in set(old) | set(self.config) if old.get(k) != self.config.get(k))
+                keys = sorted(k for k in set(old) | set(self.config)
+                              if k not in old or k not in self.config or old[k] != self.config[k])
                 raise ConfigMismatch(f"{self.path} holds a run with a different config; differing "
                                      f"keys: {keys}. Use another directory or delete this one.")
         else:

@@ -423,7 +423,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     The record lets ``make repro`` rebuild tables and figures from the repository's run
     files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
     """
-    from safer_lit.runs import RunDir, _jsonable   # RunDir's own comparison form
+    from safer_lit.runs import RunDir, _jsonable, field_defaults   # RunDir's own comparison form
 
     live = job_dir(job, root)
     if is_finished(job, live):
@@ -437,8 +437,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     want = job.config()
     # A record written before a config field existed ran with that field's default
     # (new fields must default to the old behaviour), so a missing key reads as its default.
-    defaults = {f.name: f.default for f in dataclasses.fields(want)
-                if f.default is not dataclasses.MISSING}
+    defaults = field_defaults(want)
     have = {**_jsonable({k: v for k, v in defaults.items() if k not in have}), **have}
     return record if _jsonable(want.to_dict()) == have else None
 

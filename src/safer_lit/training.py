@@ -44,7 +44,7 @@ from torch import nn
 
 from safer_lit.envs import get_task
 from safer_lit.networks import QEnsemble, critic_loss, td_target
-from safer_lit.runs import RunDir, single_threaded
+from safer_lit.runs import RunDir, field_defaults, single_threaded
 
 __all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent", "td_step",
            "td_steps", "replay_state", "keep_heap"]
@@ -122,7 +122,7 @@ def train(config: Any, run_dir: str | Path, make_learner: Callable[[Any], Learne
 
     ``make_learner(config)`` builds a fresh :class:`Learner`.
     """
-    run = RunDir(run_dir, config.to_dict())
+    run = RunDir(run_dir, config.to_dict(), defaults=field_defaults(config))
     if run.done:
         return load_agent(run_dir)
     with run.exclusive():
