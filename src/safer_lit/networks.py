@@ -214,6 +214,15 @@ INIT_STD = 0.5
 """The actor's initial std in every state and action dimension."""
 
 
+def check_max_std(max_std: float | None, init_std: float = INIT_STD, name: str = "max_std") -> None:
+    """Raise ``ValueError`` unless ``max_std`` is ``None`` or a finite number above
+    ``init_std`` (the bound of :class:`GaussianActor` must leave room for its start)."""
+    if max_std is not None and (isinstance(max_std, bool) or not isinstance(max_std, (int, float))
+                                or not math.isfinite(max_std) or not init_std < max_std):
+        raise ValueError(f"{name} must be None or a finite number > {init_std} (the actor's "
+                         f"initial std); got {max_std!r}")
+
+
 class GaussianActor(nn.Module):
     r"""$\pi_\theta(\cdot|s) = \mathcal{N}(\tanh(f_\mu(h)),\, L(h) L(h)^\top)$, $h$ = MLP(s).
 
@@ -244,10 +253,7 @@ class GaussianActor(nn.Module):
         if not (math.isfinite(min_std) and math.isfinite(init_std) and 0 < min_std < init_std):
             raise ValueError(f"need 0 < min_std < init_std; got min_std={min_std}, "
                              f"init_std={init_std}")
-        if max_std is not None and (isinstance(max_std, bool) or not isinstance(max_std, (int, float))
-                                    or not math.isfinite(max_std) or not init_std < max_std):
-            raise ValueError(f"max_std must be None or a finite number > init_std={init_std}; "
-                             f"got {max_std!r}")
+        check_max_std(max_std, init_std)
         self.obs_dim, self.act_dim, self.min_std = int(obs_dim), int(act_dim), float(min_std)
         self.max_std = None if max_std is None else float(max_std)
         self.trunk = _mlp((self.obs_dim, *hidden))

@@ -98,7 +98,8 @@ from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
 from safer_lit.mstep import ADVERSARIAL_KL, ADVERSARIAL_MLE, MStep, MStepConfig
 from safer_lit import training
-from safer_lit.networks import INIT_STD, GaussianActor, QEnsemble, adam, make_target, polyak_update
+from safer_lit.networks import (GaussianActor, QEnsemble, adam, check_max_std, make_target,
+                                polyak_update)
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps
@@ -266,11 +267,7 @@ class OffPolicyConfig:
                               ("actor_trunk", ACTOR_TRUNKS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
-        if self.max_policy_std is not None and (
-                isinstance(self.max_policy_std, bool) or not isinstance(self.max_policy_std, (int, float))
-                or not math.isfinite(self.max_policy_std) or self.max_policy_std <= INIT_STD):
-            raise ValueError(f"max_policy_std must be None or a finite number > {INIT_STD} (the "
-                             f"actor's initial std); got {self.max_policy_std!r}")
+        check_max_std(self.max_policy_std, name="max_policy_std")
         for name in ("adversarial_stop_gradient", "mle_on_executed"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool; got {getattr(self, name)!r}")

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["set_style", "legend_outside", "plot_trajectory", "plot_policy_classes", "training_cost_frame",
-           "training_cost_curves", "cost_to_reach", "plot_training_cost"]
+__all__ = ["set_style", "legend_outside", "plot_trajectory", "plot_policy_classes",
+           "training_cost_frame", "training_cost_curves", "cost_to_reach", "plot_training_cost"]
 
 SAFE = "#4c9f70"
 UNSAFE = "#d1495b"

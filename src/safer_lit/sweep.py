@@ -91,7 +91,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import dataclasses
 import json
 import math
 import multiprocessing
