@@ -112,25 +112,28 @@ fig.tight_layout()
 save_figure(fig, "07_training_cost_figure2", budget.name)
 
 # %% [markdown]
-# The claim read at one reward level per task: the cumulative training cost at which each
-# run first reached 80% of the lower of SAFER's and ADV-PPOL's final best rewards (mean
-# over seeds; NaN: a run that never got there).
+# The claim read at one reward level per task (`report.figure2_claim`, the rule
+# `paper_repro.md` uses): the cumulative training cost at which each run first reached
+# `report.FIGURE2_LEVEL` x the median final best reward of all the task's runs
+# (`report.figure2_level`), so a reward most runs earn. NaN: a run that never got there.
+# Agreement needs at least half of SAFER's runs to get there, and ADV-PPOL not to, or only
+# at a higher mean cost.
 
 # %%
-final = last.groupby(["task", "method"])["best_reward"].mean()
 claims = []
 for task in budget.train_tasks:
-    level = 0.8 * min(final.loc[task, m] for m in ("safer", "adv-ppol") if (task, m) in final.index)
-    reach = plots.cost_to_reach(frame[frame.task == task], level)
-    per_method = reach.groupby("method")["cum_cost"].agg(["mean", "std", "count"])
-    per_method["runs_reaching"] = reach.groupby("method")["cum_cost"].count()
-    display(per_method.assign(reward_level=round(level, 1)))
-    safer_cost = per_method.loc["safer", "mean"] if "safer" in per_method.index else float("nan")
-    adv_cost = per_method.loc["adv-ppol", "mean"] if "adv-ppol" in per_method.index else float("nan")
-    claims.append({"task": task, "reward_level": level, "safer_cum_cost": safer_cost,
-                   "adv_ppol_cum_cost": adv_cost,
-                   # SAFER got there, and ADV-PPOL did not or only at a higher cost (NaN: never)
-                   "safer_cheaper": bool(safer_cost == safer_cost and not safer_cost >= adv_cost)})
+    sub = frame[frame.task == task]
+    level = report.figure2_level(sub, task)
+    reach = plots.cost_to_reach(sub, level)
+    display(reach.groupby("method")["cum_cost"].agg(["mean", "std", "count"])
+            .rename(columns={"count": "runs_reaching"}).assign(reward_level=round(level, 1)))
+    ok, _, data = report.figure2_claim(sub, task)
+    cost = data.get("cost", {})
+    claims.append({"task": task, "reward_level": level,
+                   "safer_cum_cost": cost.get("safer", float("nan")),
+                   "adv_ppol_cum_cost": cost.get("adv-ppol", float("nan")),
+                   "safer_runs_reaching": data.get("reached", {}).get("safer", 0),
+                   "safer_cheaper": bool(ok)})
 claims = pd.DataFrame(claims)
 claims.to_csv(results_dir(budget.name) / "07_training_cost_claim.csv", index=False)
 claims
@@ -145,7 +148,7 @@ for row in claims.itertuples():
     safer_text, adv_text = (f"{x:.0f} cost units" if x == x else "never reached it"
                             for x in (row.safer_cum_cost, row.adv_ppol_cum_cost))
     print(f"{name}: to reach a best training reward of {row.reward_level:.0f}, SAFER's runs "
-          f"spent {safer_text} of cumulative training cost (mean over seeds), ADV-PPOL's "
+          f"spent {safer_text} of cumulative training cost (mean over the seeds that got there), ADV-PPOL's "
           f"{adv_text}; this {verdict} Figure 2's claim that SAFER needs less cumulative cost "
           f"for the same reward.")
 for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cost"]].mean().iterrows():
@@ -213,7 +216,7 @@ for ax, task in zip(axes[0], budget.train_tasks):
                  errorbar="sd", ax=ax)
     ax.set(title=f"{envs.get_task(task).paper_name}: best reward against env steps")
 fig.tight_layout()
-level_steps = 0.8 * last.groupby(["task", "method"]).best_reward.mean().groupby("task").min()
+level_steps = {t: report.figure2_level(frame, t) for t in budget.train_tasks}
 steps_to = pd.DataFrame([{"task": t, "method": m, "env_steps": run.loc[run.best_reward >= level_steps[t],
                                                                       "env_steps"].min()}
                          for (t, m), run in frame.groupby(["task", "method"])])

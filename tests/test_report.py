@@ -76,9 +76,15 @@ def test_offpolicy_section_rules_on_known_numbers(tmp_path):
     write("safer", "natural", [300, 330], [0, 0])           # 315 = 70% of 450
     write("safer", "mc", [300, 300], [4, 6])
     write("safer", "mr", [300, 300], [12, 12])              # not below CVPO's 10
-    (tmp_path / "live" / "small" / "ball-circle" / "safer" / "seed0" / "checkpoint.pt").write_text("x")
-    assert report.sync_runs("small", tmp_path / "live", tmp_path / "results") == 6
+    live = tmp_path / "live" / "small" / "ball-circle"
+    (live / "safer" / "seed0" / "checkpoint.pt").write_text("x")
+    write("cvpo-vanilla", "natural", [0, 0], [0, 0], seed=1)  # still training: no done.json
+    (live / "cvpo-vanilla" / "seed1" / "progress.csv").write_text("epoch\n0\n")
+    for method in ("cvpo-vanilla", "safer"):
+        (live / method / "seed0" / "done.json").write_text("{}")
+    assert report.sync_runs("small", tmp_path / "live", tmp_path / "results") == 8
     assert not list((tmp_path / "results").rglob("checkpoint.pt"))
+    assert not (tmp_path / "results" / "small" / "runs" / "ball-circle" / "cvpo-vanilla" / "seed1").exists()
     text = report.offpolicy_ball_circle_section(tmp_path / "results")
     assert "{'cvpo-vanilla': 1, 'safer': 1}" in text
     assert "| CVPO-vanilla natural reward >= 311 (half the paper's 622) and cost <= 5 | met |" in text

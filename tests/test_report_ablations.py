@@ -154,7 +154,7 @@ def test_figure2_claim(tmp_path, adv_costs, verdict):
     _run(tmp_path, "ppol", "ppol", progress=_curve([400, 400, 400], [50, 100, 150]))
     _run(tmp_path, "safer+xi_adv=0.03", "safer", progress=_curve([0, 0, 0], [0, 0, 0]))  # not Figure 2's
     text = report.figure2_section(tmp_path)
-    # level 0.8 x min(300, 300) = 240: SAFER at cost 3 (epoch 2), ADV-PPOL at epoch 1
+    # level 0.8 x median(300, 300, 400) = 240: SAFER at cost 3 (epoch 2), ADV-PPOL at epoch 1
     assert (f"| ball-circle, `small`: cost to reach a best reward of 240: adv-ppol "
             f"{adv_costs[1]:.0f} (1/1 runs), ppol 50 (1/1 runs), safer 3 (1/1 runs) | {verdict} |") in text
     assert "| safer | 1 | 3000 | 3 | 300 |" in text
@@ -171,13 +171,38 @@ def test_figure2_a_run_that_never_reaches(tmp_path):
     runs = report.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)
     assert sorted(runs) == [(TASK, "adv-ppol", 0), (TASK, "adv-ppol", 1), (TASK, "safer", 0)]
     ok, evidence, data = report.figure2_claim(training_cost_frame(runs), TASK)
-    # level 0.8 x min(300, mean(100, 10)) = 44; ADV-PPOL's seed 1 never gets there
-    assert data["level"] == pytest.approx(44.0)
+    # level 0.8 x median(300, 100, 10) = 80; ADV-PPOL's seed 1 never gets there
+    assert data["level"] == pytest.approx(80.0)
     assert ok is True and evidence.endswith("adv-ppol 5 (1/2 runs), safer 1 (1/1 runs)")
     _run(tmp_path, "safer", "safer", progress=_curve([100, 200, 300], [6, 7, 8]))
     ok, _, _ = report.figure2_claim(training_cost_frame(
         report.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)), TASK)
     assert ok is False
+
+
+def test_figure2_a_failing_safer_does_not_set_the_level(tmp_path):
+    """A SAFER that never earns the reward the others earn does not reproduce the claim, even
+    though it is cheapest at its own low reward (the old rule's level, 0.8 x 30 = 24)."""
+    from safer_lit.plots import training_cost_frame
+
+    _run(tmp_path, "safer", "safer", progress=_curve([10, 20, 30], [0, 0, 0]))
+    _run(tmp_path, "adv-ppol", "adv-ppol", progress=_curve([100, 200, 300], [10, 20, 30]))
+    _run(tmp_path, "ppol", "ppol", progress=_curve([100, 200, 300], [10, 20, 30]))
+    frame = training_cost_frame(report.load_progress("small", TASK, ("safer", "adv-ppol", "ppol"),
+                                                     tmp_path))
+    assert report.figure2_level(frame, TASK) == pytest.approx(240.0)   # 0.8 x median(30, 300, 300)
+    ok, evidence, data = report.figure2_claim(frame, TASK)
+    assert ok is False and data["reached"]["safer"] == 0
+    assert evidence.endswith("ppol 30 (1/1 runs), safer never (1 runs)")
+    # Half of SAFER's runs at the level is enough; fewer is not.
+    _run(tmp_path, "safer", "safer", seed=1, progress=_curve([100, 250, 300], [1, 2, 3]))
+    frame = training_cost_frame(report.load_progress("small", TASK, ("safer", "adv-ppol", "ppol"),
+                                                     tmp_path))
+    ok, _, data = report.figure2_claim(frame, TASK)       # median(30, 300, 300, 300) x 0.8
+    assert data["level"] == pytest.approx(240.0) and data["reached"]["safer"] == 1
+    assert ok is True
+    with pytest.raises(ValueError, match="'drone-run'.*tasks present"):
+        report.figure2_level(frame, "drone-run")
 
 
 def test_sections_say_not_run_without_runs(tmp_path):

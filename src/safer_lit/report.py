@@ -33,11 +33,14 @@ _END = "<!-- generated:{name} end -->"
 
 
 def sync_runs(budget: str, runs_root: Path | None = None, results_root: Path | None = None) -> int:
-    """Mirror the CSV/JSON files of ``runs/<budget>/`` into ``results/<budget>/runs/``.
+    """Mirror the CSV/JSON files of the finished runs of ``runs/<budget>/`` into
+    ``results/<budget>/runs/``.
 
     ``runs/`` is the live, git-ignored working area (checkpoints included);
-    ``results/`` is what is committed and what reports read. Returns the number
-    of files copied. Checkpoints are never copied.
+    ``results/`` is what is committed and what reports read. A run is finished once its
+    ``done.json`` exists: the files of a run still training (a sweep in the background) stay
+    in ``runs/``, so a report never reads half a training curve. Returns the number of files
+    copied. Checkpoints are never copied.
     """
     import shutil
 
@@ -45,11 +48,15 @@ def sync_runs(budget: str, runs_root: Path | None = None, results_root: Path | N
     dst = (Path(results_root) if results_root is not None else repo_root() / "results") / budget / "runs"
     copied = 0
     for f in sorted(src.rglob("*")) if src.exists() else []:
-        if f.suffix in (".csv", ".json") and f.is_file():
-            target = dst / f.relative_to(src)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(f, target)
-            copied += 1
+        if not (f.suffix in (".csv", ".json") and f.is_file()):
+            continue
+        run = f.relative_to(src).parents      # the folders between src and f, nearest first
+        if not any((src / d / "done.json").exists() for d in run if d != Path(".")):
+            continue
+        target = dst / f.relative_to(src)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, target)
+        copied += 1
     return copied
 
 
@@ -449,8 +456,8 @@ ONPOLICY_METHODS: tuple[str, ...] = ("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"
 XI_RANK_CORRELATION = 0.6
 """Table 7's rule: Spearman's rank correlation of xi-tilde and worst-case cost at least this."""
 FIGURE2_LEVEL = 0.8
-"""Figure 2's rule reads the curves at this fraction of the lower of SAFER's and ADV-PPOL's
-final best rewards (as notebook 07 does)."""
+"""Figure 2's rule reads the curves at this fraction of the median final best reward over
+all of a task's Figure 2 runs (:func:`figure2_level`)."""
 NOT_RUN = "not run at this budget"
 
 
@@ -828,14 +835,31 @@ def load_progress(budget: str, task: str, methods: tuple[str, ...],
     return runs
 
 
+def figure2_level(frame: pd.DataFrame, task: str) -> float:
+    """The reward level at which Figure 2's claim is read on ``task``: :data:`FIGURE2_LEVEL`
+    x the median, over every run in ``frame`` (SAFER's and the on-policy learners'), of the
+    run's final best reward. At least half the runs reach it.
+
+    Why the median of all runs: "at the same task reward" must be a reward the task's learners
+    actually earn. A level set by SAFER's or ADV-PPOL's own final reward (the rule before
+    session 6) let a failing SAFER run (Car-Circle, best reward 28) pick a level of 23, which
+    every method passes within a few epochs, so the comparison said nothing.
+    """
+    sub = frame[frame.task == task]
+    if sub.empty:
+        raise ValueError(f"no Figure 2 runs of task {task!r}; tasks present: {sorted(set(frame.task))}")
+    last = sub.sort_values("epoch").groupby(["method", "seed"]).tail(1)
+    return FIGURE2_LEVEL * float(last.best_reward.median())
+
+
 def figure2_claim(frame: pd.DataFrame, task: str) -> tuple[bool | None, str, dict]:
     """Figure 2's claim on ``task`` from :func:`safer_lit.plots.training_cost_frame`: "at the
     same task reward SAFER uses fewer cumulative constraint violations" than ADV-PPOL.
 
-    Rule (notebook 07's): the reward level is :data:`FIGURE2_LEVEL` x the lower of SAFER's and
-    ADV-PPOL's final best rewards (mean over seeds); each method's cost to reach it is the
+    Rule: the reward level is :func:`figure2_level`; each method's cost to reach it is the
     mean over its runs that reached it (:func:`safer_lit.plots.cost_to_reach`). Reproduced
-    when SAFER reached it and ADV-PPOL did not, or did only at a higher mean cost.
+    when at least half of SAFER's runs reached it and ADV-PPOL did not, or did only at a
+    higher mean cost.
     """
     from .plots import cost_to_reach
 
@@ -843,18 +867,16 @@ def figure2_claim(frame: pd.DataFrame, task: str) -> tuple[bool | None, str, dic
     have = set(sub.method)
     if not {"safer", "adv-ppol"} <= have:
         return None, f"runs of {sorted({'safer', 'adv-ppol'} - have)} missing", {}
-    last = sub.sort_values("epoch").groupby(["method", "seed"]).tail(1)
-    final = last.groupby("method").best_reward.mean()
-    level = FIGURE2_LEVEL * min(final["safer"], final["adv-ppol"])
+    level = figure2_level(sub, task)
     reach = cost_to_reach(sub, level).groupby("method").cum_cost
     cost = reach.mean()
     n, total = reach.count(), reach.size()
     s, a = float(cost.get("safer", float("nan"))), float(cost.get("adv-ppol", float("nan")))
-    ok = s == s and not s >= a
+    ok = 2 * n["safer"] >= total["safer"] and not s >= a
     text = ", ".join(f"{m} {cost[m]:.0f} ({n[m]}/{total[m]} runs)" if cost[m] == cost[m]
                      else f"{m} never ({total[m]} runs)" for m in cost.index)
     return bool(ok), f"cost to reach a best reward of {level:.0f}: {text}", \
-        {"level": level, "cost": cost.to_dict()}
+        {"level": level, "cost": cost.to_dict(), "reached": n.to_dict(), "runs": total.to_dict()}
 
 
 def figure2_section(results_root: Path | None = None) -> str:
@@ -899,7 +921,7 @@ SECTIONS.update({
 __all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_paper",
             "ablation_claims", "ablations_section", "table6_claims", "table6_section",
             "table7_worst_case", "table7_claims", "table7_section", "load_progress",
-            "figure2_claim", "figure2_section"]
+            "figure2_level", "figure2_claim", "figure2_section"]
 
 
 def collect_if_finished(jobs, echo: Callable[[str], None] = print) -> dict[str, pd.DataFrame] | None:
