@@ -338,6 +338,8 @@ def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch
     assert sweep.finished_dir(job, runs) == record and not (record / "checkpoint.pt").exists()
     summary = sweep.run_sweep([job], workers=1)
     assert summary.count("skipped") == 1 and not live.exists()
+    row, = sweep.plan([job], speeds=[])                  # and the plan counts it as finished
+    assert (row["jobs"], row["to_run"], row["cpu_hours"]) == (1, 0, 0)
     after = sweep.collect([job])
     assert after["evaluations"].equals(before["evaluations"])
     assert after["progress"].equals(before["progress"])

@@ -793,7 +793,7 @@ def plan(jobs: Iterable[Job], speeds: list[dict[str, Any]] | None = None) -> lis
                 "env_steps": steps, "steps_per_s": rate, "basis": basis,
                 "train_h_per_job": (steps or 0) / rate / 3600, "eval_h_per_job": eval_s / 3600}
         row["jobs"] += 1
-        if not is_finished(job, job_dir(job, runs_dir(job.budget))):
+        if finished_dir(job, runs_dir(job.budget)) is None:     # a committed record counts
             row["to_run"] += 1
     rows = list(groups.values())
     for row in rows:
