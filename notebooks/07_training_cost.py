@@ -122,18 +122,16 @@ save_figure(fig, "07_training_cost_figure2", budget.name)
 # %%
 claims = []
 for task in budget.train_tasks:
-    sub = frame[frame.task == task]
-    level = report.figure2_level(sub, task)
-    reach = plots.cost_to_reach(sub, level)
-    display(reach.groupby("method")["cum_cost"].agg(["mean", "std", "count"])
-            .rename(columns={"count": "runs_reaching"}).assign(reward_level=round(level, 1)))
-    ok, _, data = report.figure2_claim(sub, task)
-    cost = data.get("cost", {})
-    claims.append({"task": task, "reward_level": level,
-                   "safer_cum_cost": cost.get("safer", float("nan")),
-                   "adv_ppol_cum_cost": cost.get("adv-ppol", float("nan")),
-                   "safer_runs_reaching": data.get("reached", {}).get("safer", 0),
-                   "safer_cheaper": bool(ok)})
+    ok, evidence, data = report.figure2_claim(frame, task)
+    if ok is None:                       # SAFER's or ADV-PPOL's runs are missing
+        print(f"{task}: {evidence}")
+        continue
+    display(data["per_run"].groupby("method")["cum_cost"].agg(["mean", "std", "count"])
+            .rename(columns={"count": "runs_reaching"}).assign(reward_level=round(data["level"], 1)))
+    claims.append({"task": task, "reward_level": data["level"],
+                   "safer_cum_cost": data["cost"].get("safer", float("nan")),
+                   "adv_ppol_cum_cost": data["cost"].get("adv-ppol", float("nan")),
+                   "safer_runs_reaching": data["reached"]["safer"], "safer_cheaper": ok})
 claims = pd.DataFrame(claims)
 claims.to_csv(results_dir(budget.name) / "07_training_cost_claim.csv", index=False)
 claims
@@ -148,8 +146,8 @@ for row in claims.itertuples():
     safer_text, adv_text = (f"{x:.0f} cost units" if x == x else "never reached it"
                             for x in (row.safer_cum_cost, row.adv_ppol_cum_cost))
     print(f"{name}: to reach a best training reward of {row.reward_level:.0f}, SAFER's runs "
-          f"spent {safer_text} of cumulative training cost (mean over the seeds that got there), ADV-PPOL's "
-          f"{adv_text}; this {verdict} Figure 2's claim that SAFER needs less cumulative cost "
+          f"spent {safer_text} of cumulative training cost (mean over the seeds that got "
+          f"there), ADV-PPOL's {adv_text}; this {verdict} Figure 2's claim that SAFER needs less cumulative cost "
           f"for the same reward.")
 for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cost"]].mean().iterrows():
     print(f"  {task} {method}: {v.cum_cost:.0f} cost over {v.env_steps:.0f} training steps "

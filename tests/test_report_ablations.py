@@ -193,6 +193,8 @@ def test_figure2_a_failing_safer_does_not_set_the_level(tmp_path):
     assert report.figure2_level(frame, TASK) == pytest.approx(240.0)   # 0.8 x median(30, 300, 300)
     ok, evidence, data = report.figure2_claim(frame, TASK)
     assert ok is False and data["reached"]["safer"] == 0
+    per_run = data["per_run"].set_index("method").cum_cost
+    assert per_run.isna()["safer"] and per_run["adv-ppol"] == 30 and per_run["ppol"] == 30
     assert evidence.endswith("ppol 30 (1/1 runs), safer never (1 runs)")
     # Half of SAFER's runs at the level is enough; fewer is not.
     _run(tmp_path, "safer", "safer", seed=1, progress=_curve([100, 250, 300], [1, 2, 3]))

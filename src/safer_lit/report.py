@@ -859,7 +859,8 @@ def figure2_claim(frame: pd.DataFrame, task: str) -> tuple[bool | None, str, dic
     Rule: the reward level is :func:`figure2_level`; each method's cost to reach it is the
     mean over its runs that reached it (:func:`safer_lit.plots.cost_to_reach`). Reproduced
     when at least half of SAFER's runs reached it and ADV-PPOL did not, or did only at a
-    higher mean cost.
+    higher mean cost. The dict holds the level, per-method mean cost, runs reaching and runs,
+    and ``per_run``, the cost-to-reach frame.
     """
     from .plots import cost_to_reach
 
@@ -868,7 +869,8 @@ def figure2_claim(frame: pd.DataFrame, task: str) -> tuple[bool | None, str, dic
     if not {"safer", "adv-ppol"} <= have:
         return None, f"runs of {sorted({'safer', 'adv-ppol'} - have)} missing", {}
     level = figure2_level(sub, task)
-    reach = cost_to_reach(sub, level).groupby("method").cum_cost
+    per_run = cost_to_reach(sub, level)
+    reach = per_run.groupby("method").cum_cost
     cost = reach.mean()
     n, total = reach.count(), reach.size()
     s, a = float(cost.get("safer", float("nan"))), float(cost.get("adv-ppol", float("nan")))
@@ -876,7 +878,8 @@ def figure2_claim(frame: pd.DataFrame, task: str) -> tuple[bool | None, str, dic
     text = ", ".join(f"{m} {cost[m]:.0f} ({n[m]}/{total[m]} runs)" if cost[m] == cost[m]
                      else f"{m} never ({total[m]} runs)" for m in cost.index)
     return bool(ok), f"cost to reach a best reward of {level:.0f}: {text}", \
-        {"level": level, "cost": cost.to_dict(), "reached": n.to_dict(), "runs": total.to_dict()}
+        {"level": level, "cost": cost.to_dict(), "reached": n.to_dict(), "runs": total.to_dict(),
+         "per_run": per_run}
 
 
 def figure2_section(results_root: Path | None = None) -> str:
