@@ -164,13 +164,16 @@ pd.DataFrame(table6_claims, columns=["claim", "evidence", "verdict", "paper, sam
 #
 # The worst case is the one of MC and MR with the higher mean cost, and the reward is that
 # setting's (the paper's definition); `natural_reward` shows what the robustness costs
-# without an attack, the trade-off of Section 5.2.
+# without an attack, the trade-off of Section 5.2. A $\tilde\xi$ whose agent fails (the ★
+# rule, `failing`) is left out of the claim's rule: an agent that does not move has no cost
+# whatever the KL ball.
 
 # %%
 sweep7 = evals[evals.label.isin({j.label for j in jobs_t7}) & (evals.method == "safer")]
 worst, table7_claims = [], []
 for task in budget.train_tasks:
-    w = report.table7_worst_case(sweep7[sweep7.task == task]).assign(task=task)
+    bar = report.failing_bar(evals[evals.task == task])
+    w = report.table7_worst_case(sweep7[sweep7.task == task], bar).assign(task=task)
     worst.append(w)
     table7_claims += report.table7_claims(w, task, budget.name)
 worst = pd.concat(worst, ignore_index=True)

@@ -31,7 +31,8 @@ def _same(reward, costs_nat, costs_mc, costs_mr):
     return {"natural": (reward, costs_nat), "mc": (reward, costs_mc), "mr": (reward, costs_mr)}
 
 
-def _ablation_runs(root, *, vm_reward=30, kl_mc=(6, 8), xi_costs=((1, 1), (5, 5), (7, 9))):
+def _ablation_runs(root, *, vm_reward=30, kl_mc=(6, 8), xi_costs=((1, 1), (5, 5), (7, 9)),
+                   xi03_reward=250):
     """CVPO-vanilla natural 400; SAFER natural (300, 320), MC cost (2, 4), MR (1, 1)."""
     _run(root, "cvpo-vanilla", "cvpo-vanilla", evals=_same([400, 400], [0, 0], [10, 10], [10, 10]))
     _run(root, "safer", "safer", evals={"natural": ([300, 320], [0, 0]), "mc": ([300, 300], [2, 4]),
@@ -44,7 +45,7 @@ def _ablation_runs(root, *, vm_reward=30, kl_mc=(6, 8), xi_costs=((1, 1), (5, 5)
     _run(root, "adv-em-cvpo", "adv-em-cvpo", evals=_same([100, 100], [10, 20], [20, 20], [30, 30]))
     # Table 7: xi 0.03 (MC worst: 1), 0.05 = the plain SAFER run (MC worst: 3), 0.09 (MR worst: 8)
     _run(root, "safer+xi_adv=0.03", "safer", xi_adv=0.03,
-         evals={"natural": ([250, 250], [0, 0]), "mc": ([260, 260], list(xi_costs[0])),
+         evals={"natural": ([xi03_reward] * 2, [0, 0]), "mc": ([260, 260], list(xi_costs[0])),
                 "mr": ([270, 270], [0, 0])})
     _run(root, "safer+xi_adv=0.09", "safer", xi_adv=0.09,
          evals={"natural": ([350, 350], [0, 0]), "mc": ([340, 340], list(xi_costs[1])),
@@ -139,6 +140,29 @@ def test_table7_rule_fails_on_falling_cost(tmp_path):
     assert claim[2] == "not reproduced" and "rank correlation -1.00" in claim[1]
     (claim,) = report.table7_claims(w.iloc[:2], TASK, "small")
     assert claim[2] == report.NOT_RUN
+
+
+def test_table7_rule_leaves_out_failing_xi(tmp_path):
+    # xi 0.03's agent fails (natural 30 < 10% of CVPO-vanilla's 400): its cost of 1 is that of
+    # an agent that does not move, so only two values count and the claim is not judged
+    _ablation_runs(tmp_path, xi03_reward=30)
+    text = report.table7_section(tmp_path)
+    assert "| 0.03 ★ | mc | 1 | 260.0 ± 0.0 | 1.0 ± 0.0 | 30.0 |" in text
+    assert "| 0.05 | mc | 1 |" in text
+    assert ("| ball-circle, `small`: 2 non-failing xi-tilde value(s) run, 3 needed; left out as "
+            "failing (10% rule): xi 0.03 | not run at this budget |") in text
+    ev = report.load_runs("small", TASK, tmp_path)
+    assert report.failing_bar(ev) == 40.0
+    w = report.table7_worst_case(ev[ev.method == "safer"], bar=40.0)
+    assert w.failing.tolist() == [True, False, False]
+    assert report.table7_worst_case(ev[ev.method == "safer"]).failing.isna().all()
+    # with a fourth, non-failing value the rule runs on the three that learned
+    _run(tmp_path, "safer+xi_adv=0.11", "safer", xi_adv=0.11,
+         evals={"natural": ([300, 300], [0, 0]), "mc": ([300, 300], [9, 9]), "mr": ([300, 300], [0, 0])})
+    (claim,) = report.table7_claims(report.table7_worst_case(
+        report.load_runs("small", TASK, tmp_path).query("method == 'safer'"), 40.0), TASK, "small")
+    assert claim[1:3] == ("ball-circle, `small`: rank correlation 1.00; cost 3.00 at xi 0.05 -> "
+                          "9.00 at 0.11; left out as failing (10% rule): xi 0.03", "reproduced")
 
 
 def _curve(rewards, costs):

@@ -716,16 +716,18 @@ def table6_section(results_root: Path | None = None) -> str:
     return head + "\n\n" + _claims_markdown(claims)
 
 
-def table7_worst_case(evals: pd.DataFrame) -> pd.DataFrame:
+def table7_worst_case(evals: pd.DataFrame, bar: float | None = None) -> pd.DataFrame:
     """Table 7 from SAFER's per-episode evaluations with an ``xi_adv`` column: per xi-tilde,
     the worst-case setting (the one of MC and MR with the higher mean cost, MC on a tie),
     its reward and cost (mean and std over episodes and seeds), and the natural reward.
+    ``failing`` is the 10% rule, natural reward below ``bar`` (:func:`failing_bar`), or
+    ``None`` without a bar.
 
     The paper: "the worst case cost is the maximum cost under MC and MR attackers and the
     worst case reward is the corresponding reward".
     """
     cols = ["xi_adv", "worst", "reward", "reward_std", "cost", "cost_std", "natural_reward",
-            "seeds", "episodes"]
+            "seeds", "episodes", "failing"]
     ev = evals[evals.method == "safer"] if "method" in evals.columns else evals
     rows = []
     for xi, g in ev.groupby("xi_adv"):
@@ -739,8 +741,16 @@ def table7_worst_case(evals: pd.DataFrame) -> pd.DataFrame:
         rows.append({"xi_adv": float(xi), "worst": worst, "reward": w.reward.mean(),
                      "reward_std": w.reward.std(), "cost": w.cost.mean(), "cost_std": w.cost.std(),
                      "natural_reward": nat.mean() if len(nat) else float("nan"),
-                     "seeds": w.seed.nunique(), "episodes": len(w)})
+                     "seeds": w.seed.nunique(), "episodes": len(w),
+                     "failing": None if bar is None else bool(nat.mean() < bar)})
     return pd.DataFrame(rows, columns=cols).sort_values("xi_adv").reset_index(drop=True)
+
+
+def failing_bar(evals: pd.DataFrame) -> float | None:
+    """The 10% rule's bar for one task's evaluations: :data:`FAILING_RATIO` x the natural
+    reward of the plain CVPO-vanilla runs, or ``None`` without one."""
+    cv = _plain(evals).query("method == 'cvpo-vanilla' and attack == 'natural'").reward
+    return FAILING_RATIO * float(cv.mean()) if len(cv) else None
 
 
 def _rank_correlation(x: pd.Series, y: pd.Series) -> float:
@@ -749,20 +759,27 @@ def _rank_correlation(x: pd.Series, y: pd.Series) -> float:
 
 
 def _table7_rule(w: pd.DataFrame) -> tuple[bool | None, str]:
+    # a failing agent's low cost is that of an agent that does not move, not of a tight KL
+    # ball (Theorem 2), so failing xi-tilde values do not count
+    failing = w.failing.eq(True) if "failing" in w.columns else pd.Series(False, index=w.index)
+    left = (f"; left out as failing (10% rule): xi {', '.join(f'{x:g}' for x in w.xi_adv[failing])}"
+            if failing.any() else "")
+    w = w[~failing]
     if len(w) < 3:
-        return None, f"{len(w)} xi-tilde value(s) run, 3 needed"
+        return None, f"{len(w)} non-failing xi-tilde value(s) run, 3 needed{left}"
     rho = _rank_correlation(w.xi_adv, w.cost)
     first, last = float(w.cost.iloc[0]), float(w.cost.iloc[-1])
     ok = rho == rho and rho >= XI_RANK_CORRELATION and last > first
     return bool(ok), (f"rank correlation {rho:.2f}; cost {first:.2f} at xi {w.xi_adv.iloc[0]:g} -> "
-                      f"{last:.2f} at {w.xi_adv.iloc[-1]:g}")
+                      f"{last:.2f} at {w.xi_adv.iloc[-1]:g}{left}")
 
 
 def table7_claims(w: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
     """Table 7's claim, "as the KL constraint threshold increases, the cost also increases"
-    (Theorem 2), on :func:`table7_worst_case` of ``task``: at least three xi-tilde values,
-    Spearman's rank correlation of xi-tilde and the worst-case cost at least
-    :data:`XI_RANK_CORRELATION`, and a higher cost at the largest xi-tilde than at the smallest."""
+    (Theorem 2), on :func:`table7_worst_case` of ``task``: at least three xi-tilde values whose
+    agent is not failing (the 10% rule; failing values are left out), Spearman's rank
+    correlation of xi-tilde and the worst-case cost at least :data:`XI_RANK_CORRELATION`, and
+    a higher cost at the largest xi-tilde than at the smallest."""
     ok, ev = _table7_rule(w)
     return [(TABLE7_CLAIM, f"{task}, `{budget}`: {ev}", _verdict(ok), _paper_table7(task))]
 
@@ -771,7 +788,8 @@ TABLE7_CLAIM = "the worst-case cost under attack grows with xi-tilde (Table 7, T
 
 
 def _paper_table7(task: str) -> str:
-    """The Table 7 rule on the paper's own numbers for ``task``."""
+    """The Table 7 rule on the paper's own numbers for ``task`` (Table 7 gives no natural
+    reward, so no value is left out as failing)."""
     from . import paper
 
     t7 = paper.table7()
@@ -791,9 +809,11 @@ def table7_section(results_root: Path | None = None) -> str:
     for task in _tasks_of(paper.table7()):
         found = _budget_with(task, ("safer",), results_root, plain=False)
         ev = None if found is None else found[1]
+        bar = None
         if ev is not None:
+            bar = failing_bar(ev)
             ev = ev[(ev.method == "safer") & ev.label.str.fullmatch(r"safer(\+xi_adv=[0-9.e-]+)?")]
-        w = table7_worst_case(ev) if ev is not None and not ev.empty else pd.DataFrame()
+        w = table7_worst_case(ev, bar) if ev is not None and not ev.empty else pd.DataFrame()
         if found is None or len(w) < 2:
             claims.append((TABLE7_CLAIM, f"{task}: {len(w)} xi-tilde value(s) run", NOT_RUN,
                            _paper_table7(task)))
@@ -810,11 +830,15 @@ def table7_section(results_root: Path | None = None) -> str:
                              if x in t7.index else "-" for x in w.xi_adv],
             "paper cost": [_pm(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
                            if x in t7.index else "-" for x in w.xi_adv]},
-            index=pd.Index([f"{x:g}" for x in w.xi_adv], name="xi_adv"))
+            index=pd.Index([f"{x:g}" + (" ★" if f is True else "") for x, f in
+                            zip(w.xi_adv, w.failing)], name="xi_adv"))
         parts.append(f"**{task}**, budget `{budget}`: SAFER at each xi-tilde (`safer-lit sweep "
                      f"--grid table7`, notebook 06, {_command(budget, '06_ablations')}); worst "
                      f"case = the one of MC and MR with the higher mean cost; mean ± std over "
-                     f"episodes and seeds, the paper's over 50 episodes x 5 seeds.\n\n"
+                     f"episodes and seeds, the paper's over 50 episodes x 5 seeds; ★: failing, "
+                     f"natural reward below 10% of CVPO-vanilla's"
+                     + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
+                     + ".\n\n"
                      + _markdown(body))
         claims += table7_claims(w, task, budget)
     head = ("_Not run yet: no SAFER runs at two or more xi-tilde values under "
@@ -923,7 +947,7 @@ SECTIONS.update({
 })
 __all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_paper",
             "ablation_claims", "ablations_section", "table6_claims", "table6_section",
-            "table7_worst_case", "table7_claims", "table7_section", "load_progress",
+            "table7_worst_case", "failing_bar", "table7_claims", "table7_section", "load_progress",
             "figure2_level", "figure2_claim", "figure2_section"]
 
 
