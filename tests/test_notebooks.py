@@ -40,6 +40,11 @@ def test_runs_at_smoke_budget(name, tmp_path):
     injected = [c for c in executed["cells"]
                 if "injected-parameters" in c["metadata"].get("tags", [])]
     assert injected and 'BUDGET = "smoke"' in "".join(injected[0]["source"])
+    # every cell that saves a figure also shows it, so `make html` embeds it
+    for cell in executed["cells"]:
+        if cell["cell_type"] == "code" and "save_figure(" in "".join(cell["source"]):
+            shown = [o for o in cell["outputs"] if "image/png" in o.get("data", {})]
+            assert shown, f"{name}: a cell saves a figure but shows none:\n{''.join(cell['source'])[:300]}"
 
 
 def _cli(*args):

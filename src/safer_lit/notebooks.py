@@ -14,6 +14,7 @@ at once, with the valid choices in the message.
 from __future__ import annotations
 
 import ast
+import contextlib
 import os
 import sys
 import time
@@ -25,6 +26,9 @@ from .budgets import get_budget
 from .paths import build_dir, notebooks_dir
 
 __all__ = ["NotebookResult", "discover", "index", "parameters_of", "run_notebooks"]
+
+#: the matplotlib backend the kernels run with: figures shown as cell outputs
+INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
 
 
 @dataclass
@@ -154,10 +158,11 @@ def run_notebooks(budget: str = "small", only: Iterable[str] | None = None,
         echo(f"[{i}/{len(names)}] {name} (budget={budget}) ...")
         start = time.perf_counter()
         try:
-            pm.execute_notebook(_read(available[name]), str(target),
-                                parameters={"BUDGET": budget, **extra},
-                                kernel_name="python3", language="python", progress_bar=False,
-                                cwd=str(cwd), log_output=False)
+            with _inline_figures_in_kernels():
+                pm.execute_notebook(_read(available[name]), str(target),
+                                    parameters={"BUDGET": budget, **extra},
+                                    kernel_name="python3", language="python",
+                                    progress_bar=False, cwd=str(cwd), log_output=False)
             result = NotebookResult(name, target, time.perf_counter() - start, ok=True)
             echo(f"    ok in {result.seconds:.1f} s -> {target}")
         except pm.PapermillExecutionError as err:
@@ -185,6 +190,22 @@ def parse_parameter(text: str) -> tuple[str, Any]:
     except (ValueError, SyntaxError):
         value = raw
     return key.strip(), value
+
+
+@contextlib.contextmanager
+def _inline_figures_in_kernels():
+    # Kernels inherit MPLBACKEND, and the Makefile and CI export Agg for headless
+    # scripts; under Agg a kernel displays no figure, so the executed notebooks
+    # (and `make html`) would have none. The kernel gets the inline backend instead.
+    before = os.environ.get("MPLBACKEND")
+    os.environ["MPLBACKEND"] = INLINE_BACKEND
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["MPLBACKEND"]
+        else:
+            os.environ["MPLBACKEND"] = before
 
 
 def _use_this_python_for_kernels() -> None:
