@@ -14,13 +14,13 @@ at once, with the valid choices in the message.
 from __future__ import annotations
 
 import ast
-import contextlib
 import os
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
+from unittest import mock
 
 from .budgets import get_budget
 from .paths import build_dir, notebooks_dir
@@ -158,7 +158,9 @@ def run_notebooks(budget: str = "small", only: Iterable[str] | None = None,
         echo(f"[{i}/{len(names)}] {name} (budget={budget}) ...")
         start = time.perf_counter()
         try:
-            with _inline_figures_in_kernels():
+            # Kernels inherit MPLBACKEND, which the Makefile and CI set to Agg for headless
+            # scripts; under Agg a kernel shows no figure, and `make html` would embed none.
+            with mock.patch.dict(os.environ, {"MPLBACKEND": INLINE_BACKEND}):
                 pm.execute_notebook(_read(available[name]), str(target),
                                     parameters={"BUDGET": budget, **extra},
                                     kernel_name="python3", language="python",
@@ -190,22 +192,6 @@ def parse_parameter(text: str) -> tuple[str, Any]:
     except (ValueError, SyntaxError):
         value = raw
     return key.strip(), value
-
-
-@contextlib.contextmanager
-def _inline_figures_in_kernels():
-    # Kernels inherit MPLBACKEND, and the Makefile and CI export Agg for headless
-    # scripts; under Agg a kernel displays no figure, so the executed notebooks
-    # (and `make html`) would have none. The kernel gets the inline backend instead.
-    before = os.environ.get("MPLBACKEND")
-    os.environ["MPLBACKEND"] = INLINE_BACKEND
-    try:
-        yield
-    finally:
-        if before is None:
-            del os.environ["MPLBACKEND"]
-        else:
-            os.environ["MPLBACKEND"] = before
 
 
 def _use_this_python_for_kernels() -> None:
