@@ -125,7 +125,8 @@ from torch import Tensor, nn
 
 from safer_lit.networks import CholeskyGaussian, kl_cov, kl_full, kl_mean
 
-__all__ = ["MStepConfig", "MStep", "ABLATIONS", "VANILLA_KL", "weighted_log_likelihood"]
+__all__ = ["MStepConfig", "MStep", "ABLATIONS", "VANILLA_KL", "BETA_TILDE_SCHEDULES",
+           "weighted_log_likelihood"]
 
 ABLATIONS: tuple[str, ...] = ("full", "without_vm", "without_kl", "without_mle")
 """Names of :meth:`MStepConfig.ablation`: full SAFER and the three rows of Table 3."""
@@ -142,6 +143,12 @@ r"""Choices of :attr:`MStepConfig.adversarial_kl_form`: ``full`` (Eq. 8 as writt
 (the vanilla term's MPO split applied to Eq. 8: the mean part bounded by $\tilde\xi$ with
 $\tilde\beta$, the covariance part by ``xi_cov`` with its own multiplier
 ``beta_tilde_cov`` at the vanilla covariance multiplier's rate and cap)."""
+
+
+BETA_TILDE_SCHEDULES: tuple[str, ...] = ("dual", "fixed", "step")
+r"""How $\tilde\beta$ is set (:attr:`MStepConfig.beta_tilde_schedule`): by the dual ascent of
+Eq. (65) (``dual``), held at ``beta_tilde_value`` (``fixed``), or raised by ``beta_tilde_value``
+every ``beta_tilde_every`` epochs of the attack, up to ``beta_tilde_max`` (``step``)."""
 
 
 @dataclass(frozen=True)
@@ -204,6 +211,16 @@ class MStepConfig:
     max_grad_norm: float | None = None
     """Clip the actor's gradient norm before each step; ``None`` = no clipping (the paper
     states none; the public code clips at 0.01, i.e. 0.32 in this loss's scale at K = 32)."""
+    beta_tilde_schedule: str = "dual"
+    r"""One of :data:`BETA_TILDE_SCHEDULES`. ``dual`` is Eq. (65) as written; the paper gives
+    no rate or cap for it. ``fixed`` and ``step`` follow the public precursor's small,
+    scheduled adversarial weight (``docs/public_code.md``); :meth:`MStep.schedule_beta_tilde`
+    sets the value once per epoch."""
+    beta_tilde_value: float = 0.64
+    r"""$\tilde\beta$ under ``fixed``, and the increment under ``step`` (the public precursor's
+    0.02 per mean-over-K loss, times K = 32)."""
+    beta_tilde_every: int = 25
+    """Epochs of the attack between two increments of the ``step`` schedule."""
 
     def __post_init__(self):
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) \
@@ -219,7 +236,8 @@ class MStepConfig:
                              f"got {self.adversarial_mle_form!r}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name.startswith(("xi", "lr_beta", "beta")):
+            if f.name.startswith(("xi", "lr_beta", "beta")) \
+                    and f.name not in ("beta_tilde_schedule", "beta_tilde_every"):
                 # a cap may be inf: Eqs. (64)-(65) as written clip the multipliers only at 0
                 finite = math.isfinite(value) if isinstance(value, (int, float)) else False
                 ok_inf = f.name.endswith("_max") and value == math.inf
@@ -232,6 +250,12 @@ class MStepConfig:
         if self.max_grad_norm is not None and not (
                 isinstance(self.max_grad_norm, (int, float)) and self.max_grad_norm > 0):
             raise ValueError(f"max_grad_norm must be None or > 0; got {self.max_grad_norm!r}")
+        if self.beta_tilde_schedule not in BETA_TILDE_SCHEDULES:
+            raise ValueError(f"beta_tilde_schedule must be one of {list(BETA_TILDE_SCHEDULES)}; "
+                             f"got {self.beta_tilde_schedule!r}")
+        if isinstance(self.beta_tilde_every, bool) or not isinstance(self.beta_tilde_every, int) \
+                or self.beta_tilde_every <= 0:
+            raise ValueError(f"beta_tilde_every must be a positive int; got {self.beta_tilde_every!r}")
         if not (self.vanilla_step or self.adversarial_mle or self.adversarial_kl):
             raise ValueError("an M-step needs at least one of vanilla_step, adversarial_mle, "
                              "adversarial_kl")
@@ -323,6 +347,23 @@ class MStep:
         for name in self.MULTIPLIERS:
             setattr(self, name, torch.as_tensor(state[name], dtype=torch.float64).clone().reshape(()))
 
+    def beta_tilde_at(self, epochs_of_attack: int) -> float:
+        r"""The scheduled $\tilde\beta$ in the attack's epoch ``epochs_of_attack`` (0 = the first
+        epoch of the eps ramp; earlier epochs count as 0): ``beta_tilde_value`` under ``fixed``,
+        ``min((k // beta_tilde_every + 1) * beta_tilde_value, beta_tilde_max)`` under ``step``."""
+        cfg = self.config
+        if cfg.beta_tilde_schedule == "dual":
+            raise ValueError("beta_tilde_schedule='dual' sets beta_tilde by Eq. (65), not by epoch")
+        if cfg.beta_tilde_schedule == "fixed":
+            return float(cfg.beta_tilde_value)
+        steps = max(int(epochs_of_attack), 0) // cfg.beta_tilde_every + 1
+        return float(min(steps * cfg.beta_tilde_value, cfg.beta_tilde_max))
+
+    def schedule_beta_tilde(self, epochs_of_attack: int) -> None:
+        r"""Set $\tilde\beta$ for the coming epoch (:meth:`beta_tilde_at`); a no-op under ``dual``."""
+        if self.config.beta_tilde_schedule != "dual":
+            self.beta_tilde = torch.tensor(self.beta_tilde_at(epochs_of_attack), dtype=torch.float64)
+
     def _ascend(self, name: str, kl: Tensor, bound: float, lr: float, cap: float) -> None:
         r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
         value = getattr(self, name) - lr * (bound - float(kl.detach()))
@@ -349,7 +390,8 @@ class MStep:
 
     def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
                states: Tensor, actions: Tensor, weights: Tensor,
-               perturbed_states: Tensor | None = None) -> dict[str, float]:
+               perturbed_states: Tensor | None = None, adversarial: bool = True
+               ) -> dict[str, float]:
         r"""Run ``config.iterations`` steps of the configured M-step; return diagnostics.
 
         Parameters
@@ -370,6 +412,11 @@ class MStep:
             step is on, and it is held fixed over the iterations (Algorithm 2,
             line 17, computes it once before the loop). For Algorithm 1, which
             attacks at every iteration, call with ``iterations=1`` repeatedly.
+        adversarial:
+            ``False`` runs the vanilla M-step of Eq. (7) alone, whatever the config's
+            adversarial and ablation switches, and takes no ``perturbed_states``: the
+            update before the attack starts (epochs up to $T_s$ of Eq. 67), when the
+            public precursor makes no adversarial data at all.
 
         Returns
         -------
@@ -380,6 +427,11 @@ class MStep:
         states). Also every multiplier's value after the update.
         """
         cfg = self.config
+        if not isinstance(adversarial, bool):
+            raise TypeError(f"adversarial must be a bool; got {adversarial!r}")
+        if not adversarial and cfg.robust:   # the same multipliers, without Eq. (8)
+            cfg = dataclasses.replace(cfg, vanilla_step=True, adversarial_mle=False,
+                                      adversarial_kl=False)
         if actor_old is actor:
             raise ValueError("actor_old must be a separate snapshot of the policy (pi_theta_i), "
                              "not the actor being updated")
@@ -448,16 +500,18 @@ class MStep:
                 if cfg.adversarial_kl_form == "separate":
                     k_adv_mean = kl_mean(ref, new_adv).mean()
                     k_adv_cov = kl_cov(ref, new_adv).mean()
-                    self._ascend("beta_tilde", k_adv_mean, cfg.xi_adv, cfg.lr_beta_tilde,
-                                 cfg.beta_tilde_max)
+                    if cfg.beta_tilde_schedule == "dual":
+                        self._ascend("beta_tilde", k_adv_mean, cfg.xi_adv, cfg.lr_beta_tilde,
+                                     cfg.beta_tilde_max)
                     self._ascend("beta_tilde_cov", k_adv_cov, cfg.xi_cov, cfg.lr_beta_cov,
                                  cfg.beta_cov_max)
                     loss = loss + float(self.beta_tilde) * k_adv_mean \
                         + float(self.beta_tilde_cov) * k_adv_cov
                 else:
                     k_adv = self._adversarial_kl(ref, new_adv)
-                    self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
-                                 cfg.beta_tilde_max)
+                    if cfg.beta_tilde_schedule == "dual":
+                        self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
+                                     cfg.beta_tilde_max)
                     loss = loss + float(self.beta_tilde) * k_adv
             if cfg.adversarial_mle:
                 mle_adv = self._adversarial_mle(old, new_adv, actions, weights)

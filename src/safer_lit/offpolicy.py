@@ -96,7 +96,8 @@ from safer_lit import presets
 from safer_lit.attacks import epsilon_schedule, mc_attack, random_attack
 from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
-from safer_lit.mstep import ADVERSARIAL_KL, ADVERSARIAL_MLE, MStep, MStepConfig
+from safer_lit.mstep import (ADVERSARIAL_KL, ADVERSARIAL_MLE, BETA_TILDE_SCHEDULES, MStep,
+                             MStepConfig)
 from safer_lit import training
 from safer_lit.networks import (GaussianActor, QEnsemble, adam, check_max_std, make_target,
                                 polyak_update)
@@ -105,7 +106,7 @@ from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
-           "ACTOR_OPTIMIZERS", "ACTOR_TRUNKS", "MULTIPLIER_CAPS",
+           "ACTOR_OPTIMIZERS", "ACTOR_TRUNKS", "MULTIPLIER_CAPS", "ANCHORS",
            "make_config", "OffPolicyLearner", "Agent", "train", "load_agent", "load_learner",
            "run_path",
            "episode_seed", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
@@ -120,6 +121,9 @@ ACTOR_TRUNKS: tuple[str, ...] = ("shared", "separate")
 """Whether the actor's mean and Cholesky heads share one trunk."""
 MULTIPLIER_CAPS: tuple[str, ...] = ("public", "none")
 """Caps of the M-step's Lagrange multipliers: the public CVPO code's, or none (Eqs. 64-65)."""
+ANCHORS: tuple[str, ...] = ("update", "epoch", "polyak")
+r"""When $\pi_{\theta_i}$ (the E-step's sampler and every M-step trust region's reference)
+follows the actor: before every update, at the end of every epoch, or by Polyak averaging."""
 MSTEPS: tuple[str, ...] = ("vanilla", "full", "without_vm", "without_kl", "without_mle")
 """M-step variants: CVPO's Eq. (7), SAFER's Eq. (62), and the ablations of Table 3."""
 
@@ -166,6 +170,15 @@ class OffPolicyConfig:
     # -- E-step -------------------------------------------------------------------
     delta: float = 0.05
     """E-step KL bound delta of Eq. (4) (Table 4)."""
+    anchor: str = "update"
+    r""":data:`ANCHORS`, the life of $\pi_{\theta_i}$. ``"update"``: copied from the actor before
+    each update (Algorithm 2 line 22 read per update; FSRL). ``"epoch"``: copied at the end of
+    each epoch, so the E-step samples from the epoch's snapshot and the trust regions hold for
+    the epoch (rsrl's ``RobustCVPO``; Algorithm 2's loop read as one epoch). ``"polyak"``:
+    averaged after each update with rate ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``."""
+    anchor_tau: float = 0.005
+    r"""Polyak rate of $\pi_{\theta_i}$ under ``anchor="polyak"`` (the critics' rate, as in the
+    public code)."""
     # -- M-step -------------------------------------------------------------------
     mstep: str = "vanilla"
     """One of :data:`MSTEPS`: ``vanilla`` (Eq. 7), ``full`` (SAFER, Eq. 62) or an ablation."""
@@ -202,6 +215,17 @@ class OffPolicyConfig:
     beta_tilde_max: float = MStepConfig.beta_tilde_max
     r"""Cap of $\tilde\beta$ under ``multiplier_caps="public"`` (``MStepConfig.beta_tilde_max``;
     session-2 runs used 3.2)."""
+    beta_tilde_schedule: str = MStepConfig.beta_tilde_schedule
+    r"""``safer_lit.mstep.BETA_TILDE_SCHEDULES``: $\tilde\beta$ by the dual ascent of Eq. (65)
+    (``"dual"``), held fixed, or stepped up per epoch of the attack."""
+    beta_tilde_value: float = MStepConfig.beta_tilde_value
+    r"""$\tilde\beta$ under ``"fixed"``; the increment under ``"step"`` (capped at ``beta_tilde_max``)."""
+    beta_tilde_every: int = MStepConfig.beta_tilde_every
+    """Epochs between two increments of the ``"step"`` schedule."""
+    adversarial_before_attack: bool = True
+    """Whether the adversarial terms of Eq. (8) run in the epochs before the attack starts
+    (t <= T_s of Eq. 67, where eps_t = 0 and nu(s) = s). ``False``: those updates are CVPO's
+    Eq. (7), as in the public precursor, which makes no adversarial data before T_s."""
     multiplier_caps: str = "public"
     """:data:`MULTIPLIER_CAPS`: ``"public"`` clips the M-step multipliers to the public CVPO
     code's caps (``MStepConfig``'s ``beta*_max``); ``"none"`` runs Eqs. (64)-(65) as the paper
@@ -239,7 +263,8 @@ class OffPolicyConfig:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; valid methods are {list(METHOD_NAMES)}")
         get_task(self.task)
-        for name in ("seed", "eps_start", "eps_ramp", "update_after", "train_attack_steps"):
+        for name in ("seed", "eps_start", "eps_ramp", "update_after", "train_attack_steps",
+                     "beta_tilde_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name} must be a non-negative int; got {v!r}")
@@ -249,12 +274,15 @@ class OffPolicyConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"{name} must be a positive int; got {v!r}")
         for name in ("critic_lr", "actor_lr", "delta", "xi", "xi_cov", "xi_adv", "train_attack_lr",
-                     "cost_limit", "lr_beta_tilde", "beta_tilde_max"):
+                     "cost_limit", "lr_beta_tilde", "beta_tilde_max", "beta_tilde_value"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a finite number > 0; got {v!r}")
-        if not 0 <= self.gamma < 1 or not 0 < self.tau <= 1:
-            raise ValueError(f"need 0 <= gamma < 1 and 0 < tau <= 1; got {self.gamma}, {self.tau}")
+        if not 0 <= self.gamma < 1 or not 0 < self.tau <= 1 or not 0 < self.anchor_tau <= 1:
+            raise ValueError(f"need 0 <= gamma < 1, 0 < tau <= 1 and 0 < anchor_tau <= 1; got "
+                             f"{self.gamma}, {self.tau}, {self.anchor_tau}")
+        if self.beta_tilde_every == 0:
+            raise ValueError("beta_tilde_every must be a positive int; got 0")
         if self.epsilon < 0 or not math.isfinite(self.epsilon):
             raise ValueError(f"epsilon must be a finite number >= 0; got {self.epsilon!r}")
         if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
@@ -263,12 +291,13 @@ class OffPolicyConfig:
                               ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS),
                               ("adversarial_mle_form", ADVERSARIAL_MLE),
                               ("adversarial_kl_form", ADVERSARIAL_KL),
-                              ("multiplier_caps", MULTIPLIER_CAPS),
+                              ("multiplier_caps", MULTIPLIER_CAPS), ("anchor", ANCHORS),
+                              ("beta_tilde_schedule", BETA_TILDE_SCHEDULES),
                               ("actor_trunk", ACTOR_TRUNKS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
         check_max_std(self.max_policy_std, name="max_policy_std")
-        for name in ("adversarial_stop_gradient", "mle_on_executed"):
+        for name in ("adversarial_stop_gradient", "mle_on_executed", "adversarial_before_attack"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool; got {getattr(self, name)!r}")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
@@ -285,7 +314,10 @@ class OffPolicyConfig:
     def mstep_config(self) -> MStepConfig:
         common = dict(iterations=self.mstep_iterations, xi_mean=self.xi, xi_cov=self.xi_cov,
                       xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm,
-                      lr_beta_tilde=self.lr_beta_tilde, beta_tilde_max=self.beta_tilde_max)
+                      lr_beta_tilde=self.lr_beta_tilde, beta_tilde_max=self.beta_tilde_max,
+                      beta_tilde_schedule=self.beta_tilde_schedule,
+                      beta_tilde_value=self.beta_tilde_value,
+                      beta_tilde_every=self.beta_tilde_every)
         if self.multiplier_caps == "none":
             common.update(beta_max=math.inf, beta_mean_max=math.inf, beta_cov_max=math.inf,
                           beta_tilde_max=math.inf)
@@ -452,7 +484,8 @@ class OffPolicyLearner:
         """Eqs. (4)-(6) on the target critics, after pi_theta_i <- pi_theta (line 22):
         ``(particles, executed particles, solution, diagnostics)``."""
         c = self.config
-        self.actor_old.load_state_dict(self.actor.state_dict())
+        if c.anchor == "update":
+            self.actor_old.load_state_dict(self.actor.state_dict())
         with torch.no_grad():       # = actor_old.sample(obs, K, gen), keeping the distribution
             old = self.actor_old.distribution(obs)
             particles = old.sample(c.particles, self.gen)                    # (N, K, d_a)
@@ -473,8 +506,11 @@ class OffPolicyLearner:
         return particles, executed, sol, stats
 
     def attack(self, obs: torch.Tensor, eps: float) -> torch.Tensor | None:
-        """nu_MC(s_n) for the robust M-step (line 17), once per update; ``None`` otherwise."""
-        return self._mc(obs, eps) if self.mstep.config.robust else None
+        """nu_MC(s_n) for the robust M-step (line 17), once per update; ``None`` without an
+        adversarial term, and before the attack starts under ``adversarial_before_attack=False``."""
+        if not self.mstep.config.robust or (eps == 0.0 and not self.config.adversarial_before_attack):
+            return None
+        return self._mc(obs, eps)
 
     def m_step(self, obs: torch.Tensor, particles: torch.Tensor, executed: torch.Tensor, sol,
                nu: torch.Tensor | None) -> dict[str, float]:
@@ -484,7 +520,9 @@ class OffPolicyLearner:
             self.opt_actor = adam(self.actor.parameters(), c.actor_lr)
         fit = executed if c.mle_on_executed else particles
         m = self.mstep.update(self.actor, self.actor_old, self.opt_actor, obs, fit,
-                              sol.q, perturbed_states=nu)
+                              sol.q, perturbed_states=nu, adversarial=nu is not None)
+        if c.anchor == "polyak":
+            polyak_update(self.actor_old, self.actor, c.anchor_tau)
         polyak_update(self.q_r_target, self.q_r, c.tau)
         polyak_update(self.q_c_target, self.q_c, c.tau)
         return dict(mstep_kl=m["kl"], mstep_kl_adv=m["kl_adv"], beta_mean=m["beta_mean"],
@@ -507,12 +545,15 @@ class OffPolicyLearner:
         c = self.config
         t0 = time.perf_counter()
         eps = epsilon_schedule(self.epoch + 1, c.epsilon, c.eps_start, c.eps_ramp)
+        self.mstep.schedule_beta_tilde(self.epoch - c.eps_start)   # 0 in the ramp's first epoch
         steps_before = self.env_steps
         rewards, costs = self.collect(eps)
         stats: list[dict[str, float]] = []
         if self.env_steps >= c.update_after:
             due = int(math.floor(self.env_steps * c.updates_per_step)) - self.updates
             stats = [self.update(eps) for _ in range(max(due, 0))]
+        if c.anchor == "epoch":     # pi_theta_i of the next epoch
+            self.actor_old.load_state_dict(self.actor.state_dict())
         self.epoch += 1
         wall = time.perf_counter() - t0
 
