@@ -451,3 +451,52 @@ def test_uncapped_multiplier_grows_past_the_public_cap():
         caps[cap] = float(m.beta_mean)
     assert caps[3.2] == pytest.approx(3.2)
     assert caps[math.inf] > 3.2
+
+
+# -- beta-tilde schedules and the pre-attack M-step (issue 20) ------------------------------
+
+def test_beta_tilde_schedules_give_their_values():
+    fixed = MStep(MStepConfig.safer(beta_tilde_schedule="fixed", beta_tilde_value=0.64))
+    assert [fixed.beta_tilde_at(k) for k in (0, 10, 500)] == [0.64, 0.64, 0.64]
+    step = MStep(MStepConfig.safer(beta_tilde_schedule="step", beta_tilde_value=0.64,
+                                   beta_tilde_every=25, beta_tilde_max=3.2))
+    got = [step.beta_tilde_at(k) for k in (-3, 0, 24, 25, 49, 50, 99, 100, 1000)]
+    assert got == pytest.approx([0.64, 0.64, 0.64, 1.28, 1.28, 1.92, 2.56, 3.2, 3.2])
+    step.schedule_beta_tilde(30)
+    assert float(step.beta_tilde) == pytest.approx(1.28)
+    dual = MStep(MStepConfig.safer())
+    dual.schedule_beta_tilde(30)                    # a no-op: Eq. (65) sets it
+    assert float(dual.beta_tilde) == 0.0
+    with pytest.raises(ValueError, match="dual"):
+        dual.beta_tilde_at(0)
+    with pytest.raises(ValueError, match=r"beta_tilde_schedule.*'dual', 'fixed', 'step'.*'ramp'"):
+        MStepConfig.safer(beta_tilde_schedule="ramp")
+    with pytest.raises(ValueError, match="beta_tilde_every"):
+        MStepConfig.safer(beta_tilde_every=0)
+
+
+@pytest.mark.parametrize("form", ["full", "separate"])
+def test_a_scheduled_beta_tilde_is_held_over_the_m_step(form):
+    actor, old, states, actions, weights, perturbed = problem(shift_old=0.3)
+    m = MStep(MStepConfig.safer(beta_tilde_schedule="fixed", beta_tilde_value=0.7,
+                                adversarial_kl_form=form, iterations=3))
+    m.schedule_beta_tilde(0)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    out = m.update(actor, old, opt, states, actions, weights, perturbed_states=perturbed)
+    assert out["beta_tilde"] == pytest.approx(0.7)   # not moved by Eq. (65)
+
+
+def test_without_the_adversarial_terms_the_robust_m_step_is_the_vanilla_one_bitwise():
+    actor, old, states, actions, weights, perturbed = problem(shift_old=0.3)
+    a2 = copy.deepcopy(actor)
+    robust, vanilla = MStep(MStepConfig.safer(iterations=3)), MStep(MStepConfig.cvpo(iterations=3))
+    o1 = robust.update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-2), states, actions,
+                       weights, adversarial=False)
+    o2 = vanilla.update(a2, old, torch.optim.Adam(a2.parameters(), lr=1e-2), states, actions,
+                        weights)
+    for p, q in zip(actor.parameters(), a2.parameters()):
+        assert torch.equal(p, q)
+    assert math.isnan(o1["kl_adv"]) and o1["beta_tilde"] == 0.0 and o1["loss"] == o2["loss"]
+    with pytest.raises(ValueError, match="without an adversarial term"):
+        robust.update(actor, old, torch.optim.Adam(actor.parameters()), states, actions, weights,
+                      perturbed_states=perturbed, adversarial=False)

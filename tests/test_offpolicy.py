@@ -242,3 +242,131 @@ def test_a_run_dir_in_training_is_not_trained_twice(tmp_path):
         with pytest.raises(RunBusy, match="another process"):
             train(cfg, tmp_path / "r")
     assert train(cfg, tmp_path / "r") is not None     # free again once the holder is done
+
+
+# -- the pi_theta_i anchor and the adversarial switches (issue 20) ------------------------
+
+def _state(module):
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def _equal(a, b):
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_epoch_anchor_holds_pi_old_for_the_epoch_and_equals_the_actor_at_its_start():
+    learner = offpolicy.OffPolicyLearner(tiny("safer", anchor="epoch", epochs=3))
+    seen = []
+    real_update = learner.update
+
+    def update(eps):
+        seen.append(_state(learner.actor_old))
+        return real_update(eps)
+
+    learner.update = update
+    try:
+        for _ in range(3):
+            start, n = _state(learner.actor), len(seen)
+            learner.run_epoch()
+            epoch_views = seen[n:]
+            assert epoch_views, "the epoch ran no update"
+            assert all(_equal(v, start) for v in epoch_views)       # the epoch's start, held
+            assert not _equal(_state(learner.actor), start)        # while the actor moved
+            assert _equal(_state(learner.actor_old), _state(learner.actor))   # next epoch's
+    finally:
+        learner.close()
+
+
+def test_polyak_anchor_averages_pi_old_after_each_update():
+    learner = offpolicy.OffPolicyLearner(tiny("cvpo-vanilla", anchor="polyak", anchor_tau=0.25))
+    try:
+        learner.env_steps = 10_000
+        learner.collect(0.0)
+        before = _state(learner.actor_old)
+        learner.update(0.0)
+        after, actor = _state(learner.actor_old), _state(learner.actor)
+        for k in before:
+            torch.testing.assert_close(after[k], 0.75 * before[k] + 0.25 * actor[k])
+    finally:
+        learner.close()
+
+
+def test_update_anchor_is_the_default_and_copies_before_every_update():
+    cfg = tiny("cvpo-vanilla")
+    assert cfg.anchor == "update" and cfg.beta_tilde_schedule == "dual"
+    assert cfg.adversarial_before_attack is True
+    learner = offpolicy.OffPolicyLearner(cfg)
+    try:
+        learner.collect(0.0)
+        learner.update(0.0)
+        snapshot = _state(learner.actor)
+        learner.e_step(torch.from_numpy(learner.buffer.sample(4)["obs"]))
+        assert _equal(_state(learner.actor_old), snapshot)
+    finally:
+        learner.close()
+
+
+def test_no_adversarial_gradient_before_the_attack_starts_when_switched_off():
+    cfg = tiny("safer", adversarial_before_attack=False, eps_start=1, eps_ramp=1, epochs=2)
+    learner = offpolicy.OffPolicyLearner(cfg)
+    calls = []
+    real = learner.mstep.update
+
+    def spy(*args, **kwargs):
+        calls.append((kwargs["perturbed_states"] is None, kwargs["adversarial"]))
+        return real(*args, **kwargs)
+
+    learner.mstep.update = spy
+    try:
+        row1 = learner.run_epoch()                      # epoch 1 <= T_s: eps_t = 0
+        first = list(calls)
+        row2 = learner.run_epoch()                      # epoch 2: the attack is on
+    finally:
+        learner.close()
+    assert row1["epsilon"] == 0.0 and first and all(c == (True, False) for c in first)
+    assert math.isnan(row1["mstep_kl_adv"])
+    assert row2["epsilon"] > 0 and all(c == (False, True) for c in calls[len(first):])
+    # switched on (the default), the terms run with nu(s) = s before T_s
+    on = offpolicy.OffPolicyLearner(tiny("safer", eps_start=1, eps_ramp=1, epochs=1))
+    try:
+        assert math.isfinite(on.run_epoch()["mstep_kl_adv"])
+    finally:
+        on.close()
+
+
+def test_scheduled_beta_tilde_reaches_the_learner_per_epoch():
+    cfg = tiny("safer", beta_tilde_schedule="step", beta_tilde_value=0.5, beta_tilde_every=1,
+               beta_tilde_max=1.2, eps_start=0, eps_ramp=1, epochs=3)
+    learner = offpolicy.OffPolicyLearner(cfg)
+    try:
+        got = [learner.run_epoch()["beta_tilde"] for _ in range(3)]
+    finally:
+        learner.close()
+    assert got == pytest.approx([0.5, 1.0, 1.2])
+
+
+def test_records_without_the_new_fields_load_at_their_old_values(tmp_path):
+    cfg = tiny("safer", epochs=1)
+    run = tmp_path / "run"
+    train(cfg, run)
+    values = json.loads((run / "config.json").read_text())
+    for name in ("anchor", "anchor_tau", "beta_tilde_schedule", "beta_tilde_value",
+                 "beta_tilde_every", "adversarial_before_attack"):
+        values.pop(name)
+    (run / "config.json").write_text(json.dumps(values))
+    agent = offpolicy.load_agent(run)
+    assert agent.config.anchor == "update" and agent.config.beta_tilde_schedule == "dual"
+    assert train(cfg, run) is not None              # the old record is the same run
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(anchor="target"), r"anchor.*'update', 'epoch', 'polyak'.*'target'"),
+    (dict(anchor_tau=0.0), r"anchor_tau"),
+    (dict(beta_tilde_schedule="cosine"), r"beta_tilde_schedule.*'dual', 'fixed', 'step'"),
+    (dict(beta_tilde_value=-1.0), r"beta_tilde_value"),
+    (dict(beta_tilde_every=0), r"beta_tilde_every"),
+    (dict(adversarial_before_attack=1), r"adversarial_before_attack"),
+])
+def test_new_fields_reject_bad_values(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        tiny("safer", **kwargs)
