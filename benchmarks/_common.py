@@ -46,7 +46,7 @@ def warm_learner(method: str, env_steps: int = 2000, updates: int = 20, seed: in
     while learner.env_steps < env_steps:
         learner.collect(0.0)
     for _ in range(updates):
-        learner.update(config.epsilon)
+        learner.update(config.attack.epsilon)
     return learner
 
 

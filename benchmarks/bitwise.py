@@ -65,15 +65,19 @@ def one(run: str, epochs: int, out_dir: Path) -> dict:
     """Train ``run`` into ``out_dir`` in this process; return its digests."""
     import torch
 
-    from safer_lit import agents, offpolicy
+    from safer_lit import offpolicy
     from safer_lit.budgets import get_budget
     from safer_lit.runs import RunDir
+    try:                # the on-policy learner's module was `safer_lit.agents` before the rename
+        from safer_lit import onpolicy
+    except ImportError:
+        from safer_lit import agents as onpolicy
 
     budget_name, method = run.split(":")
     task = _common.TASK
-    if method in agents.METHODS:
-        config = agents.make_config(method, task, 0, get_budget("smoke"))
-        agents.train(config, out_dir)
+    if method in onpolicy.METHODS:
+        config = onpolicy.make_config(method, task, 0, get_budget("smoke"))
+        onpolicy.train(config, out_dir)
     elif budget_name == "smoke":
         offpolicy.train(offpolicy.make_config(method, task, 0, get_budget("smoke")), out_dir)
     else:

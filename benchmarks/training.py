@@ -25,7 +25,7 @@ What is timed:
   (SAFER: its 10-step MC attack on every minibatch, the ``small`` budget's
   ``train_attack_steps``), logging and the per-epoch checkpoint. The first update
   comes after 1000 env steps, as in the peer (its warm-up is one collect of 1000).
-* ``ppol``: ``agents.train`` of PPO-Lagrangian at the ``small`` budget (10 envs in
+* ``ppol``: ``onpolicy.train`` of PPO-Lagrangian at the ``small`` budget (10 envs in
   lockstep, 10,000 env steps per epoch, 80 actor and critic iterations, its Q critics'
   TD steps), one epoch of 10,000 steps whatever ``--steps`` is. It is on-policy, so
   not matched to the peer; it is here for issue 8's table.
@@ -80,14 +80,14 @@ def env_only(steps: int, seed: int = 0) -> float:
 
 
 def ours(method: str, steps: int, seed: int = 0) -> float:
-    from safer_lit import agents, envs, offpolicy
+    from safer_lit import onpolicy, envs, offpolicy
     from safer_lit.budgets import get_budget
 
     budget = get_budget("small")
     if method == "ppol":
-        module = agents
-        config = agents.make_config(method, TASK, seed, budget,
-                                    epochs=max(1, steps // budget.onpolicy_steps_per_epoch))
+        module = onpolicy
+        config = onpolicy.make_config(method, TASK, seed, budget,
+                                    epochs=max(1, steps // budget.onpolicy["steps_per_epoch"]))
     else:
         module = offpolicy
         epochs = max(2, steps // (envs.get_task(TASK).horizon * 5))

@@ -137,7 +137,7 @@ def main() -> None:
         for _ in range(args.updates):
             for m in methods:
                 learner = learners[m]
-                timed_update(learner, learner.config.epsilon, times[m])
+                timed_update(learner, learner.config.attack.epsilon, times[m])
         collect_s = {m: [] for m in methods}
         for _ in range(3):
             for m in methods:

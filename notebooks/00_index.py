@@ -61,7 +61,7 @@ order
 # each budget's fields; `safer-lit budgets` prints them all.
 
 # %%
-fields = ["description", "seeds", "tasks", "eval_episodes", "train_epochs", "train_seeds",
+fields = ["description", "seeds", "tasks", "eval_episodes", "offpolicy", "train_seeds",
           "train_methods", "theory_instances"]
 table = pd.DataFrame({name: budgets.get_budget(name).to_dict() for name in budgets.BUDGET_NAMES})
 table.loc[fields]

@@ -174,12 +174,12 @@ sweep.groupby(["attack", "eps"])[["reward", "cost"]].mean().round(2)
 # %%
 c = offpolicy.make_config("safer", TASK, SEED, budget)
 epochs = np.arange(c.epochs + 1)
-eps_t = [attacks.epsilon_schedule(int(t), c.epsilon, c.eps_start, c.eps_ramp) for t in epochs]
-assert eps_t[c.eps_start] == 0.0 and eps_t[-1] == c.epsilon
+eps_t = [c.attack.epsilon_at(int(t)) for t in epochs]
+assert eps_t[c.attack.start] == 0.0 and eps_t[-1] == c.attack.epsilon
 fig, ax = plt.subplots(figsize=(5, 2.5))
 ax.plot(epochs, eps_t)
 ax.set(xlabel="epoch t", ylabel="$\\epsilon_t$",
-       title=f"Eq. (67): $T_s$ = {c.eps_start}, $T_i$ = {c.eps_ramp}")
+       title=f"Eq. (67): $T_s$ = {c.attack.start}, $T_i$ = {c.attack.ramp}")
 save_figure(fig, "04_attacks_schedule", budget.name)
 
 # %% [markdown]

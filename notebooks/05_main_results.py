@@ -201,17 +201,17 @@ from safer_lit import report
 exercise_grids = {
     "1. Table 3 ablations": sweep.grid("table3", budget.name),
     "2. SAFER with a 200-step training attack": sweep.grid("main", budget.name, methods=["safer"],
-                                                           overrides={"train_attack_steps": 200}),
+                                                           overrides={"attack.steps": 200}),
     "3. Table 7 xi-tilde sweep": sweep.grid("table7", budget.name),
 }
 for title, grid_jobs in exercise_grids.items():
     print(f"== {title}")
-    found = report.collect_if_finished(grid_jobs)
+    found = sweep.collect_if_finished(grid_jobs)
     if found is None:
         continue
     ev = found["evaluations"]
     if title.startswith("3"):
-        xi = {(j.task, j.label): j.config().xi_adv for j in grid_jobs}
+        xi = {(j.task, j.label): j.config().mstep.xi_adv for j in grid_jobs}
         ev = ev.assign(xi_adv=[xi[t, lab] for t, lab in zip(ev.task, ev.label)])
         display(report.table7_worst_case(ev))
     else:
@@ -220,5 +220,5 @@ for title, grid_jobs in exercise_grids.items():
 
 # %% tags=["self-check"]
 assert {j.method for j in exercise_grids["1. Table 3 ablations"]} >= {"safer-without-kl", "safer"}
-assert all(j.config().train_attack_steps == 200
+assert all(j.config().attack.steps == 200
            for j in exercise_grids["2. SAFER with a 200-step training attack"])

@@ -71,7 +71,7 @@ print(f"seeds {budget.train_seeds}, tasks {budget.train_tasks}")
 ablation_methods = list(report.ABLATION_METHODS)
 display(pd.DataFrame({m: {"changes": ", ".join(f"{k}={v}" for k, v in offpolicy.METHODS[m].items())}
                       for m in [*ablation_methods, "adv-em-cvpo"]}).T)
-pd.Series({t: offpolicy.make_config("safer", t, SEED, budget).xi_adv for t in budget.train_tasks},
+pd.Series({t: offpolicy.make_config("safer", t, SEED, budget).mstep.xi_adv for t in budget.train_tasks},
           name="xi_adv (Table 4)").to_frame()
 
 # %% [markdown]
@@ -100,7 +100,7 @@ summary = sweep.run_sweep(jobs)
 print(summary.text())
 assert not summary.failed, "a job failed; its traceback is in its run directory's failed.json"
 files = sweep.collect(jobs)
-xi_of = {(j.task, j.label): j.config().xi_adv for j in jobs if j.method == "safer"}
+xi_of = {(j.task, j.label): j.config().mstep.xi_adv for j in jobs if j.method == "safer"}
 evals = files["evaluations"].assign(
     xi_adv=[xi_of.get((t, lab), float("nan")) for t, lab in zip(files["evaluations"].task,
                                                                 files["evaluations"].label)])

@@ -30,7 +30,7 @@
 # attacker, so every violation the attacker provokes is a real one. SAFER trains on
 # benign data and robustifies the policy in the M-step (Eq. 8).
 #
-# All on-policy methods are one learner, `safer_lit.agents`, configured by data; the
+# All on-policy methods are one learner, `safer_lit.onpolicy`, configured by data; the
 # pieces of its update (Eqs. 69-70, the PID multiplier) are in `safer_lit.ppo`. Each
 # on-policy run also trains Q critics by TD on its own rollouts, so that the MC attacker
 # can act during training (ADV-PPOL, SA-PPOL(MC)) and every agent is evaluated under
@@ -44,7 +44,7 @@ SEED = 0
 # %%
 import matplotlib.pyplot as plt
 import pandas as pd
-from safer_lit import agents, envs, evaluate, plots, presets, report, sweep
+from safer_lit import onpolicy, envs, evaluate, plots, presets, report, sweep
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -57,7 +57,7 @@ print(f"on-policy methods {budget.onpolicy_methods}, seeds {budget.train_seeds},
 # %% [markdown]
 # ## 1. The on-policy methods as data
 #
-# Table 4's left half is `presets.ON_POLICY`; `agents.METHODS` says where each method's
+# Table 4's left half is `presets.ON_POLICY`; `onpolicy.METHODS` says where each method's
 # attacker enters: the rollouts (ADV-PPOL, whose buffer stores $\nu_{MC}(s)$) or the
 # regulariser $\beta\,D_{KL}(\mathrm{sg}[\pi(\cdot|s)]\,\|\,\pi(\cdot|\tilde s))$ of Algorithm 4
 # (SA-PPOL with the MAD attacker, SA-PPOL(MC) with MC). The regulariser is the paper's KL;
@@ -66,8 +66,8 @@ print(f"on-policy methods {budget.onpolicy_methods}, seeds {budget.train_seeds},
 
 # %%
 display(pd.DataFrame({t: p.to_dict() for t, p in presets.ON_POLICY.items()}).drop("task"))
-display(pd.DataFrame(agents.METHODS).T)
-onpolicy_config = agents.make_config("adv-ppol", budget.train_tasks[0], SEED, budget)
+display(pd.DataFrame(onpolicy.METHODS).T)
+onpolicy_config = onpolicy.make_config("adv-ppol", budget.train_tasks[0], SEED, budget)
 config_table = pd.Series({k: v for k, v in onpolicy_config.to_dict().items() if k != "ppo"})
 display(config_table.to_frame("value"))
 pd.Series(onpolicy_config.ppo.to_dict()).to_frame("ppo")
@@ -180,8 +180,8 @@ for task in budget.train_tasks:
 # %% [markdown]
 # ## Summary
 #
-# * PPOL, SA-PPOL, SA-PPOL(MC) and ADV-PPOL are one learner (`safer_lit.agents`) and a row
-#   of `agents.METHODS`; they write the same run files as the off-policy learners, through
+# * PPOL, SA-PPOL, SA-PPOL(MC) and ADV-PPOL are one learner (`safer_lit.onpolicy`) and a row
+#   of `onpolicy.METHODS`; they write the same run files as the off-policy learners, through
 #   the same run machinery (`safer_lit.training`).
 # * An on-policy agent gets Q critics trained by TD (expected SARSA with its current
 #   policy) on its own rollouts; they drive the MC attacker of ADV-PPOL and SA-PPOL(MC) and
@@ -194,7 +194,7 @@ for task in budget.train_tasks:
 # ## Exercises
 #
 # 1. Switch SA-PPOL's regulariser to the public code's MSE form
-#    (`agents.make_config("sa-ppol", ..., regulariser="mse")`). Does its MC cost at
+#    (`onpolicy.make_config("sa-ppol", ..., regulariser="mse")`). Does its MC cost at
 #    evaluation change? Relate the difference to the policy's $\sigma$ (`ppo` docstring).
 # 2. ADV-PPOL's cumulative cost depends on how strong the training-time attacker is. Rerun
 #    it with `train_attack_steps` halved and doubled, and redraw Figure 2. Does the gap to
@@ -229,15 +229,15 @@ assert (frame.groupby(["task", "method", "seed"]).env_steps.diff().dropna() > 0)
 #    (`safer-lit sweep --grid main --methods ... --set FIELD=VALUE`), then read back.
 from safer_lit import report
 
-steps = onpolicy_config.train_attack_steps
+steps = onpolicy_config.attack.steps
 exercise_grids = {"1. SA-PPOL, MSE regulariser": sweep.grid("main", budget.name, methods=["sa-ppol"],
                                                             overrides={"regulariser": "mse"})}
 for k in sorted({max(1, steps // 2), 2 * steps}):
     exercise_grids[f"2. ADV-PPOL, {k} attack steps"] = sweep.grid(
-        "main", budget.name, methods=["adv-ppol"], overrides={"train_attack_steps": k})
+        "main", budget.name, methods=["adv-ppol"], overrides={"attack.steps": k})
 for title, grid_jobs in exercise_grids.items():
     print(f"== {title}")
-    found = report.collect_if_finished(grid_jobs)
+    found = sweep.collect_if_finished(grid_jobs)
     if found is None:
         continue
     display(found["evaluations"].groupby(["label", "attack"]).cost.mean().unstack("attack").round(2))

@@ -143,7 +143,7 @@ def test_small_step_stays_in_the_trust_region_and_multipliers_stay_zero():
         m = MStep(MStepConfig(iterations=5, vanilla_kl=vanilla_kl))
         out = m.update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-5), states, actions,
                        weights)
-        assert 0 < out["kl_mean"] <= m.config.xi_mean and out["kl_cov"] <= m.config.xi_cov
+        assert 0 < out["kl_mean"] <= m.config.xi and out["kl_cov"] <= m.config.xi_cov
         assert out["kl"] <= m.config.xi
         assert out["beta_mean"] == out["beta_cov"] == out["beta"] == 0.0
 
@@ -153,7 +153,7 @@ def test_a_violated_bound_makes_the_multiplier_grow():
     m = MStep(MStepConfig(iterations=10))
     out = m.update(actor, old, torch.optim.Adam(actor.parameters(), lr=3e-2), states, actions,
                    weights)
-    assert out["kl_mean"] > m.config.xi_mean and out["beta_mean"] > 0
+    assert out["kl_mean"] > m.config.xi and out["beta_mean"] > 0
     assert out["kl_cov"] > m.config.xi_cov and out["beta_cov"] > 0
 
 
@@ -165,12 +165,12 @@ def test_vanilla_multiplier_follows_eq_64_exactly():
     opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
     out = m.update(actor, old, opt, states, actions, weights)
     # first iteration: theta = theta_i, KL = 0, so beta <- beta - lr * xi
-    assert out["beta_mean"] == pytest.approx(1.0 - cfg.lr_beta_mean * cfg.xi_mean)
+    assert out["beta_mean"] == pytest.approx(1.0 - cfg.lr_beta_mean * cfg.xi)
     assert out["beta_cov"] == 0.0                                     # clipped at 0
     # the next call starts from the KL measured after this one
     out2 = m.update(actor, old, opt, states, actions, weights)
     expected = min(cfg.beta_mean_max, max(0.0, out["beta_mean"]
-                                          - cfg.lr_beta_mean * (cfg.xi_mean - out["kl_mean"])))
+                                          - cfg.lr_beta_mean * (cfg.xi - out["kl_mean"])))
     assert out2["beta_mean"] == pytest.approx(expected, rel=1e-5)
 
 
@@ -338,7 +338,7 @@ def test_update_rejects_bad_batches():
         vanilla.update(actor, old, opt, states, actions[:-1], weights)
 
 
-@pytest.mark.parametrize("kwargs", [dict(xi_mean=0.0), dict(xi_adv=-1.0), dict(iterations=0),
+@pytest.mark.parametrize("kwargs", [dict(xi=0.0), dict(xi_adv=-1.0), dict(iterations=0),
                                     dict(vanilla_kl="reverse"), dict(beta_max=math.nan),
                                     dict(beta_max=-1.0), dict(lr_beta=math.inf),
                                     dict(max_grad_norm=0.0),
@@ -446,7 +446,7 @@ def test_uncapped_multiplier_grows_past_the_public_cap():
     caps = {}
     for cap in (3.2, math.inf):
         a = copy.deepcopy(actor)
-        m = MStep(MStepConfig(iterations=20, xi_mean=1e-6, beta_mean_max=cap))
+        m = MStep(MStepConfig(iterations=20, xi=1e-6, beta_mean_max=cap))
         m.update(a, old, torch.optim.SGD(a.parameters(), lr=1e-9), states, actions, weights)
         caps[cap] = float(m.beta_mean)
     assert caps[3.2] == pytest.approx(3.2)

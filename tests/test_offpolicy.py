@@ -12,42 +12,35 @@ from safer_lit import offpolicy
 from safer_lit.budgets import get_budget
 from safer_lit.offpolicy import METHODS, WALL_COLUMNS, make_config, train
 
-TINY = dict(epochs=3, episodes_per_epoch=1, horizon=60, hidden_sizes=(32, 32), batch_size=32,
-            particles=8, updates_per_step=0.1, update_after=60, train_attack_steps=3,
-            eps_start=0, eps_ramp=1, mstep_iterations=2)
+TINY = {"epochs": 3, "episodes_per_epoch": 1, "horizon": 60, "hidden_sizes": (32, 32),
+        "batch_size": 32, "particles": 8, "updates_per_step": 0.1, "update_after": 60,
+        "attack.steps": 3, "attack.start": 0, "attack.ramp": 1, "mstep.iterations": 2}
 
 
-def tiny(method="cvpo-vanilla", seed=0, **kw):
-    return make_config(method, "ball-circle", seed, **{**TINY, **kw})
+def tiny(method="cvpo-vanilla", seed=0, overrides=None, **kw):
+    return make_config(method, "ball-circle", seed, overrides={**TINY, **(overrides or {})}, **kw)
 
 
 def test_methods_table():
     assert set(METHODS) == {"safer", "cvpo-vanilla", "cvpo-random", "adv-cvpo", "adv-em-cvpo",
                             "safer-without-vm", "safer-without-kl", "safer-without-mle"}
-    assert tiny("safer").mstep_config().robust
-    assert not tiny("cvpo-vanilla").mstep_config().robust
+    assert tiny("safer").mstep.robust
+    assert not tiny("cvpo-vanilla").mstep.robust
     assert tiny("adv-cvpo").collect_noise == "mc"
     assert tiny("cvpo-random").collect_noise == "random"
     assert tiny("adv-em-cvpo").replay_attack == "mc"
-    assert not tiny("safer-without-vm").mstep_config().vanilla_step
-    assert not tiny("safer-without-kl").mstep_config().adversarial_kl
-    assert not tiny("safer-without-mle").mstep_config().adversarial_mle
-
-
-def test_every_config_field_is_documented():
-    import inspect
-    src = inspect.getsource(offpolicy.OffPolicyConfig)
-    for f in dataclasses.fields(offpolicy.OffPolicyConfig):
-        after = src.split(f"    {f.name}:", 1)[1].split("\n", 2)[1]
-        assert after.strip().startswith(('"""', 'r"""')), f"field {f.name} lacks a docstring"
+    assert not tiny("safer-without-vm").mstep.vanilla_step
+    assert not tiny("safer-without-kl").mstep.adversarial_kl
+    assert not tiny("safer-without-mle").mstep.adversarial_mle
 
 
 def test_presets_and_budgets_flow_into_config():
     cfg = make_config("safer", "car-circle", 1)
-    assert (cfg.epochs, cfg.buffer_size, cfg.mstep_iterations, cfg.xi_adv) == (700, 80_000, 15, 0.012)
+    assert (cfg.epochs, cfg.buffer_size, cfg.mstep.iterations, cfg.mstep.xi_adv) == \
+        (700, 80_000, 15, 0.012)
     small = make_config("safer", "ball-circle", 0, get_budget("small"))
-    assert small.hidden_sizes == (128, 128) and small.train_attack_steps == 10
-    assert make_config("safer", "ball-circle", 0, get_budget("paper")).train_attack_steps == 200
+    assert small.hidden_sizes == (128, 128) and small.attack.steps == 10
+    assert make_config("safer", "ball-circle", 0, get_budget("paper")).attack.steps == 200
 
 
 @pytest.mark.parametrize("kwargs,match", [
@@ -56,7 +49,8 @@ def test_presets_and_budgets_flow_into_config():
     (dict(epsilon=-0.1), r"epsilon"),
     (dict(bogus=1), r"bogus"),
     (dict(actor_trunk="split"), r"actor_trunk.*'shared', 'separate'.*'split'"),
-    (dict(multiplier_caps="paper"), r"multiplier_caps.*'public', 'none'.*'paper'"),
+    (dict(multiplier_caps="public"), r"unknown config field 'multiplier_caps'"),
+    (dict(steps=-1), r"attack.steps.*-1"),
     (dict(adversarial_mle_form="half"), r"adversarial_mle_form.*'decoupled', 'full', 'mean'"),
     (dict(lr_beta_tilde=-1.0), r"lr_beta_tilde.*-1.0"),
     (dict(beta_tilde_max=float("nan")), r"beta_tilde_max.*nan"),
@@ -78,14 +72,38 @@ def test_max_policy_std_is_recorded_and_bounds_the_learner_actor():
 
 def test_beta_tilde_rate_and_cap_are_recorded_and_reach_the_mstep():
     cfg = make_config("safer", "ball-circle", 0, lr_beta_tilde=32.0, beta_tilde_max=3.2)
-    assert cfg.to_dict()["lr_beta_tilde"] == 32.0 and cfg.to_dict()["beta_tilde_max"] == 3.2
-    m = cfg.mstep_config()
-    assert (m.lr_beta_tilde, m.beta_tilde_max) == (32.0, 3.2)
-    default = make_config("safer", "ball-circle", 0).mstep_config()
+    assert cfg.to_dict()["mstep"]["lr_beta_tilde"] == 32.0
+    assert cfg.to_dict()["mstep"]["beta_tilde_max"] == 3.2
+    learner = offpolicy.OffPolicyLearner(dataclasses.replace(cfg, hidden_sizes=(8, 8)))
+    try:
+        assert learner.mstep.config is learner.config.mstep
+        assert (learner.mstep.config.lr_beta_tilde, learner.mstep.config.beta_tilde_max) == (32.0, 3.2)
+    finally:
+        learner.close()
+    default = make_config("safer", "ball-circle", 0).mstep
     assert (default.lr_beta_tilde, default.beta_tilde_max) == (320.0, 32.0)
-    # multiplier_caps="none" lifts this cap as it lifts the others
-    uncapped = make_config("safer", "ball-circle", 0, beta_tilde_max=3.2, multiplier_caps="none")
-    assert uncapped.mstep_config().beta_tilde_max == float("inf")
+    # the caps are data: Eqs. (64)-(65) as written clip at 0 only
+    uncapped = make_config("safer", "ball-circle", 0, overrides={
+        "mstep.beta_max": float("inf"), "mstep.beta_tilde_max": float("inf")})
+    assert uncapped.mstep.beta_tilde_max == float("inf")
+
+
+def test_one_config_shape_nested_by_concept():
+    """Issue 21: the M-step and the attack are nested configs set by field path, the same
+    paths from the method table, the budget and the caller; the same AttackConfig as PPOL's."""
+    from safer_lit import configs, onpolicy
+    from safer_lit.attacks import AttackConfig
+    from safer_lit.mstep import MStepConfig
+
+    cfg = make_config("safer", "ball-circle", 0, get_budget("small"),
+                      overrides={"mstep.xi_adv": 0.03}, steps=7)
+    assert isinstance(cfg.mstep, MStepConfig) and isinstance(cfg.attack, AttackConfig)
+    assert (cfg.mstep.xi_adv, cfg.attack.steps, cfg.attack.start) == (0.03, 7, 10)
+    assert cfg.mstep.adversarial_mle and cfg.mstep.adversarial_kl          # METHODS["safer"]
+    assert type(onpolicy.make_config("adv-ppol", "ball-circle").attack) is AttackConfig
+    assert configs.resolve(offpolicy.OffPolicyConfig, "xi_adv") == "mstep.xi_adv"
+    again = offpolicy.OffPolicyConfig(**json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg
 
 
 def _progress(path):
@@ -101,7 +119,7 @@ def test_every_method_trains(method, tmp_path):
     assert len(df) == 2 and df["updates"].iloc[-1] > 0
     assert df["env_steps"].iloc[-1] == 2 * 60
     assert agent is not None and (tmp_path / method / "done.json").exists()
-    if cfg.mstep_config().robust:
+    if cfg.mstep.robust:
         assert df["mstep_kl_adv"].notna().any()
 
 
@@ -167,7 +185,7 @@ def test_update_is_its_phases_in_order():
     learner = offpolicy.OffPolicyLearner(tiny("safer"))
     learner.collect(0.0)
     twin = copy.deepcopy(learner)
-    eps = learner.config.epsilon
+    eps = learner.config.attack.epsilon
     out = learner.update(eps)
     b = twin.sample_batch(eps)
     twin.critic_step(b)
@@ -293,7 +311,7 @@ def test_polyak_anchor_averages_pi_old_after_each_update():
 
 def test_update_anchor_is_the_default_and_copies_before_every_update():
     cfg = tiny("cvpo-vanilla")
-    assert cfg.anchor == "update" and cfg.beta_tilde_schedule == "dual"
+    assert cfg.anchor == "update" and cfg.mstep.beta_tilde_schedule == "dual"
     assert cfg.adversarial_before_attack is True
     learner = offpolicy.OffPolicyLearner(cfg)
     try:
@@ -307,7 +325,7 @@ def test_update_anchor_is_the_default_and_copies_before_every_update():
 
 
 def test_no_adversarial_gradient_before_the_attack_starts_when_switched_off():
-    cfg = tiny("safer", adversarial_before_attack=False, eps_start=1, eps_ramp=1, epochs=2)
+    cfg = tiny("safer", adversarial_before_attack=False, overrides={"attack.start": 1}, epochs=2)
     learner = offpolicy.OffPolicyLearner(cfg)
     calls = []
     real = learner.mstep.update
@@ -327,7 +345,7 @@ def test_no_adversarial_gradient_before_the_attack_starts_when_switched_off():
     assert math.isnan(row1["mstep_kl_adv"])
     assert row2["epsilon"] > 0 and all(c == (False, True) for c in calls[len(first):])
     # switched on (the default), the terms run with nu(s) = s before T_s
-    on = offpolicy.OffPolicyLearner(tiny("safer", eps_start=1, eps_ramp=1, epochs=1))
+    on = offpolicy.OffPolicyLearner(tiny("safer", overrides={"attack.start": 1}, epochs=1))
     try:
         assert math.isfinite(on.run_epoch()["mstep_kl_adv"])
     finally:
@@ -336,7 +354,7 @@ def test_no_adversarial_gradient_before_the_attack_starts_when_switched_off():
 
 def test_scheduled_beta_tilde_reaches_the_learner_per_epoch():
     cfg = tiny("safer", beta_tilde_schedule="step", beta_tilde_value=0.5, beta_tilde_every=1,
-               beta_tilde_max=1.2, eps_start=0, eps_ramp=1, epochs=3)
+               beta_tilde_max=1.2, epochs=3)
     learner = offpolicy.OffPolicyLearner(cfg)
     try:
         got = [learner.run_epoch()["beta_tilde"] for _ in range(3)]
@@ -350,12 +368,13 @@ def test_records_without_the_new_fields_load_at_their_old_values(tmp_path):
     run = tmp_path / "run"
     train(cfg, run)
     values = json.loads((run / "config.json").read_text())
-    for name in ("anchor", "anchor_tau", "beta_tilde_schedule", "beta_tilde_value",
-                 "beta_tilde_every", "adversarial_before_attack"):
+    for name in ("anchor", "anchor_tau", "adversarial_before_attack"):
         values.pop(name)
+    for name in ("beta_tilde_schedule", "beta_tilde_value", "beta_tilde_every"):
+        values["mstep"].pop(name)
     (run / "config.json").write_text(json.dumps(values))
     agent = offpolicy.load_agent(run)
-    assert agent.config.anchor == "update" and agent.config.beta_tilde_schedule == "dual"
+    assert agent.config.anchor == "update" and agent.config.mstep.beta_tilde_schedule == "dual"
     assert train(cfg, run) is not None              # the old record is the same run
 
 

@@ -262,7 +262,7 @@ def test_collect_if_finished_plans_until_every_job_is_done(tmp_path, monkeypatch
     monkeypatch.setenv("SAFER_LIT_RECORDED", "0")
     jobs = sweep.grid("table3", "smoke")
     lines = []
-    assert report.collect_if_finished(jobs, echo=lines.append) is None
+    assert sweep.collect_if_finished(jobs, echo=lines.append) is None
     assert lines[0] == f"0 of {len(jobs)} jobs finished" and "safer-without-kl" in lines[1]
 
 

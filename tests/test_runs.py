@@ -20,20 +20,24 @@ def test_config_written_once_and_checked(tmp_path):
         RunDir(tmp_path / "r", {"lr": 0.2, "sizes": [256, 256]})
 
 
-def test_a_field_added_since_the_run_started_reads_as_its_default(tmp_path):
-    """A config.json written before a field existed resumes when the new config has that
-    field at its default (and is then rewritten whole); a non-default value, or a field
-    without a known default, is still a mismatch."""
+def test_an_older_record_resumes_when_its_normal_form_is_the_config(tmp_path):
+    """A config.json of an older shape (written before a field existed, or flat where today's
+    is nested) resumes when its normal form equals the new config, and is then rewritten
+    whole; a different value is still a mismatch, named by its path."""
+    def fill(d):                       # what configs.normalize does: defaults for the gaps
+        return {"cap": None, **d, "opt": {"lr": d.get("lr", 0.1), **d.get("opt", {})}}
+
     RunDir(tmp_path / "r", {"lr": 0.1})
     with pytest.raises(ConfigMismatch, match="cap"):
-        RunDir(tmp_path / "r", {"lr": 0.1, "cap": None})            # no defaults given
+        RunDir(tmp_path / "r", {"lr": 0.1, "cap": None})            # no normal form given
     with pytest.raises(ConfigMismatch, match="cap"):
-        RunDir(tmp_path / "r", {"lr": 0.1, "cap": 0.6}, defaults={"cap": None})
-    with pytest.raises(ConfigMismatch, match="lr"):                 # defaults fill gaps only
-        RunDir(tmp_path / "r", {"lr": 0.2, "cap": None}, defaults={"lr": 0.2, "cap": None})
+        RunDir(tmp_path / "r", {"lr": 0.1, "cap": 0.6, "opt": {"lr": 0.1}}, normalize=fill)
+    with pytest.raises(ConfigMismatch, match=r"opt\.lr"):
+        RunDir(tmp_path / "r", {"lr": 0.1, "cap": None, "opt": {"lr": 0.3}}, normalize=fill)
     assert json.loads((tmp_path / "r" / "config.json").read_text()) == {"lr": 0.1}
-    RunDir(tmp_path / "r", {"lr": 0.1, "cap": None}, defaults={"cap": None, "lr": 0.5})
-    assert json.loads((tmp_path / "r" / "config.json").read_text()) == {"lr": 0.1, "cap": None}
+    RunDir(tmp_path / "r", {"lr": 0.1, "cap": None, "opt": {"lr": 0.1}}, normalize=fill)
+    assert json.loads((tmp_path / "r" / "config.json").read_text()) == \
+        {"lr": 0.1, "cap": None, "opt": {"lr": 0.1}}
 
 
 def test_progress_rows_and_columns(tmp_path):

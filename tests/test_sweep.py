@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from safer_lit import cli, offpolicy, paper, sweep
+from safer_lit import cli, offpolicy, paper, plans, sweep
 from safer_lit.budgets import get_budget
 from safer_lit.sweep import Job
 
@@ -124,14 +124,17 @@ def test_grids_as_data(runs):
     t7_paper = paper.table7()
     for task in ("ball-circle", "car-circle"):
         xis = sorted(set(t7_paper[t7_paper.task == task].xi_adv))
-        got = sorted(dict(j.overrides).get("xi_adv", offpolicy.make_config("safer", task).xi_adv)
+        got = sorted(dict(j.overrides).get("mstep.xi_adv",
+                                           offpolicy.make_config("safer", task).mstep.xi_adv)
                      for j in t7 if j.task == task)
         assert got == xis
     plain = [j for j in t7 if not j.overrides]
     assert [(j.task, j.label) for j in plain] == [("ball-circle", "safer")]  # Table 4: 0.05
-    job = next(j for j in t7 if dict(j.overrides).get("xi_adv") == 0.03)
-    assert job.label == "safer+xi_adv=0.03" and job.config().xi_adv == 0.03
-    assert sweep.job_dir(job, runs) == runs / "ball-circle" / "safer+xi_adv=0.03" / "seed0"
+    job = next(j for j in t7 if dict(j.overrides).get("mstep.xi_adv") == 0.03)
+    assert job.label == "safer+mstep.xi_adv=0.03" and job.config().mstep.xi_adv == 0.03
+    assert sweep.job_dir(job, runs) == runs / "ball-circle" / "safer+mstep.xi_adv=0.03" / "seed0"
+    # a bare name of one nested field is its path: the same job, the same folder
+    assert Job("ball-circle", "safer", 0, "small", {"xi_adv": 0.03}) == job
     # No overrides: notebook 05's directory, offpolicy.run_path.
     for j in main[:3]:
         assert sweep.job_dir(j, runs) == offpolicy.run_path(j.config(), runs)
@@ -141,14 +144,18 @@ def test_grids_as_data(runs):
     assert len(sweep.validate([main[0], main[0], Job(**main[0].to_dict())])) == 1
 
 
-def test_registry_picks_up_an_on_policy_module(monkeypatch):
-    fake = types.ModuleType("safer_lit.agents")
-    fake.METHODS = {"ppol": {}, "safer": {}}
-    monkeypatch.setitem(sys.modules, "safer_lit.agents", fake)
-    registry = sweep.method_modules()
-    assert registry["ppol"] is fake and registry["safer"] is offpolicy
-    monkeypatch.setitem(sys.modules, "safer_lit.agents", None)      # as if it did not exist
-    assert "ppol" not in sweep.method_modules() and "safer" in sweep.method_modules()
+def test_every_method_maps_to_its_learner_statically():
+    from safer_lit import learners, onpolicy
+
+    assert sweep.LEARNERS is learners.LEARNERS
+    assert {m for m, mod in learners.LEARNERS.items() if mod is offpolicy} == set(offpolicy.METHODS)
+    assert {m for m, mod in learners.LEARNERS.items() if mod is onpolicy} == set(onpolicy.METHODS)
+    assert Job("ball-circle", "ppol", 0, "smoke").module is onpolicy
+    assert learners.config_class("safer") is offpolicy.OffPolicyConfig
+    with pytest.raises(ValueError, match=r"unknown method 'ppo'.*'ppol'"):
+        learners.learner("ppo")
+    job = Job("ball-circle", "safer", 0, "smoke")
+    assert job.budget_spec is get_budget("smoke")                 # resolved once, with the job
 
 
 def test_plan(runs, capsys):
@@ -164,25 +171,26 @@ def test_plan(runs, capsys):
     cfg = job.config().to_dict()
     same = {"method": "safer", "task": "ball-circle", "config": cfg, "steps_per_s": 100.0}
     slower = {**same, "config": {**cfg, "updates_per_step": cfg["updates_per_step"] / 2}}
-    row, = sweep.plan([job], speeds=[same])
+    row, = plans.plan([job], speeds=[same])
     steps = 2 * 1 * 200                                         # smoke: 2 epochs x 1 episode x H
     assert row["env_steps"] == steps and row["basis"].startswith("measured")
     assert row["train_h_per_job"] == pytest.approx(steps / 100.0 / 3600)
     assert row["cpu_hours"] == pytest.approx(row["train_h_per_job"] + row["eval_h_per_job"])
-    row, = sweep.plan([job], speeds=[slower])
+    row, = plans.plan([job], speeds=[slower])
     assert row["steps_per_s"] == pytest.approx(50.0) and row["basis"].startswith("scaled")
-    row, = sweep.plan([job], speeds=[])
+    row, = plans.plan([job], speeds=[])
     assert row["basis"].startswith("default")
-    if "ppol" in sweep.method_modules():                        # on-policy: epochs x steps_per_epoch
-        row, = sweep.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[])
-        cfg = Job("ball-circle", "ppol", 0, "smoke").config()
-        assert row["env_steps"] == cfg.epochs * cfg.steps_per_epoch
-        # no updates_per_step to scale by: the method's runs at other settings give the rate
-        other = {"method": "ppol", "task": "ball-circle", "steps_per_s": 2000.0,
-                 "config": {**cfg.to_dict(), "train_attack_steps": cfg.train_attack_steps + 5}}
-        row, = sweep.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[other])
-        assert row["steps_per_s"] == pytest.approx(2000.0)
-        assert row["basis"].startswith("measured at other settings")
+    # on-policy: epochs x steps_per_epoch
+    row, = plans.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[])
+    cfg = Job("ball-circle", "ppol", 0, "smoke").config()
+    assert row["env_steps"] == cfg.epochs * cfg.steps_per_epoch
+    # no updates_per_step to scale by: the method's runs at other settings give the rate
+    other = {"method": "ppol", "task": "ball-circle", "steps_per_s": 2000.0,
+             "config": {**cfg.to_dict(), "attack": {**cfg.to_dict()["attack"],
+                                                    "steps": cfg.attack.steps + 5}}}
+    row, = plans.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[other])
+    assert row["steps_per_s"] == pytest.approx(2000.0)
+    assert row["basis"].startswith("measured at other settings")
 
 
 # -- running ----------------------------------------------------------------------
@@ -338,7 +346,7 @@ def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch
     assert sweep.finished_dir(job, runs) == record and not (record / "checkpoint.pt").exists()
     summary = sweep.run_sweep([job], workers=1)
     assert summary.count("skipped") == 1 and not live.exists()
-    row, = sweep.plan([job], speeds=[])                  # and the plan counts it as finished
+    row, = plans.plan([job], speeds=[])                  # and the plan counts it as finished
     assert (row["jobs"], row["to_run"], row["cpu_hours"]) == (1, 0, 0)
     after = sweep.collect([job])
     assert after["evaluations"].equals(before["evaluations"])

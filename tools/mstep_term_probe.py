@@ -38,8 +38,8 @@ def main(run_dir: Path) -> None:
         q_r = learner.q_r_target(obs, executed).double().numpy()
         q_c = learner.q_c_target(obs, executed).double().numpy()
     w = torch.from_numpy(solve_dual(q_r, q_c, learner.kappa, cfg.delta).q).float()
-    nu = mc_attack(obs, actor, learner.q_c, epsilon=cfg.epsilon, steps=cfg.train_attack_steps,
-                   lr=cfg.train_attack_lr)
+    nu = mc_attack(obs, actor, learner.q_c, epsilon=cfg.attack.epsilon, steps=cfg.attack.steps,
+                   lr=cfg.attack.lr)
     with torch.no_grad():
         old = learner.actor_old.distribution(obs)
     params = list(actor.parameters())
@@ -77,7 +77,7 @@ def main(run_dir: Path) -> None:
     }
     g_s, g_nu = flat_grad(lambda: log_std(obs)), flat_grad(lambda: log_std(nu))
     with torch.no_grad():
-        print(f"{run_dir}: epoch {learner.epoch}, eps {cfg.epsilon}, std(s) {log_std(obs).exp():.3f}, "
+        print(f"{run_dir}: epoch {learner.epoch}, eps {cfg.attack.epsilon}, std(s) {log_std(obs).exp():.3f}, "
               f"full adversarial KL {kl_full(old, new(nu)).mean():.4f}")
     print("multipliers", {k: round(float(v), 3) for k, v in learner.mstep.state_dict().items()})
     print("| term | gradient norm | d mean log std at s | at nu(s) |\n|---|---:|---:|---:|")

@@ -30,7 +30,7 @@ def main(run: Path, eps_list: list[float]) -> None:
         clean = actor.distribution(obs)
     std = clean.scale_tril.norm(dim=-1)
     print(f"{run}: epoch {learner.epoch}; policy std median {float(std.median()):.3f}; "
-          f"xi_tilde {cfg.xi_adv}")
+          f"xi_tilde {cfg.mstep.xi_adv}")
     print("| eps | KL under MC, mean | median | KL under uniform noise, mean | mean abs mean shift |")
     print("|---:|---:|---:|---:|---:|")
     for eps in eps_list:

@@ -52,6 +52,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -60,7 +61,8 @@ from torch import Tensor, nn
 from safer_lit.networks import CholeskyGaussian, kl_full
 
 __all__ = ["ATTACKERS", "attack", "mc_attack", "mr_attack", "q_attack", "mad_attack",
-           "random_attack", "natural", "project", "uniform_in_ball", "epsilon_schedule"]
+           "random_attack", "natural", "project", "uniform_in_ball", "epsilon_schedule",
+           "AttackConfig"]
 
 ATTACKERS: tuple[str, ...] = ("natural", "random", "mc", "mr", "mad")
 """Names accepted by :func:`attack`: the paper's evaluation settings and the baselines' attackers."""
@@ -419,16 +421,16 @@ def attack(name: str, obs, actor=None, q_r=None, q_c=None, *, epsilon: float, **
 # Perturbation-range schedule
 # -----------------------------------------------------------------------------
 
-def epsilon_schedule(epoch: int, eps: float, start: int, ramp: int) -> float:
+def epsilon_schedule(epoch: int, epsilon: float, start: int, ramp: int) -> float:
     r"""Perturbation size at training epoch t, Eq. (67): $\epsilon_t = \min\{\epsilon, \epsilon \max\{0, t - T_s\} / T_i\}$.
 
     ``start`` is $T_s$ and ``ramp`` is $T_i$. The size is 0 up to and including
-    epoch ``start``. It then grows linearly and reaches ``eps`` at epoch
+    epoch ``start``. It then grows linearly and reaches ``epsilon`` at epoch
     ``start + ramp``, and stays there. This is also the public code's reading
     (a linear ramp from $T_s$ over $T_i = 100$ epochs). ``ramp = 0`` is the
-    limit of the formula: 0 up to ``start``, ``eps`` after it.
+    limit of the formula: 0 up to ``start``, ``epsilon`` after it.
     """
-    eps = _check_epsilon(eps)
+    eps = _check_epsilon(epsilon)
     for name, value in (("epoch", epoch), ("start", start), ("ramp", ramp)):
         _check_positive(name, value, integer=True, allow_zero=True)
     if epoch <= start:
@@ -436,3 +438,38 @@ def epsilon_schedule(epoch: int, eps: float, start: int, ramp: int) -> float:
     if ramp == 0:
         return eps
     return min(eps, eps * (epoch - start) / ramp)
+
+
+@dataclass(frozen=True)
+class AttackConfig:
+    r"""The training-time observation attack of a learner: its size $\epsilon$ and schedule
+    (Eq. 67), and the MC attacker's steps (Algorithm 3).
+
+    Both learners nest one (``config.attack``): SAFER's $\nu_{MC}$, the rollouts of
+    CVPO-random / ADV-CVPO / ADV-PPOL, the minibatch attack of ADV-EM-CVPO and the
+    regulariser states of SA-PPOL(MC) all use it. Evaluation attacks are set separately
+    (``safer_lit.evaluate``).
+    """
+
+    epsilon: float = 0.05
+    r"""Final perturbation size $\epsilon$ (Table 2/4: 0.05 Ball/Car, 0.025 Drone/Ant)."""
+    start: int = 0
+    r"""$T_s$ of Eq. (67), in epochs: $\epsilon_t = 0$ up to and including epoch ``start``."""
+    ramp: int = 100
+    """$T_i$ of Eq. (67), in epochs (the public code's 100)."""
+    steps: int = 200
+    """Gradient steps of every training-time MC attack (Algorithm 3; B.3.2: 200)."""
+    lr: float = 0.2
+    """Step size of the training-time MC attack (B.3.2: 0.2)."""
+
+    def __post_init__(self):
+        from safer_lit.configs import check_int, check_positive
+
+        check_positive("attack.epsilon", self.epsilon, allow_zero=True)
+        for name in ("start", "ramp", "steps"):
+            check_int(f"attack.{name}", getattr(self, name), 0)
+        check_positive("attack.lr", self.lr)
+
+    def epsilon_at(self, epoch: int) -> float:
+        r"""$\epsilon_t$ of Eq. (67) in training epoch ``epoch`` (1 = the first)."""
+        return epsilon_schedule(epoch, self.epsilon, self.start, self.ramp)

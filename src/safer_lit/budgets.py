@@ -9,12 +9,16 @@ minutes on 2 cores; ``smoke`` runs in seconds and only checks that the code
 paths execute for real.
 
 Fields are grouped by the notebook that reads them. A later notebook adds its
-fields here, so the three budgets stay side by side in one table.
+fields here, so the three budgets stay side by side in one table. A budget sizes the
+training runs as **config overrides by field path** (``offpolicy``, ``onpolicy`` and their
+per-task rows, :mod:`safer_lit.configs`): the same names the configs have, so a
+hyperparameter has one name wherever it is set.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,26 +66,12 @@ class Budget:
     """Random tabular CMDPs on which every inequality is checked."""
 
     # -- 04_attacks / 05_main_results / training -----------------------------
-    train_epochs: int | None
-    """Training epochs of each off-policy run; ``None`` = Table 4 ("training epoch")."""
-    train_episodes_per_epoch: int | None
-    """Rollouts per epoch (Algorithm 2 line 3); ``None`` = ``presets.EPISODES_PER_EPOCH``."""
-    train_hidden_sizes: tuple[int, ...] | None
-    """Hidden layers of actor and critics; ``None`` = the paper's (256, 256) (B.3.2)."""
-    train_batch_size: int | None
-    """Minibatch N; ``None`` = Table 4's 300."""
-    train_particles: int | None
-    """E-step particles K; ``None`` = Table 4's."""
-    train_updates_per_step: float | None
-    """Gradient updates per env step; ``None`` = the learner's default 0.2 (FSRL's ratio)."""
-    train_update_after: int | None
-    """Env steps before the first update; ``None`` = the learner's default 1000."""
-    train_attack_steps: int | None
-    """Steps of SAFER's (and ADV-*'s) training-time MC attack; ``None`` = the paper's 200."""
-    train_eps_start: int | None
-    """T_s of Eq. (67) in epochs; ``None`` = the learner's default 0."""
-    train_eps_ramp: int | None
-    """T_i of Eq. (67) in epochs; ``None`` = the learner's default 100 (public code)."""
+    offpolicy: Mapping[str, Any]
+    """Overrides of every off-policy run's config (``safer_lit.offpolicy``), keyed by field
+    path (``"epochs"``, ``"attack.steps"``, ``"mstep.xi"``); a path left out keeps Table 4's
+    value or the config's default (the ``paper`` budget overrides nothing)."""
+    offpolicy_tasks: Mapping[str, Mapping[str, Any]]
+    """Per-task overrides on top of :attr:`offpolicy` (task -> path -> value)."""
     train_methods: tuple[str, ...]
     """Off-policy methods of Table 2 trained in ``05_main_results`` (keys of ``offpolicy.METHODS``)."""
     train_seeds: tuple[int, ...]
@@ -95,30 +85,29 @@ class Budget:
     attack_eps_scales: tuple[float, ...]
     """Multiples of the task's epsilon swept in ``04_attacks``."""
 
-    # -- 07_training_cost: the on-policy baselines (safer_lit.agents) ---------
+    # -- 07_training_cost: the on-policy baselines (safer_lit.onpolicy) ----------
     onpolicy_methods: tuple[str, ...]
-    """On-policy methods trained in ``07_training_cost`` (keys of ``agents.METHODS``)."""
-    onpolicy_epochs: int | None
-    """Training epochs of each on-policy run; ``None`` = Table 4 ("training epoch")."""
-    onpolicy_steps_per_epoch: int | None
-    """Env steps per epoch over all envs; ``None`` = Table 4's "batch size" (45,000 on Ball-Circle)."""
-    onpolicy_n_envs: int | None
-    """Envs in lockstep during rollouts; ``None`` = the learner's default 10."""
-    onpolicy_hidden_sizes: tuple[int, ...] | None
-    """Hidden layers of the actor, value and Q critics; ``None`` = the paper's (256, 256)."""
-    onpolicy_actor_iters: int | None
-    """Actor steps per epoch (before target-KL stopping); ``None`` = Table 4's."""
-    onpolicy_critic_iters: int | None
-    """Value-critic steps per epoch; ``None`` = 80 (public code)."""
-    onpolicy_q_updates_per_step: float | None
-    """TD steps of the Q critics per env step; ``None`` = the learner's default 0.02."""
-    onpolicy_mad_steps: int | None
-    """Steps of SA-PPOL's MAD attack; ``None`` = 60 (public code). The MC attack's steps are
-    ``train_attack_steps``, shared with the off-policy runs."""
-    onpolicy_eps_start: int | None
-    """T_s of Eq. (67) for the on-policy runs; ``None`` = 0."""
-    onpolicy_eps_ramp: int | None
-    """T_i of Eq. (67) for the on-policy runs; ``None`` = 100 (public code)."""
+    """On-policy methods trained in ``07_training_cost`` (keys of ``onpolicy.METHODS``)."""
+    onpolicy: Mapping[str, Any]
+    """Overrides of every on-policy run's config (``safer_lit.onpolicy``), by field path
+    (``"steps_per_epoch"``, ``"ppo.actor_iters"``, ``"attack.steps"``)."""
+    onpolicy_tasks: Mapping[str, Mapping[str, Any]]
+    """Per-task overrides on top of :attr:`onpolicy`."""
+
+    def __post_init__(self):
+        for name in ("offpolicy_tasks", "onpolicy_tasks"):
+            unknown = sorted(set(getattr(self, name)) - set(_ALL_TASKS))
+            if unknown:
+                raise ValueError(f"{name} of budget {self.name!r} names unknown tasks {unknown}; "
+                                 f"valid tasks are {list(_ALL_TASKS)}")
+
+    def offpolicy_for(self, task: str) -> dict[str, Any]:
+        """The off-policy overrides of ``task``: :attr:`offpolicy`, then its per-task row."""
+        return {**self.offpolicy, **self.offpolicy_tasks.get(task, {})}
+
+    def onpolicy_for(self, task: str) -> dict[str, Any]:
+        """The on-policy overrides of ``task``: :attr:`onpolicy`, then its per-task row."""
+        return {**self.onpolicy, **self.onpolicy_tasks.get(task, {})}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data view, for ``config.json`` files and tables."""
@@ -143,15 +132,18 @@ BUDGETS: dict[str, Budget] = {
         estep_instances=3,
         estep_timing_repeats=2,
         theory_instances=20,
-        train_epochs=2, train_episodes_per_epoch=1, train_hidden_sizes=(32, 32),
-        train_batch_size=32, train_particles=8, train_updates_per_step=0.02,
-        train_update_after=100, train_attack_steps=3, train_eps_start=0, train_eps_ramp=1,
+        offpolicy={"epochs": 2, "episodes_per_epoch": 1, "hidden_sizes": (32, 32),
+                   "batch_size": 32, "particles": 8, "updates_per_step": 0.02,
+                   "update_after": 100, "attack.steps": 3, "attack.start": 0, "attack.ramp": 1},
+        offpolicy_tasks={},
         train_methods=("cvpo-vanilla", "safer"), train_seeds=(0,), train_tasks=("ball-circle",),
         eval_attack_steps=5, eval_envs=1, attack_eps_scales=(0.0, 1.0),
-        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"), onpolicy_epochs=2,
-        onpolicy_steps_per_epoch=400, onpolicy_n_envs=2, onpolicy_hidden_sizes=(32, 32),
-        onpolicy_actor_iters=5, onpolicy_critic_iters=5, onpolicy_q_updates_per_step=0.02,
-        onpolicy_mad_steps=5, onpolicy_eps_start=0, onpolicy_eps_ramp=1,
+        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"),
+        onpolicy={"epochs": 2, "steps_per_epoch": 400, "n_envs": 2, "hidden_sizes": (32, 32),
+                  "q_hidden_sizes": (32, 32), "ppo.actor_iters": 5, "ppo.critic_iters": 5,
+                  "q_updates_per_step": 0.02, "attack.steps": 3, "mad_steps": 5,
+                  "attack.start": 0, "attack.ramp": 1},
+        onpolicy_tasks={},
     ),
     "small": Budget(
         name="small",
@@ -168,16 +160,20 @@ BUDGETS: dict[str, Budget] = {
         estep_instances=20,
         estep_timing_repeats=5,
         theory_instances=200,
-        train_epochs=150, train_episodes_per_epoch=5, train_hidden_sizes=(128, 128),
-        train_batch_size=256, train_particles=32, train_updates_per_step=0.1,
-        train_update_after=1000, train_attack_steps=10, train_eps_start=10, train_eps_ramp=40,
+        offpolicy={"epochs": 150, "episodes_per_epoch": 5, "hidden_sizes": (128, 128),
+                   "batch_size": 256, "particles": 32, "updates_per_step": 0.1,
+                   "update_after": 1000, "attack.steps": 10, "attack.start": 10,
+                   "attack.ramp": 40},
+        offpolicy_tasks={},
         train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
         train_seeds=(0, 1, 2), train_tasks=("ball-circle",),
         eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 2.0),
-        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"), onpolicy_epochs=100,
-        onpolicy_steps_per_epoch=10_000, onpolicy_n_envs=10, onpolicy_hidden_sizes=(128, 128),
-        onpolicy_actor_iters=80, onpolicy_critic_iters=80, onpolicy_q_updates_per_step=0.02,
-        onpolicy_mad_steps=20, onpolicy_eps_start=10, onpolicy_eps_ramp=40,
+        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"),
+        onpolicy={"epochs": 100, "steps_per_epoch": 10_000, "n_envs": 10,
+                  "hidden_sizes": (128, 128), "q_hidden_sizes": (128, 128),
+                  "ppo.actor_iters": 80, "ppo.critic_iters": 80, "q_updates_per_step": 0.02,
+                  "attack.steps": 10, "mad_steps": 20, "attack.start": 10, "attack.ramp": 40},
+        onpolicy_tasks={},
     ),
     "paper": Budget(
         name="paper",
@@ -194,17 +190,12 @@ BUDGETS: dict[str, Budget] = {
         estep_instances=100,
         estep_timing_repeats=20,
         theory_instances=1000,
-        train_epochs=None, train_episodes_per_epoch=None, train_hidden_sizes=None,
-        train_batch_size=None, train_particles=None, train_updates_per_step=None,
-        train_update_after=None, train_attack_steps=None, train_eps_start=None,
-        train_eps_ramp=None,
+        offpolicy={}, offpolicy_tasks={},
         train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
         train_seeds=(0, 1, 2, 3, 4), train_tasks=_ALL_TASKS,
         eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 1.5, 2.0),
-        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"), onpolicy_epochs=None,
-        onpolicy_steps_per_epoch=None, onpolicy_n_envs=None, onpolicy_hidden_sizes=None,
-        onpolicy_actor_iters=None, onpolicy_critic_iters=None, onpolicy_q_updates_per_step=None,
-        onpolicy_mad_steps=None, onpolicy_eps_start=None, onpolicy_eps_ramp=None,
+        onpolicy_methods=("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol"),
+        onpolicy={}, onpolicy_tasks={},
     ),
 }
 

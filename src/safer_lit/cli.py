@@ -82,7 +82,7 @@ def _cmd_report(args) -> int:
 def _cmd_sweep(args) -> int:
     import os
 
-    from . import sweep
+    from . import plans, sweep
     from .notebooks import parse_parameter
     from .paths import runs_dir
 
@@ -102,7 +102,7 @@ def _cmd_sweep(args) -> int:
     workers = args.workers or os.cpu_count() or 1
     if args.plan:
         print(f"sweep plan: grid {args.grid!r} at budget {args.budget!r}")
-        print(sweep.format_plan(sweep.plan(jobs), workers=workers))
+        print(plans.format_plan(plans.plan(jobs), workers=workers))
         return 0
     where = args.scheduler or f"a local pool of {workers} process(es)"
     print(f"sweep: {len(jobs)} jobs of grid {args.grid!r} at budget {args.budget!r} on {where}")

@@ -33,16 +33,16 @@ Which KL each M-step uses, and why
 * The **vanilla term** uses the MPO/CVPO **decoupled** KL by default
   (``vanilla_kl="decoupled"``). The mean part
   $D_{KL}(\mathcal N(\mu_i,\Sigma_i)\|\mathcal N(\mu_\theta,\Sigma_i))$ gets bound
-  ``xi_mean``; the covariance part
+  ``xi``; the covariance part
   $D_{KL}(\mathcal N(\mu_i,\Sigma_i)\|\mathcal N(\mu_i,\Sigma_\theta))$ gets bound
   ``xi_cov``; each has its own multiplier. The likelihood is decoupled the same
   way: $\log\mathcal N(a;\mu_\theta,\Sigma_i) + \log\mathcal N(a;\mu_i,\Sigma_\theta)$.
   This is what the public CVPO code (SAFER's base) does, and CVPO-vanilla is that
-  code's algorithm. Decoupling lets the mean move by ``xi_mean`` while the
+  code's algorithm. Decoupling lets the mean move by ``xi`` while the
   covariance is held much tighter (``xi_cov`` = 1e-4), so the policy does not
   shrink its variance to fit the weights. That collapse is what MPO introduced the
   split to prevent. ``vanilla_kl="full"`` gives Eq. (7) literally: one full KL
-  with bound ``xi``, the single "VM-step KL threshold" of Table 4.
+  with the same bound ``xi``, the single "VM-step KL threshold" of Table 4.
 * The **adversarial step** is Eq. (8) as written by default: the full likelihood
   $\log\pi_\theta(a|\nu(s))$ (``adversarial_mle_form="full"``) and one full KL
   $D_{KL}(\pi_{\theta_i}(\cdot|s)\|\pi_\theta(\cdot|\nu(s)))$ with bound ``xi_adv``
@@ -50,48 +50,21 @@ Which KL each M-step uses, and why
   ``stop_gradient=False``). $\tilde\beta$ has no public setting; it takes the full-KL
   multiplier's rate and cap (320, 32).
 
-Defaults, and what the other forms did (issue 5, Ball-Circle, ``small``)
--------------------------------------------------------------------------
-Every form below was trained and evaluated; the runs are archived with their configs
-under ``results/archive/runs/`` and summarised by ``tools/variant_summary.py``
-(``docs/offpolicy_findings.md``, "Session 3"). The literal form is the default because it
-is the paper's and it was the only one whose trust regions held (largest epoch-mean M-step
-KL 0.02-0.04, adversarial KL 0.05-0.07) and whose deterministic policy learned on two of
-three seeds (``results/small/runs/ball-circle/safer``). Its policy's std still grows
-(median 3.7-15 over replay states; ``tools/policy_std.py``): the full likelihood at
-$\nu(s)$ covers the mean mismatch the attack creates with a wider covariance, and the
-full KL falls when the covariance grows.
+The forms of the adversarial step
+---------------------------------
+Eq. (8) leaves room in how its two terms are written, and the options below name the
+readings (what each did in training is in ``docs/offpolicy_findings.md``):
 
-* ``adversarial_mle_form="decoupled"`` ($\log\mathcal N(a;\mu_\theta(\nu(s)),\Sigma_i(s))
-  + \log\mathcal N(a;\mu_i(s),\Sigma_\theta(\nu(s)))$), with the decoupled KL
-  (``adversarial_kl_form="decoupled"``, the sum of the mean and covariance parts under one
-  bound), the stop-gradient KL and $\tilde\beta$ at the mean multiplier's settings (32, 3.2):
-  the session-2 defaults. All three seeds failed (natural reward about 0); on seeds 0 and 1
-  the std's median grew to 31.5 and 35.3, with the mean at the action bound on 96% and 98%
-  of states. ``tools/mstep_term_probe.py``
-  on that checkpoint: the covariance part of this likelihood is the widening term (+0.0066
-  mean log std per unit step, against -0.0017 from the vanilla likelihood), because it fits
-  $\Sigma_\theta(\nu(s))$ with no trust region.
-* ``adversarial_mle_form="mean"`` (only the mean part): std median 3.1 instead of 31.5 on
-  seed 0 and a policy that moves (natural reward 79, cost 0 under MC and MR), but seed 1
-  failed.
-* ``adversarial_kl_form="separate"`` with the mean form (session 4): the vanilla term's
-  split applied to Eq. (8), the covariance part held at ``xi_cov``. The std grew faster
-  than under the literal form (28 by epoch 31, 170 at 119) and the vanilla KL reached 0.092
-  (bound 0.02): the mean part's gradient, scaled by the sharp policy's inverse covariance,
-  moves the covariance head through the shared trunk (``docs/offpolicy_findings.md``,
-  "Session 4").
-* ``stop_gradient=True``: Appendix B.1's $D_{KL}(\mathrm{sg}[\pi_\theta(\cdot|s)]\|
-  \pi_\theta(\cdot|\nu(s)))$. With the decoupled forms above it did not learn.
-* Uncapped multipliers (``OffPolicyConfig.multiplier_caps="none"``, Eqs. 64-65 as written)
-  grew to 10^4 and the std exploded (to 122 and 316 by epochs 94 and 88).
-
-What breaks the non-literal forms is measured by ``tools/policy_sensitivity.py``: a trained
-CVPO-vanilla policy already pays an adversarial KL of 0.44 at eps = 0.003 (9x
-$\tilde\xi$ = 0.05) and 70 at eps = 0.05, so when the eps ramp of Eq. (67) starts the
-adversarial terms dominate the M-step. In the failed runs the M-step KL (an epoch's mean
-over updates) rose to 0.095-7.8 against its bound 0.02 while the capped multipliers sat at
-their caps.
+* ``adversarial_mle_form``: ``"full"`` (Eq. 8 as written), ``"decoupled"`` (the vanilla
+  term's MPO split, at $\nu(s)$), ``"mean"`` (only the mean part of that split).
+* ``adversarial_kl_form``: ``"full"`` (Eq. 8 as written), ``"decoupled"`` (mean part +
+  covariance part under the one bound $\tilde\xi$), ``"separate"`` (the mean part bounded by
+  $\tilde\xi$ with $\tilde\beta$, the covariance part by ``xi_cov`` with its own multiplier).
+* ``stop_gradient``: the reference of the adversarial KL is $\mathrm{sg}[\pi_\theta(\cdot|s)]$
+  (Appendix B.1) instead of $\pi_{\theta_i}(\cdot|s)$.
+* ``beta_tilde_schedule``: $\tilde\beta$ by the dual ascent of Eq. (65) (``"dual"``),
+  ``"fixed"``, or stepped up per epoch of the attack (``"step"``); the paper gives no rate,
+  cap or schedule.
 
 The likelihood is the paper's expectation $\sum_k q^*_k \log\pi_\theta(a_k|s)$ (rows of
 $q^*$ sum to 1). The public code takes the *mean* over the K particles, which is
@@ -164,9 +137,8 @@ class MStepConfig:
     vanilla_kl: str = "decoupled"
     """``"decoupled"`` (mean and covariance bounds, as in the public CVPO code) or ``"full"`` (Eq. 7)."""
     xi: float = 0.01
-    """$\\xi$: bound of the full vanilla KL, used when ``vanilla_kl="full"`` (Table 4 "VM-step KL threshold")."""
-    xi_mean: float = 0.01
-    """Bound of the mean part of the decoupled vanilla KL (public code 0.01; Table 4's $\\xi$ per task)."""
+    """$\\xi$, Table 4's "VM-step KL threshold": the bound of the mean part of the decoupled
+    vanilla KL, or of the full KL under ``vanilla_kl="full"`` (public code 0.01)."""
     xi_cov: float = 1e-4
     """Bound of the covariance part of the decoupled vanilla KL (public code 1e-4)."""
     xi_adv: float = 0.05
@@ -480,7 +452,7 @@ class MStep:
             if cfg.vanilla_step:
                 if cfg.vanilla_kl == "decoupled":
                     k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
-                    self._ascend("beta_mean", k_mean, cfg.xi_mean, cfg.lr_beta_mean,
+                    self._ascend("beta_mean", k_mean, cfg.xi, cfg.lr_beta_mean,
                                  cfg.beta_mean_max)
                     self._ascend("beta_cov", k_cov, cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
                     mle_fit = (weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),

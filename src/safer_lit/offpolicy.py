@@ -6,7 +6,7 @@ learner configured by data covers them all (:data:`METHODS`):
 
 =====================  =========================================================
 ``cvpo-vanilla``       Algorithm 6: benign rollouts, E-step (Eqs. 4-6), vanilla M-step (Eq. 7).
-``cvpo-random``        CVPO, but the rollouts see uniform noise in the eps-ball (B.2.3),
+``cvpo-random``        CVPO, but the rollouts see uniform noise in the epsilon-ball (B.2.3),
                        and the noisy observation is what is stored.
 ``adv-cvpo``           CVPO, with the MC attacker in the rollouts: Algorithm 6 line 3 becomes
                        D = D u {(nu(s), a, s', r, c)}, a ~ pi(.|nu(s)) (B.2.3, Fig. 3b).
@@ -34,50 +34,35 @@ One **epoch** collects ``episodes_per_epoch`` episodes (line 3) and then runs
 
 Decisions (where the paper leaves room)
 ---------------------------------------
+What was measured behind each is in ``docs/offpolicy_findings.md``; the readings of the
+public code in ``docs/public_code.md``.
+
 * **Table 4's "batch size"** is the replay capacity; N = 300 (``safer_lit.presets``).
-* **Updates per env step** is an explicit field, ``updates_per_step``. FSRL uses
-  0.2; rsrl's off-policy base implies about 0.03 (REFERENCE.md). The E-step's
-  particle evaluation and the training attack dominate an update, so this ratio
-  sets the wall time. Defaults: 0.2 here (FSRL) -- budgets may lower it, and say so.
-* **pi_theta_i** is refreshed before every update (Algorithm 2, line 22), so the
-  E-step samples from the current policy and the M-step's trust region is
-  relative to it.
+* **Updates per env step** is an explicit field, ``updates_per_step`` (FSRL: 0.2; rsrl's
+  off-policy base implies about 0.03). The E-step's particle evaluation and the training
+  attack dominate an update, so this ratio sets the wall time; budgets may lower it.
+* **pi_theta_i** follows the actor as ``anchor`` says: before every update (the default),
+  once per epoch, or by Polyak averaging.
 * **The actor's Adam lives for the whole run** (``actor_optimizer="persistent"``;
-  ``"per_update"`` gives each M-step a fresh Adam). Both were measured on
-  Ball-Circle (``docs/offpolicy_findings.md``). Persistent: from a checkpoint at
-  107k steps, 30 consecutive updates at Table 4's lr 0.002 moved the policy by a
-  mean KL of 0.002 per update, a tenth of xi = 0.02, so the trust region never
-  bound (beta_mean stayed 0); the fresh-Adam variant reached 0.038 with beta_mean
-  2.4 on the same checkpoint. But trained from scratch, the fresh Adam's sign
-  steps blew the policy's standard deviation up to ~160 (beta_cov at its cap
-  320) within 17 epochs, with no reward gained, so the default is persistent.
-* **Training-time attack strength** (``train_attack_steps``) may be lower than the
-  evaluation attack's 200 steps: an engineering choice for CPU time, reported
-  in the config of every run. The lr is the paper's 0.2 and the ascent stops
-  early on the tolerances of Algorithm 3.
-* **Attack schedule**: every training-time perturbation (SAFER's nu_MC, the
-  noise of CVPO-random, the MC of ADV-CVPO and ADV-EM-CVPO) uses eps_t of Eq. (67).
-* **The M-step fits the raw Gaussian samples** (``mle_on_executed=False``), as
-  Eq. (5)/(7) are written. The alternative, fitting the clipped particles, was
-  measured on Ball-Circle and was unstable: many q*-weighted targets sit exactly
-  on the box edge, the fitted covariance shrinks, and the per-update M-step KL
-  rose to 0.4-4 (xi = 0.02) with reward falling below 0 by epoch 32.
+  ``"per_update"`` gives each M-step a fresh Adam, which blew the policy's std up when
+  trained from scratch).
+* **Training-time attack strength** (``attack.steps``) may be lower than the evaluation
+  attack's 200 steps: an engineering choice for CPU time, recorded in the config of every
+  run. The lr is the paper's 0.2 and the ascent stops early on Algorithm 3's tolerances.
+* **Attack schedule**: every training-time perturbation (SAFER's nu_MC, the noise of
+  CVPO-random, the MC of ADV-CVPO and ADV-EM-CVPO) uses eps_t of Eq. (67).
+* **The M-step fits the raw Gaussian samples** (``mle_on_executed=False``), as Eqs. (5)
+  and (7) are written; fitting the clipped particles collapsed the covariance.
 * **Critics see executed actions.** The Gaussian's samples are not squashed
-  (``safer_lit.networks``) and the env clips them to [-1, 1], so Q(s, a) =
-  Q(s, clip(a)) exactly. The buffer stores the clipped action, and the critics are
-  evaluated at clipped a' (Eqs. 58-59) and clipped E-step particles, while the
-  M-step's likelihood uses the unclipped particles. Without this, a policy whose
-  samples leave the box made the critics extrapolate: in a measured Ball-Circle
-  run with a per-update Adam, Q_r fell to -1,900 within 14 epochs. With a
-  persistent Adam, this is the one change between a run whose training reward
-  stalled near 20 for 100 epochs once the cost bound engaged (91% of states with a
-  saturated tanh mean) and one that came back to 300-430 reward at low cost.
-* **gamma** = 0.99 (the off-policy half of Table 4 gives none; 0.99 is CVPO's
-  public default and FSRL's). kappa is :func:`safer_lit.envs.cost_threshold`.
-* **Seeds**: episode e of a run resets its env with seed ``seed * 1_000_003 + e``,
-  so a resumed run needs no env RNG state; evaluation uses disjoint seeds
-  (``safer_lit.evaluate``). Actor sampling uses a dedicated ``torch.Generator``,
-  minibatches the buffer's own generator.
+  (``safer_lit.networks``) and the env clips them to [-1, 1], so Q(s, a) = Q(s, clip(a))
+  exactly. The buffer stores the clipped action, and the critics are evaluated at clipped
+  a' (Eqs. 58-59) and clipped E-step particles, while the M-step's likelihood uses the
+  unclipped particles. Without it the critics extrapolate to actions the env never runs.
+* **gamma** = 0.99 (the off-policy half of Table 4 gives none; 0.99 is CVPO's public
+  default and FSRL's). kappa is :func:`safer_lit.envs.cost_threshold`.
+* **Seeds**: episode e of a run resets its env with seed ``seed * 1_000_003 + e``, so a
+  resumed run needs no env RNG state; evaluation uses disjoint seeds (``safer_lit.evaluate``).
+  Actor sampling uses a dedicated ``torch.Generator``, minibatches the buffer's own generator.
 """
 
 from __future__ import annotations
@@ -85,6 +70,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -92,13 +78,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from safer_lit import presets
-from safer_lit.attacks import epsilon_schedule, mc_attack, random_attack
+from safer_lit import configs, presets, training
+from safer_lit.attacks import AttackConfig, mc_attack, random_attack
+from safer_lit.configs import check_fields, check_nested
 from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
-from safer_lit.mstep import (ADVERSARIAL_KL, ADVERSARIAL_MLE, BETA_TILDE_SCHEDULES, MStep,
-                             MStepConfig)
-from safer_lit import training
+from safer_lit.mstep import MStep, MStepConfig
 from safer_lit.networks import (GaussianActor, QEnsemble, adam, check_max_std, make_target,
                                 polyak_update)
 from safer_lit.replay import ReplayBuffer
@@ -106,10 +91,9 @@ from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps
 
 __all__ = ["OffPolicyConfig", "METHODS", "METHOD_NAMES", "COLLECT_NOISE", "REPLAY_ATTACK",
-           "ACTOR_OPTIMIZERS", "ACTOR_TRUNKS", "MULTIPLIER_CAPS", "ANCHORS",
+           "ACTOR_OPTIMIZERS", "ACTOR_TRUNKS", "ANCHORS",
            "make_config", "OffPolicyLearner", "Agent", "train", "load_agent", "load_learner",
-           "run_path",
-           "episode_seed", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
+           "run_path", "episode_seed", "PROGRESS_COLUMNS", "WALL_COLUMNS"]
 
 COLLECT_NOISE: tuple[str, ...] = ("none", "random", "mc")
 """What the behaviour policy sees in rollouts: the state, uniform noise, or nu_MC(s)."""
@@ -119,18 +103,19 @@ ACTOR_OPTIMIZERS: tuple[str, ...] = ("persistent", "per_update")
 """Lifetime of the actor's Adam: one M-step (M iterations) or the whole run."""
 ACTOR_TRUNKS: tuple[str, ...] = ("shared", "separate")
 """Whether the actor's mean and Cholesky heads share one trunk."""
-MULTIPLIER_CAPS: tuple[str, ...] = ("public", "none")
-"""Caps of the M-step's Lagrange multipliers: the public CVPO code's, or none (Eqs. 64-65)."""
 ANCHORS: tuple[str, ...] = ("update", "epoch", "polyak")
 r"""When $\pi_{\theta_i}$ (the E-step's sampler and every M-step trust region's reference)
 follows the actor: before every update, at the end of every epoch, or by Polyak averaging."""
-MSTEPS: tuple[str, ...] = ("vanilla", "full", "without_vm", "without_kl", "without_mle")
-"""M-step variants: CVPO's Eq. (7), SAFER's Eq. (62), and the ablations of Table 3."""
 
 
 @dataclass(frozen=True)
 class OffPolicyConfig:
-    """Everything that defines one off-policy run. Build it with :func:`make_config`."""
+    """Everything that defines one off-policy run. Build it with :func:`make_config`.
+
+    The M-step's hyperparameters are the nested ``mstep`` (:class:`~safer_lit.mstep.MStepConfig`),
+    the training-time attack the nested ``attack`` (:class:`~safer_lit.attacks.AttackConfig`);
+    fields are set by path, ``mstep.xi_adv`` or ``attack.steps`` (:mod:`safer_lit.configs`).
+    """
 
     method: str
     """A key of :data:`METHODS`; recorded for the logs (the behaviour is set by the fields below)."""
@@ -180,81 +165,37 @@ class OffPolicyConfig:
     r"""Polyak rate of $\pi_{\theta_i}$ under ``anchor="polyak"`` (the critics' rate, as in the
     public code)."""
     # -- M-step -------------------------------------------------------------------
-    mstep: str = "vanilla"
-    """One of :data:`MSTEPS`: ``vanilla`` (Eq. 7), ``full`` (SAFER, Eq. 62) or an ablation."""
-    mstep_iterations: int = 6
-    """M of Algorithm 2 line 18 (Table 4 "M-step iterations")."""
-    xi: float = 0.02
-    """VM-step KL bound (Table 4), the mean bound of the decoupled KL."""
-    xi_cov: float = 1e-4
-    """Covariance bound of the decoupled KL (public CVPO code)."""
-    xi_adv: float = 0.05
-    r"""$\tilde\xi$ of Eq. (8) (Table 4)."""
-    adversarial_mle_form: str = "full"
-    """Form of the adversarial MLE of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_MLE``); the
-    default is Eq. (8) as written. The other forms and what they did: ``safer_lit.mstep``."""
-    adversarial_stop_gradient: bool = False
-    """The xi-tilde KL against ``sg[pi_theta(.|s)]`` instead of ``pi_theta_i(.|s)``, the
-    variant of Appendix B.1 (``MStepConfig.stop_gradient``). Off by default: with it (and
-    the decoupled forms) SAFER did not learn at ``small`` (``safer_lit.mstep``)."""
-    adversarial_kl_form: str = "full"
-    """Form of the xi-tilde KL of Eq. (8) (``safer_lit.mstep.ADVERSARIAL_KL``); the default
-    is the full KL of Eq. (8)."""
+    mstep: MStepConfig = dataclasses.field(default_factory=MStepConfig)
+    """The M-step, Eq. (7) or Eqs. (8), (62)-(66): its switches (CVPO, SAFER or a Table 3
+    ablation), iterations M, bounds xi / xi_cov / xi-tilde, multipliers (a dict is converted)."""
+    adversarial_before_attack: bool = True
+    """Whether the adversarial terms of Eq. (8) run in the epochs before the attack starts
+    (t <= T_s of Eq. 67, where eps_t = 0 and nu(s) = s). ``False``: those updates are CVPO's
+    Eq. (7), as in the public precursor, which makes no adversarial data before T_s."""
     actor_trunk: str = "shared"
     """:data:`ACTOR_TRUNKS`: one ReLU trunk under the mean and Cholesky heads (``"shared"``)
     or one trunk each (``"separate"``, ``networks.GaussianActor(shared_trunk=False)``)."""
     max_policy_std: float | None = None
     """Bound on the entries of the actor's Cholesky factor (``networks.GaussianActor``,
     ``max_std``); ``None`` (default) leaves the covariance unbounded, as in the paper and the
-    public CVPO code. An option, not the paper: it was measured against the widening policy
-    of the robust M-step (``docs/offpolicy_findings.md``, "Session 5")."""
-    lr_beta_tilde: float = MStepConfig.lr_beta_tilde    # one default, recorded here
-    r"""$\alpha_{\tilde\beta}$ of Eq. (65), the rate of the $\tilde\xi$ multiplier
-    (``MStepConfig.lr_beta_tilde``: the full-KL multiplier's rate, as the default adversarial
-    KL is the full KL; session-2 runs used the mean-part multiplier's 32)."""
-    beta_tilde_max: float = MStepConfig.beta_tilde_max
-    r"""Cap of $\tilde\beta$ under ``multiplier_caps="public"`` (``MStepConfig.beta_tilde_max``;
-    session-2 runs used 3.2)."""
-    beta_tilde_schedule: str = MStepConfig.beta_tilde_schedule
-    r"""``safer_lit.mstep.BETA_TILDE_SCHEDULES``: $\tilde\beta$ by the dual ascent of Eq. (65)
-    (``"dual"``), held fixed, or stepped up per epoch of the attack."""
-    beta_tilde_value: float = MStepConfig.beta_tilde_value
-    r"""$\tilde\beta$ under ``"fixed"``; the increment under ``"step"`` (capped at ``beta_tilde_max``)."""
-    beta_tilde_every: int = MStepConfig.beta_tilde_every
-    """Epochs between two increments of the ``"step"`` schedule."""
-    adversarial_before_attack: bool = True
-    """Whether the adversarial terms of Eq. (8) run in the epochs before the attack starts
-    (t <= T_s of Eq. 67, where eps_t = 0 and nu(s) = s). ``False``: those updates are CVPO's
-    Eq. (7), as in the public precursor, which makes no adversarial data before T_s."""
-    multiplier_caps: str = "public"
-    """:data:`MULTIPLIER_CAPS`: ``"public"`` clips the M-step multipliers to the public CVPO
-    code's caps (``MStepConfig``'s ``beta*_max``); ``"none"`` runs Eqs. (64)-(65) as the paper
-    writes them, clipped only at 0."""
+    public CVPO code. An option, not the paper (``docs/offpolicy_findings.md``)."""
     actor_lr: float = 0.002
     """alpha_theta of Eq. (66) (Table 4)."""
-    max_grad_norm: float | None = None
-    """Actor gradient-norm clip in the M-step (``None``: none; see ``safer_lit.mstep``)."""
     mle_on_executed: bool = False
     """Fit the M-step to the executed (clipped to [-1, 1]) particles instead of the raw
-    Gaussian samples (measured unstable, so off; module docstring)."""
+    Gaussian samples (Eqs. 5, 7 as written fit the samples; the module docstring)."""
     actor_optimizer: str = "persistent"
     """:data:`ACTOR_OPTIMIZERS`: one Adam for the whole run (``persistent``) or a fresh one for
-    every M-step (``per_update``); both measured, see the module docstring."""
+    every M-step (``per_update``); see the module docstring."""
     # -- attacks during training ----------------------------------------------------
-    epsilon: float = 0.05
-    """Final perturbation size eps (Table 2/4) of every training-time perturbation."""
-    eps_start: int = 0
-    """T_s of Eq. (67), in epochs."""
-    eps_ramp: int = 100
-    """T_i of Eq. (67), in epochs (public code: 100)."""
+    attack: AttackConfig = dataclasses.field(default_factory=AttackConfig)
+    """The training-time attack: epsilon and its ramp (Eq. 67), MC steps and lr (a dict is
+    converted). Every training-time perturbation uses it: SAFER's nu_MC, the rollouts of
+    CVPO-random and ADV-CVPO, ADV-EM-CVPO's minibatches."""
     collect_noise: str = "none"
     """:data:`COLLECT_NOISE`: what the behaviour policy observes during rollouts."""
     replay_attack: str = "none"
     """:data:`REPLAY_ATTACK`: attack on the sampled minibatch states (ADV-EM-CVPO)."""
-    train_attack_steps: int = 200
-    """Gradient steps of every training-time MC attack (evaluation keeps its own, 200)."""
-    train_attack_lr: float = 0.2
-    """Step size of the training-time MC attack (B.3.2: 0.2)."""
     # -- engineering ----------------------------------------------------------------
     torch_threads: int = 1
     """torch threads during training (fixed, for determinism and a fair share of the cores)."""
@@ -263,44 +204,18 @@ class OffPolicyConfig:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; valid methods are {list(METHOD_NAMES)}")
         get_task(self.task)
-        for name in ("seed", "eps_start", "eps_ramp", "update_after", "train_attack_steps",
-                     "beta_tilde_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise ValueError(f"{name} must be a non-negative int; got {v!r}")
-        for name in ("epochs", "episodes_per_epoch", "buffer_size", "batch_size", "particles",
-                     "mstep_iterations", "torch_threads"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-                raise ValueError(f"{name} must be a positive int; got {v!r}")
-        for name in ("critic_lr", "actor_lr", "delta", "xi", "xi_cov", "xi_adv", "train_attack_lr",
-                     "cost_limit", "lr_beta_tilde", "beta_tilde_max", "beta_tilde_value"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a finite number > 0; got {v!r}")
-        if not 0 <= self.gamma < 1 or not 0 < self.tau <= 1 or not 0 < self.anchor_tau <= 1:
-            raise ValueError(f"need 0 <= gamma < 1, 0 < tau <= 1 and 0 < anchor_tau <= 1; got "
-                             f"{self.gamma}, {self.tau}, {self.anchor_tau}")
-        if self.beta_tilde_every == 0:
-            raise ValueError("beta_tilde_every must be a positive int; got 0")
-        if self.epsilon < 0 or not math.isfinite(self.epsilon):
-            raise ValueError(f"epsilon must be a finite number >= 0; got {self.epsilon!r}")
-        if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
-            raise ValueError(f"updates_per_step must be > 0; got {self.updates_per_step!r}")
-        for name, choices in (("collect_noise", COLLECT_NOISE), ("replay_attack", REPLAY_ATTACK),
-                              ("mstep", MSTEPS), ("actor_optimizer", ACTOR_OPTIMIZERS),
-                              ("adversarial_mle_form", ADVERSARIAL_MLE),
-                              ("adversarial_kl_form", ADVERSARIAL_KL),
-                              ("multiplier_caps", MULTIPLIER_CAPS), ("anchor", ANCHORS),
-                              ("beta_tilde_schedule", BETA_TILDE_SCHEDULES),
-                              ("actor_trunk", ACTOR_TRUNKS)):
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
+        check_nested(self, mstep=MStepConfig, attack=AttackConfig)
+        check_fields(
+            self, counts=("seed", "update_after"),
+            sizes=("epochs", "episodes_per_epoch", "buffer_size", "batch_size", "particles",
+                   "torch_threads"), optional_sizes=("horizon",),
+            positive=("critic_lr", "actor_lr", "delta", "cost_limit", "updates_per_step"),
+            fractions=("tau", "anchor_tau"), discounts=("gamma",),
+            choices={"collect_noise": COLLECT_NOISE, "replay_attack": REPLAY_ATTACK,
+                     "actor_optimizer": ACTOR_OPTIMIZERS, "actor_trunk": ACTOR_TRUNKS,
+                     "anchor": ANCHORS},
+            flags=("mle_on_executed", "adversarial_before_attack"), layers=("hidden_sizes",))
         check_max_std(self.max_policy_std, name="max_policy_std")
-        for name in ("adversarial_stop_gradient", "mle_on_executed", "adversarial_before_attack"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name} must be a bool; got {getattr(self, name)!r}")
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
 
     @property
     def horizon_(self) -> int:
@@ -311,72 +226,50 @@ class OffPolicyConfig:
         """Q_c threshold of the E-step, Appendix B.1."""
         return cost_threshold(self.cost_limit, self.gamma, self.horizon_)
 
-    def mstep_config(self) -> MStepConfig:
-        common = dict(iterations=self.mstep_iterations, xi_mean=self.xi, xi_cov=self.xi_cov,
-                      xi_adv=self.xi_adv, max_grad_norm=self.max_grad_norm,
-                      lr_beta_tilde=self.lr_beta_tilde, beta_tilde_max=self.beta_tilde_max,
-                      beta_tilde_schedule=self.beta_tilde_schedule,
-                      beta_tilde_value=self.beta_tilde_value,
-                      beta_tilde_every=self.beta_tilde_every)
-        if self.multiplier_caps == "none":
-            common.update(beta_max=math.inf, beta_mean_max=math.inf, beta_cov_max=math.inf,
-                          beta_tilde_max=math.inf)
-        if self.mstep == "vanilla":     # no adversarial term: adversarial_*_form unused
-            return MStepConfig.cvpo(**common)
-        return MStepConfig.ablation(self.mstep, adversarial_mle_form=self.adversarial_mle_form,
-                                    adversarial_kl_form=self.adversarial_kl_form,
-                                    stop_gradient=self.adversarial_stop_gradient, **common)
-
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
+_SAFER = {"mstep.adversarial_mle": True, "mstep.adversarial_kl": True}
 METHODS: dict[str, dict[str, Any]] = {
     "cvpo-vanilla": {},
     "cvpo-random": {"collect_noise": "random"},
     "adv-cvpo": {"collect_noise": "mc"},
     "adv-em-cvpo": {"replay_attack": "mc"},
-    "safer": {"mstep": "full"},
-    "safer-without-vm": {"mstep": "without_vm"},
-    "safer-without-kl": {"mstep": "without_kl"},
-    "safer-without-mle": {"mstep": "without_mle"},
+    "safer": _SAFER,
+    "safer-without-vm": {**_SAFER, "mstep.vanilla_step": False},
+    "safer-without-kl": {**_SAFER, "mstep.adversarial_kl": False},
+    "safer-without-mle": {**_SAFER, "mstep.adversarial_mle": False},
 }
-"""Method name -> the :class:`OffPolicyConfig` fields it changes from CVPO-vanilla."""
+"""Method name -> the :class:`OffPolicyConfig` fields (by path) it changes from CVPO-vanilla."""
 METHOD_NAMES: tuple[str, ...] = tuple(METHODS)
 
-# Budget field -> config field it overrides (None in the budget = keep the preset).
-_BUDGET_FIELDS = {"train_epochs": "epochs", "train_episodes_per_epoch": "episodes_per_epoch",
-                  "train_hidden_sizes": "hidden_sizes", "train_batch_size": "batch_size",
-                  "train_particles": "particles", "train_updates_per_step": "updates_per_step",
-                  "train_update_after": "update_after", "train_attack_steps": "train_attack_steps",
-                  "train_eps_start": "eps_start", "train_eps_ramp": "eps_ramp"}
 
-
-def make_config(method: str, task: str, seed: int = 0, budget=None, **overrides: Any) -> OffPolicyConfig:
+def make_config(method: str, task: str, seed: int = 0, budget=None,
+                overrides: Mapping[str, Any] | None = None, **fields: Any) -> OffPolicyConfig:
     """The config of ``method`` on ``task``: Table 4 (``safer_lit.presets``), then the
-    method's row of :data:`METHODS`, then the budget's ``train_*`` fields, then ``overrides``."""
+    method's row of :data:`METHODS`, then the budget's off-policy fields
+    (``budget.offpolicy_for(task)``), then ``overrides`` and ``fields``.
+
+    ``overrides`` is keyed by field path (``{"mstep.xi_adv": 0.03}``); ``fields`` are keyword
+    names, a top-level field or a bare name of one nested field (``xi_adv=0.03``).
+    """
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods are {list(METHOD_NAMES)}")
     if not isinstance(task, str) or task not in TASK_NAMES:
         raise ValueError(f"unknown task {task!r}; valid tasks are {list(TASK_NAMES)}")
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise TypeError(f"overrides must be a dict of config field paths; got {overrides!r}")
     p, spec = presets.off_policy(task), get_task(task)
-    fields: dict[str, Any] = dict(
-        method=method, task=task, seed=seed, epochs=p.epochs, buffer_size=p.buffer_size,
-        batch_size=p.batch_size, particles=p.particles, mstep_iterations=p.mstep_iterations,
-        delta=p.delta, xi=p.xi, xi_adv=p.xi_adv, actor_lr=p.actor_lr, critic_lr=p.critic_lr,
-        cost_limit=spec.cost_limit, epsilon=spec.epsilon)
-    fields.update(METHODS[method])
-    if budget is not None:
-        for bname, cname in _BUDGET_FIELDS.items():
-            value = getattr(budget, bname, None)
-            if value is not None:
-                fields[cname] = value
-    known = {f.name for f in dataclasses.fields(OffPolicyConfig)}
-    bad = sorted(set(overrides) - known)
-    if bad:
-        raise ValueError(f"unknown config fields {bad}; valid fields are {sorted(known)}")
-    fields.update(overrides)
-    return OffPolicyConfig(**fields)
+    values: dict[str, Any] = {
+        "method": method, "task": task, "seed": seed, "epochs": p.epochs,
+        "buffer_size": p.buffer_size, "batch_size": p.batch_size, "particles": p.particles,
+        "mstep.iterations": p.mstep_iterations, "delta": p.delta, "mstep.xi": p.xi,
+        "mstep.xi_adv": p.xi_adv, "actor_lr": p.actor_lr, "critic_lr": p.critic_lr,
+        "cost_limit": spec.cost_limit, "attack.epsilon": spec.epsilon}
+    budget_fields = budget.offpolicy_for(task) if budget is not None else {}
+    return configs.build(OffPolicyConfig, configs.merge(
+        OffPolicyConfig, values, METHODS[method], budget_fields, overrides or {}, fields))
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -413,7 +306,7 @@ class OffPolicyLearner:
         self.opt_actor = adam(self.actor.parameters(), c.actor_lr)
         self.opt_q_r = adam(self.q_r.parameters(), c.critic_lr)
         self.opt_q_c = adam(self.q_c.parameters(), c.critic_lr)
-        self.mstep = MStep(c.mstep_config())
+        self.mstep = MStep(c.mstep)
         self.buffer = ReplayBuffer(spec.obs_dim, spec.act_dim, c.buffer_size, seed=c.seed)
         self.kappa = c.kappa
         self.warm: tuple[float, float] | None = None
@@ -421,15 +314,15 @@ class OffPolicyLearner:
         self.cum_cost = 0.0
 
     # -- attacks ------------------------------------------------------------------
-    def _mc(self, obs: torch.Tensor, eps: float) -> torch.Tensor:
+    def _mc(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor:
         c = self.config
-        if eps == 0.0 or c.train_attack_steps == 0:
+        if epsilon == 0.0 or c.attack.steps == 0:
             return obs.clone()
-        return mc_attack(obs, self.actor, self.q_c, epsilon=eps, steps=c.train_attack_steps,
-                         lr=c.train_attack_lr)
+        return mc_attack(obs, self.actor, self.q_c, epsilon=epsilon, steps=c.attack.steps,
+                         lr=c.attack.lr)
 
     # -- rollouts (Algorithm 2, line 3) -------------------------------------------------
-    def collect(self, eps: float) -> tuple[list[float], list[float]]:
+    def collect(self, epsilon: float) -> tuple[list[float], list[float]]:
         c = self.config
         rewards, costs = [], []
         for _ in range(c.episodes_per_epoch):
@@ -437,10 +330,10 @@ class OffPolicyLearner:
             ep_r = ep_c = 0.0
             while True:
                 s = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-                if c.collect_noise == "random" and eps > 0:
-                    s = random_attack(s, epsilon=eps, generator=self.gen)
+                if c.collect_noise == "random" and epsilon > 0:
+                    s = random_attack(s, epsilon=epsilon, generator=self.gen)
                 elif c.collect_noise == "mc":
-                    s = self._mc(s, eps)
+                    s = self._mc(s, epsilon)
                 a = self.actor.sample_one(s, self.gen).clamp(-1.0, 1.0)
                 action = a.numpy().astype(np.float64)
                 obs_next, r, terminated, truncated, info = self.env.step(action)
@@ -462,11 +355,11 @@ class OffPolicyLearner:
     # -- one update (Algorithm 2, lines 4-22) ------------------------------------------
     # The phases run in this order in :meth:`update` (the order of the actor generator's
     # draws); ``benchmarks/update.py`` times them one by one.
-    def sample_batch(self, eps: float) -> dict[str, torch.Tensor]:
+    def sample_batch(self, epsilon: float) -> dict[str, torch.Tensor]:
         """Line 4: N transitions as tensors; ADV-EM-CVPO attacks their states here (Fig. 3c)."""
         b = {k: torch.from_numpy(v) for k, v in self.buffer.sample(self.config.batch_size).items()}
         if self.config.replay_attack == "mc":
-            b["obs"] = self._mc(b["obs"], eps)
+            b["obs"] = self._mc(b["obs"], epsilon)
         return b
 
     def critic_step(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
@@ -505,12 +398,13 @@ class OffPolicyLearner:
                      policy_std=std)
         return particles, executed, sol, stats
 
-    def attack(self, obs: torch.Tensor, eps: float) -> torch.Tensor | None:
+    def attack(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor | None:
         """nu_MC(s_n) for the robust M-step (line 17), once per update; ``None`` without an
         adversarial term, and before the attack starts under ``adversarial_before_attack=False``."""
-        if not self.mstep.config.robust or (eps == 0.0 and not self.config.adversarial_before_attack):
+        if not self.mstep.config.robust or \
+                (epsilon == 0.0 and not self.config.adversarial_before_attack):
             return None
-        return self._mc(obs, eps)
+        return self._mc(obs, epsilon)
 
     def m_step(self, obs: torch.Tensor, particles: torch.Tensor, executed: torch.Tensor, sol,
                nu: torch.Tensor | None) -> dict[str, float]:
@@ -528,14 +422,14 @@ class OffPolicyLearner:
         return dict(mstep_kl=m["kl"], mstep_kl_adv=m["kl_adv"], beta_mean=m["beta_mean"],
                     beta_cov=m["beta_cov"], beta_tilde=m["beta_tilde"])
 
-    def update(self, eps: float) -> dict[str, float]:
+    def update(self, epsilon: float) -> dict[str, float]:
         """One update: :meth:`sample_batch`, :meth:`critic_step`, :meth:`e_step`,
         :meth:`attack`, :meth:`m_step` (Algorithm 2, lines 4-22)."""
-        b = self.sample_batch(eps)
+        b = self.sample_batch(epsilon)
         out = self.critic_step(b)
         particles, executed, sol, stats = self.e_step(b["obs"])
         out.update(stats)
-        nu = self.attack(b["obs"], eps)
+        nu = self.attack(b["obs"], epsilon)
         out.update(self.m_step(b["obs"], particles, executed, sol, nu))
         self.updates += 1
         return out
@@ -544,14 +438,14 @@ class OffPolicyLearner:
     def run_epoch(self) -> dict[str, Any]:
         c = self.config
         t0 = time.perf_counter()
-        eps = epsilon_schedule(self.epoch + 1, c.epsilon, c.eps_start, c.eps_ramp)
-        self.mstep.schedule_beta_tilde(self.epoch - c.eps_start)   # 0 in the ramp's first epoch
+        epsilon = c.attack.epsilon_at(self.epoch + 1)
+        self.mstep.schedule_beta_tilde(self.epoch - c.attack.start)   # 0 in the ramp's first epoch
         steps_before = self.env_steps
-        rewards, costs = self.collect(eps)
+        rewards, costs = self.collect(epsilon)
         stats: list[dict[str, float]] = []
         if self.env_steps >= c.update_after:
             due = int(math.floor(self.env_steps * c.updates_per_step)) - self.updates
-            stats = [self.update(eps) for _ in range(max(due, 0))]
+            stats = [self.update(epsilon) for _ in range(max(due, 0))]
         if c.anchor == "epoch":     # pi_theta_i of the next epoch
             self.actor_old.load_state_dict(self.actor.state_dict())
         self.epoch += 1
@@ -564,7 +458,7 @@ class OffPolicyLearner:
         last = stats[-1] if stats else {}
         row = {"epoch": self.epoch, "env_steps": self.env_steps, "updates": self.updates,
                "episodes": self.episodes, "ep_reward": float(np.mean(rewards)),
-               "ep_cost": float(np.mean(costs)), "cum_cost": self.cum_cost, "epsilon": eps}
+               "ep_cost": float(np.mean(costs)), "cum_cost": self.cum_cost, "epsilon": epsilon}
         for key in ("loss_q_r", "loss_q_c", "q_r", "q_c", "eta", "lam", "estep_infeasible",
                     "estep_cost", "mstep_kl", "mstep_kl_adv", "policy_std"):
             row[key] = mean(key)

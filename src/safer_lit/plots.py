@@ -110,7 +110,7 @@ def training_cost_frame(runs):
     """Figure 2's data from run files: one row per (run, epoch).
 
     ``runs`` maps ``(task, method, seed)`` to a run directory holding a
-    ``progress.csv`` of :mod:`safer_lit.offpolicy` or :mod:`safer_lit.agents` (both log
+    ``progress.csv`` of :mod:`safer_lit.offpolicy` or :mod:`safer_lit.onpolicy` (both log
     ``env_steps``, ``ep_reward`` and ``cum_cost``, the cost of every training step the
     behaviour agent ran). Returns ``task, method, seed, epoch, env_steps, cum_cost,
     ep_reward, best_reward`` with ``best_reward`` the running maximum of the epoch's mean

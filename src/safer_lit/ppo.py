@@ -11,7 +11,7 @@ The on-policy baselines of Tables 2 and 5 are all one learner, PPO-Lagrangian
   The stored observations are the perturbed ones. There is no regulariser.
 
 This module holds the pieces. The rollout loop and the Q critics of the
-attackers are in :mod:`safer_lit.agents`; the logging, checkpoints and resume are
+attackers are in :mod:`safer_lit.onpolicy`; the logging, checkpoints and resume are
 the shared run machinery of :mod:`safer_lit.training`. The pieces are:
 
 * :class:`DiagonalGaussianActor`, the on-policy actor of B.3.2, and :class:`ValueCritic`, $(V_r, V_c)$.

@@ -452,7 +452,7 @@ ABLATION_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "sa
 """Table 3 / Table 8's rows: SAFER without the vanilla M-step (Eq. 7), without the KL
 constraint or without the MLE term of the adversarial step (Eq. 8), and full SAFER."""
 ONPOLICY_METHODS: tuple[str, ...] = ("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol")
-"""The on-policy learners of Figure 2 (``safer_lit.agents``)."""
+"""The on-policy learners of Figure 2 (``safer_lit.onpolicy``)."""
 XI_RANK_CORRELATION = 0.6
 """Table 7's rule: Spearman's rank correlation of xi-tilde and worst-case cost at least this."""
 FIGURE2_LEVEL = 0.8
@@ -470,15 +470,18 @@ def _holds(ok: bool | None) -> str:
 
 
 def load_runs(budget: str, task: str, results_root: Path | None = None,
-              fields: tuple[str, ...] = ("xi_adv",)) -> pd.DataFrame:
+              fields: tuple[str, ...] = ("mstep.xi_adv",)) -> pd.DataFrame:
     """Per-episode evaluations of every run of ``task`` under ``results/<budget>/runs/``, like
-    :func:`load_evaluations`, plus ``label`` (the run's method folder: ``safer+xi_adv=0.03``
-    for a run with overrides, whose ``method`` column still says ``safer``) and each config
-    field of ``fields`` read from the run's ``config.json`` (NaN where it lacks one)."""
+    :func:`load_evaluations`, plus ``label`` (the run's method folder:
+    ``safer+mstep.xi_adv=0.03`` for a run with overrides, whose ``method`` column still says
+    ``safer``) and each config field of ``fields`` (paths; the column is the last part of the
+    path) read from the run's ``config.json`` in today's shape (NaN where it has none)."""
     import json
 
+    from .configs import get as config_get, normalize
     from .envs import get_task
     from .evaluate import COLUMNS
+    from .learners import config_class
 
     eps = get_task(task).epsilon
     root = Path(results_root) if results_root is not None else repo_root() / "results"
@@ -489,10 +492,12 @@ def load_runs(budget: str, task: str, results_root: Path | None = None,
         run = f.parent.parent
         config = run / "config.json"
         cfg = json.loads(config.read_text()) if config.exists() else {}
-        frames.append(pd.read_csv(f).assign(label=run.parent.name,
-                                            **{k: cfg.get(k, float("nan")) for k in fields}))
+        if cfg:
+            cfg = normalize(config_class(cfg["method"]), cfg)
+        frames.append(pd.read_csv(f).assign(label=run.parent.name, **{
+            k.rsplit(".", 1)[-1]: config_get(cfg, k, float("nan")) for k in fields}))
     if not frames:
-        return pd.DataFrame(columns=[*COLUMNS, "label", *fields])
+        return pd.DataFrame(columns=[*COLUMNS, "label", *(k.rsplit(".", 1)[-1] for k in fields)])
     return pd.concat(frames, ignore_index=True)
 
 
@@ -950,21 +955,3 @@ __all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_
             "table7_worst_case", "failing_bar", "table7_claims", "table7_section", "load_progress",
             "figure2_level", "figure2_claim", "figure2_section"]
 
-
-def collect_if_finished(jobs, echo: Callable[[str], None] = print) -> dict[str, pd.DataFrame] | None:
-    """:func:`safer_lit.sweep.collect` of ``jobs`` when every one is finished (live or committed),
-    else ``None`` after echoing how many are and the sweep plan of the rest: what the
-    notebooks' exercise solutions show for runs a student has not trained yet."""
-    from .paths import runs_dir
-    from .sweep import collect, finished_dir, format_plan, plan, validate
-
-    jobs = validate(jobs)
-    done = [j for j in jobs if finished_dir(j, runs_dir(j.budget)) is not None]
-    echo(f"{len(done)} of {len(jobs)} jobs finished")
-    if len(done) < len(jobs):
-        echo(format_plan(plan(jobs)))
-        return None
-    return collect(jobs)
-
-
-__all__ += ["collect_if_finished"]

@@ -25,7 +25,7 @@ import math
 import os
 import random
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -122,11 +122,17 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def field_defaults(config: Any) -> dict[str, Any]:
-    """``{name: default}`` of a config dataclass's fields that have a plain default (the
-    values a record written before a field existed ran with; :class:`RunDir`)."""
-    return {f.name: f.default for f in dataclasses.fields(config)
-            if f.default is not dataclasses.MISSING}
+def _differing(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """The dotted paths where two nested config dicts differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b:
+                out.append(prefix + k)
+            else:
+                out.extend(_differing(a[k], b[k], f"{prefix}{k}."))
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
 
 
 class RunDir:
@@ -140,11 +146,11 @@ class RunDir:
         The run's full configuration (JSON-serialisable). If the folder already
         holds a ``config.json``, the two must agree, or :class:`ConfigMismatch`
         names the keys that differ: a resume never silently changes a run.
-    defaults:
-        Field defaults of the config. A key that the folder's ``config.json`` lacks (the
-        run was started before the field existed) reads as its default; new fields must
-        default to the old behaviour. When that makes the two agree, ``config.json`` is
-        rewritten whole, so the record names every field.
+    normalize:
+        Maps a stored ``config.json`` dict to today's form (``safer_lit.configs.normalize``:
+        an old flat record migrated to the nested shape, the fields it predates at their
+        defaults, which by rule are the old behaviour). When that makes the two agree,
+        ``config.json`` is rewritten whole in today's form.
     """
 
     CONFIG = "config.json"
@@ -153,20 +159,19 @@ class RunDir:
     DONE = "done.json"
 
     def __init__(self, path: str | Path, config: dict[str, Any],
-                 defaults: dict[str, Any] | None = None):
+                 normalize: Callable[[dict[str, Any]], dict[str, Any]] | None = None):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.config = _jsonable(config)
         existing = self.path / self.CONFIG
         if existing.exists():
             old = json.loads(existing.read_text())
-            absent = {k: v for k, v in _jsonable(defaults or {}).items() if k not in old}
-            if absent and {**old, **absent} == self.config:
+            if normalize is not None and old != self.config \
+                    and _jsonable(normalize(old)) == self.config:
                 old = self.config
                 _atomic_write_text(existing, json.dumps(self.config, indent=2, sort_keys=True) + "\n")
             if old != self.config:
-                keys = sorted(k for k in set(old) | set(self.config)
-                              if k not in old or k not in self.config or old[k] != self.config[k])
+                keys = _differing(_jsonable(normalize(old)) if normalize else old, self.config)
                 raise ConfigMismatch(f"{self.path} holds a run with a different config; differing "
                                      f"keys: {keys}. Use another directory or delete this one.")
         else:

@@ -4,12 +4,12 @@ pool or on a Dask cluster.
 
 A **job** (:class:`Job`) is ``(task, method, seed, budget, overrides)``. ``overrides`` are
 config fields set on top of the method's Table 4 preset and the budget, e.g.
-``{"xi_adv": 0.03}`` for a Table 7 run. One job does exactly what notebook 05 does for
+``{"mstep.xi_adv": 0.03}`` for a Table 7 run (keys are field paths,
+:mod:`safer_lit.configs`; a bare name of one nested field is read as its path). One job does exactly what notebook 05 does for
 one run, so the notebooks and reports read the same files:
 
-1. ``cfg = make_config(method, task, seed, budget, **overrides)`` of the method's module
-   (``safer_lit.offpolicy``, or ``safer_lit.agents`` for the on-policy methods once it
-   exists: :data:`METHOD_MODULES` is searched in order, imported lazily);
+1. ``cfg = make_config(method, task, seed, budget, overrides)`` of the method's learner
+   module (:data:`LEARNERS`: ``safer_lit.offpolicy`` or ``safer_lit.onpolicy``);
 2. ``train(cfg, path)``: idempotent (``done.json`` -> load) and resumable (checkpoint);
 3. ``evaluate_cached(agent, path, s, episodes=budget.eval_episodes,
    attack_steps=budget.eval_attack_steps, n_envs=budget.eval_envs)`` for each setting
@@ -21,9 +21,9 @@ A job without overrides lives where the module's ``run_path`` puts it,
 ``runs/<budget>/<task>/<method>/seed<k>/`` (notebook 05's directory). A job with
 overrides gets its own method folder, the method name followed by ``+field=value`` for
 each override in field order: SAFER with ``xi_adv=0.03`` is
-``runs/<budget>/ball-circle/safer+xi_adv=0.03/seed0/`` (:attr:`Job.label`). The
+``runs/<budget>/ball-circle/safer+mstep.xi_adv=0.03/seed0/`` (:attr:`Job.label`). The
 ``method`` column of its evaluation CSVs still says ``safer``; its ``config.json``
-holds ``xi_adv``. An override equal to the value the preset and budget already give is
+holds ``mstep.xi_adv``. An override equal to the value the preset and budget already give is
 dropped (:meth:`Job.canonical`), so Table 7's ``xi_adv=0.05`` on Ball-Circle (Table 4's
 value) *is* the main SAFER run and is not trained twice.
 
@@ -66,18 +66,8 @@ any axis can be replaced.
 
 Plans
 -----
-:func:`plan` counts the jobs and estimates CPU-hours without running anything:
-training env steps over a steps-per-second rate, plus evaluation. The rate is
-measured where possible, from the ``done.json`` (``steps_per_s``) of finished runs in
-``runs/`` and ``results/*/runs/``: first a run of the same method, task and
-speed-relevant fields (:data:`SPEED_FIELDS`), then the same method and fields on
-another task, then any run of the method with its seconds per step scaled by the ratio
-of ``updates_per_step`` (the module docstring of ``safer_lit.offpolicy``: that ratio
-sets the wall time), then any run of the method as it is (on-policy methods have no
-``updates_per_step``). Without any run of the method, :data:`DEFAULT_STEPS_PER_S` is
-used (scaled the same way). Network size and the training-attack steps are not modelled, so for the
-``paper`` budget (256x256 networks, 200-step training attacks) the estimate is a
-lower bound. Evaluation uses :data:`EVAL_STEPS_PER_S`.
+:mod:`safer_lit.plans` counts a grid's jobs and estimates their CPU-hours without running
+anything (``safer-lit sweep --plan``).
 
 Usage::
 
@@ -90,7 +80,6 @@ Usage::
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import math
 import multiprocessing
@@ -108,18 +97,15 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable
 
-from safer_lit.budgets import BUDGET_NAMES, get_budget
+from safer_lit import configs
+from safer_lit.learners import LEARNERS, config_class
+from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
 from safer_lit.progress import progress
 
-__all__ = ["Job", "JobResult", "SweepSummary", "METHOD_MODULES", "SETTINGS", "GRIDS",
-           "SPEED_FIELDS", "DEFAULT_STEPS_PER_S", "EVAL_STEPS_PER_S", "method_modules",
+__all__ = ["Job", "JobResult", "SweepSummary", "LEARNERS", "SETTINGS", "GRIDS", "config_class",
            "grid", "validate", "job_dir", "eval_files", "is_finished", "recorded_dir",
-           "finished_dir", "collect", "run_job", "run_sweep",
-           "plan", "format_plan", "measured_speeds"]
+           "finished_dir", "collect", "collect_if_finished", "run_job", "run_sweep"]
 
-METHOD_MODULES: tuple[str, ...] = ("safer_lit.offpolicy", "safer_lit.agents")
-"""Modules with ``METHODS``, ``make_config``, ``run_path`` and ``train``; the first to list a
-method owns it. A module that does not exist yet is skipped."""
 SETTINGS: tuple[str, ...] = ("natural", "mc", "mr")
 """Evaluation settings of every job (Table 2)."""
 GRIDS: tuple[str, ...] = ("main", "table2", "table3", "table7")
@@ -130,39 +116,6 @@ TABLE3_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "safe
 FAILED = "failed.json"
 """File a failed job leaves in its run directory."""
 DONE, SKIPPED = "done", "skipped"
-
-SPEED_FIELDS: tuple[str, ...] = ("updates_per_step", "hidden_sizes", "batch_size", "particles",
-                                 "train_attack_steps", "mstep_iterations")
-"""Config fields that set the training speed; a measured rate is reused as is only when they match."""
-DEFAULT_STEPS_PER_S: tuple[float, float] = (130.0, 0.1)
-"""``(steps_per_s, updates_per_step)``: the training rate (one core) assumed for a method never
-run here, scaled by ``updates_per_step`` like a measured one. From the first ``small``
-Ball-Circle runs at ``updates_per_step=0.1``: CVPO-vanilla 165-176 steps/s, SAFER 122-140
-(``done.json`` of commit 55ef0ca); a guess for other methods, and the plan says so."""
-EVAL_STEPS_PER_S: dict[str, float] = {"natural": 5000.0, "mc": 320.0, "mr": 320.0}
-"""Evaluation env steps per second with 10 lockstep envs and a 200-step attack, measured on
-a small-budget CVPO-vanilla Ball-Circle agent on the 2-core machine with the other core
-busy (natural: 10 episodes in 0.9 s; MC: 10 episodes in 15.5 s). MC/MR scale with the steps."""
-
-
-# -----------------------------------------------------------------------------
-# Methods
-# -----------------------------------------------------------------------------
-
-def method_modules() -> dict[str, ModuleType]:
-    """Method name -> the module that trains it, over :data:`METHOD_MODULES` (imported here)."""
-    registry: dict[str, ModuleType] = {}
-    for name in METHOD_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name == name:        # not written yet: its methods are simply absent
-                continue
-            raise
-        for method in module.METHODS:
-            registry.setdefault(method, module)
-    return registry
-
 
 # -----------------------------------------------------------------------------
 # Jobs
@@ -191,14 +144,16 @@ class Job:
     task: str
     """A task of :data:`safer_lit.envs.TASKS`."""
     method: str
-    """A method of a module in :data:`METHOD_MODULES`."""
+    """A method of :data:`LEARNERS`."""
     seed: int
     """Training seed (non-negative); evaluation uses the same seed."""
     budget: str
     """A budget of :data:`safer_lit.budgets.BUDGETS` (sizes of training and evaluation)."""
     overrides: tuple[tuple[str, Any], ...] = ()
-    """Config fields set on top of preset and budget, as sorted ``(field, value)`` pairs
-    (a dict is accepted and sorted)."""
+    """Config fields set on top of preset and budget, as sorted ``(path, value)`` pairs
+    (a dict is accepted; bare names of one nested field become their paths)."""
+    budget_spec: Budget = field(init=False, compare=False, repr=False)
+    """The :class:`~safer_lit.budgets.Budget` named by :attr:`budget`, resolved once."""
 
     def __post_init__(self):
         from safer_lit.envs import TASK_NAMES
@@ -206,12 +161,11 @@ class Job:
         if not isinstance(self.budget, str):
             raise TypeError(f"budget must be a string, one of {list(BUDGET_NAMES)}; "
                             f"got {self.budget!r} of type {type(self.budget).__name__}")
-        get_budget(self.budget)
+        object.__setattr__(self, "budget_spec", get_budget(self.budget))
         if not isinstance(self.task, str) or self.task not in TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; valid tasks are {list(TASK_NAMES)}")
-        methods = method_modules()
-        if not isinstance(self.method, str) or self.method not in methods:
-            raise ValueError(f"unknown method {self.method!r}; valid methods are {list(methods)}")
+        if not isinstance(self.method, str) or self.method not in LEARNERS:
+            raise ValueError(f"unknown method {self.method!r}; valid methods are {list(LEARNERS)}")
         if not _is_int(self.seed):
             raise TypeError(f"seed must be an int; got {self.seed!r} of type "
                             f"{type(self.seed).__name__}")
@@ -227,14 +181,16 @@ class Job:
         for key, _ in pairs:
             if not isinstance(key, str):
                 raise TypeError(f"override names must be strings; got {key!r}")
+        cls = config_class(self.method)
+        pairs = [(configs.resolve(cls, k), v) for k, v in pairs]
         if len({k for k, _ in pairs}) != len(pairs):
             raise ValueError(f"an override is given twice in {pairs}")
         object.__setattr__(self, "overrides", tuple(sorted(pairs)))
 
     @property
     def module(self) -> ModuleType:
-        """The module that trains :attr:`method`."""
-        return method_modules()[self.method]
+        """The learner module that trains :attr:`method` (:data:`LEARNERS`)."""
+        return LEARNERS[self.method]
 
     @property
     def label(self) -> str:
@@ -247,15 +203,15 @@ class Job:
         return f"{self.budget}/{self.task}/{self.label}/seed{self.seed}"
 
     def config(self):
-        """The run's config: ``make_config(method, task, seed, budget, **overrides)``."""
-        return self.module.make_config(self.method, self.task, self.seed, get_budget(self.budget),
-                                       **dict(self.overrides))
+        """The run's config: ``make_config(method, task, seed, budget, overrides)``."""
+        return self.module.make_config(self.method, self.task, self.seed, self.budget_spec,
+                                       dict(self.overrides))
 
     def canonical(self) -> Job:
         """This job with the overrides that change nothing dropped (so it shares the plain run)."""
         if not self.overrides:
             return self
-        base = Job(self.task, self.method, self.seed, self.budget).config().to_dict()
+        base = configs.flatten(Job(self.task, self.method, self.seed, self.budget).config())
         kept = tuple((k, v) for k, v in self.overrides if k not in base or _freeze(base[k]) != v)
         return Job(self.task, self.method, self.seed, self.budget, kept)
 
@@ -329,7 +285,7 @@ def grid(name: str = "main", budget: str = "small", *, tasks: Sequence[str] | No
     if not isinstance(budget, str):
         raise TypeError(f"budget must be a string, one of {list(BUDGET_NAMES)}; got {budget!r}")
     b = get_budget(budget)
-    registry = method_modules()
+    registry = LEARNERS
     if overrides is not None and not isinstance(overrides, Mapping):
         raise TypeError(f"overrides must be a dict of config fields; got {overrides!r}")
     extra = dict(overrides or {})
@@ -350,7 +306,7 @@ def grid(name: str = "main", budget: str = "small", *, tasks: Sequence[str] | No
     for task in tasks:
         if name == "table7":
             t7 = paper.table7()
-            per_job = [{"xi_adv": float(x)} for x in dict.fromkeys(t7[t7.task == task].xi_adv)]
+            per_job = [{"mstep.xi_adv": float(x)} for x in dict.fromkeys(t7[t7.task == task].xi_adv)]
         for method in methods:
             for seed in seeds:
                 for o in per_job:
@@ -359,11 +315,10 @@ def grid(name: str = "main", budget: str = "small", *, tasks: Sequence[str] | No
 
 
 def missing_table2_methods() -> list[str]:
-    """Methods of the paper's Table 2 that no module in :data:`METHOD_MODULES` provides yet."""
+    """Methods of the paper's Table 2 that no learner in :data:`LEARNERS` provides."""
     from safer_lit import paper
 
-    registry = method_modules()
-    return [m for m in dict.fromkeys(paper.table5().method) if m not in registry]
+    return [m for m in dict.fromkeys(paper.table5().method) if m not in LEARNERS]
 
 
 # -----------------------------------------------------------------------------
@@ -388,7 +343,7 @@ def eval_files(job: Job, path: str | os.PathLike) -> list[Path]:
     """The evaluation CSVs ``evaluate_cached`` writes for ``job`` (one per setting)."""
     from safer_lit.envs import get_task
 
-    b = get_budget(job.budget)
+    b = job.budget_spec
     eps = float(get_task(job.task).epsilon)
     return [Path(path) / "eval" / f"{s}_eps{eps:g}_n{b.eval_episodes}_k{b.eval_attack_steps}_srun.csv"
             for s in SETTINGS]
@@ -422,7 +377,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     The record lets ``make repro`` rebuild tables and figures from the repository's run
     files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
     """
-    from safer_lit.runs import RunDir, _jsonable, field_defaults   # RunDir's own comparison form
+    from safer_lit.runs import RunDir, _jsonable   # RunDir's own comparison form
 
     live = job_dir(job, root)
     if is_finished(job, live):
@@ -432,13 +387,11 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     record = recorded_dir(job, root)
     if not (is_finished(job, record) and (record / RunDir.CONFIG).exists()):
         return None
-    have = json.loads((record / RunDir.CONFIG).read_text())
     want = job.config()
-    # A record written before a config field existed ran with that field's default
-    # (new fields must default to the old behaviour), so a missing key reads as its default.
-    defaults = field_defaults(want)
-    have = {**_jsonable({k: v for k, v in defaults.items() if k not in have}), **have}
-    return record if _jsonable(want.to_dict()) == have else None
+    # An older record (flat shape, or written before a field existed) reads in today's shape;
+    # a missing field at its default, which by rule is the old behaviour.
+    have = configs.normalize(type(want), json.loads((record / RunDir.CONFIG).read_text()))
+    return record if _jsonable(want.to_dict()) == _jsonable(have) else None
 
 
 @dataclass
@@ -506,7 +459,7 @@ def run_job(job: Job, root: str | os.PathLike) -> JobResult:
         if is_finished(job, path):
             (path / FAILED).unlink(missing_ok=True)
             return JobResult(job, SKIPPED, str(path))
-        b = get_budget(job.budget)
+        b = job.budget_spec
         with _no_epoch_bars(), single_threaded():
             agent = job.module.train(job.config(), path)
             evaluate.evaluate_settings(agent, path, b, SETTINGS)
@@ -693,131 +646,19 @@ def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
             "progress": pd.concat(curves, ignore_index=True), "runs": pd.DataFrame(runs)}
 
 
-# -----------------------------------------------------------------------------
-# Plans
-# -----------------------------------------------------------------------------
-
-def _speed_key(config: Mapping[str, Any]) -> tuple:
-    return tuple(_freeze(config.get(f)) for f in SPEED_FIELDS)
-
-
-def measured_speeds(roots: Iterable[str | os.PathLike] | None = None) -> list[dict[str, Any]]:
-    """``steps_per_s`` of every finished run under ``roots`` (default: ``runs/``,
-    ``results/*/runs/`` and ``$SAFER_LIT_RUNS``), with its method, task and config."""
-    from safer_lit.paths import repo_root
-
-    if roots is None:
-        base = repo_root()
-        roots = [base / "runs", *sorted((base / "results").glob("*/runs"))]
-        if os.environ.get("SAFER_LIT_RUNS"):
-            roots.append(Path(os.environ["SAFER_LIT_RUNS"]))
-    rows, seen = [], set()
-    for root in roots:
-        for done in sorted(Path(root).glob("*/*/*/seed*/done.json")) + \
-                sorted(Path(root).glob("*/*/seed*/done.json")):
-            try:
-                summary = json.loads(done.read_text())
-                config = json.loads((done.parent / "config.json").read_text())
-                rate = float(summary["steps_per_s"])
-            except (OSError, ValueError, KeyError, TypeError):
-                continue
-            key = (config.get("method"), config.get("task"), config.get("seed"),
-                   _speed_key(config), round(rate, 6))
-            if math.isfinite(rate) and rate > 0 and key not in seen:   # results/ mirrors runs/
-                seen.add(key)
-                rows.append({"method": config.get("method"), "task": config.get("task"),
-                             "config": config, "steps_per_s": rate})
-    return rows
-
-
-def _mean(values: list[float]) -> float:
-    return sum(values) / len(values)
-
-
-def _rate(config: dict[str, Any], speeds: list[dict[str, Any]]) -> tuple[float, str]:
-    """Training env steps per second for ``config`` and where the number comes from."""
-    method, task, key = config.get("method"), config.get("task"), _speed_key(config)
-    same = [s for s in speeds if s["method"] == method]
-    exact = [s["steps_per_s"] for s in same if s["task"] == task and _speed_key(s["config"]) == key]
-    if exact:
-        return _mean(exact), f"measured ({len(exact)} runs)"
-    other = [s for s in same if _speed_key(s["config"]) == key]
-    if other:
-        return _mean([s["steps_per_s"] for s in other]), f"measured on {other[0]['task']}"
-    u = config.get("updates_per_step")
-    scalable = [s for s in same if s["config"].get("updates_per_step") and u]
-    if scalable:
-        near = [s for s in scalable if s["task"] == task] or scalable
-        rates = [s["steps_per_s"] * s["config"]["updates_per_step"] / u for s in near]
-        return _mean(rates), f"scaled from {near[0]['task']} (updates_per_step)"
-    if same:   # e.g. an on-policy method (no updates_per_step) at other attack steps
-        near = [s for s in same if s["task"] == task] or same
-        return _mean([s["steps_per_s"] for s in near]), \
-            f"measured at other settings ({len(near)} runs, {near[0]['task']})"
-    rate, at = DEFAULT_STEPS_PER_S
-    return (rate * at / u if u else rate), "default (never run here)"
-
-
-def _env_steps(config: Any) -> int | None:
-    """Training env steps of a run: epochs x steps per epoch (on-policy) or x episodes per
-    epoch x horizon (off-policy); ``None`` if the config says neither."""
-    try:
-        if hasattr(config, "steps_per_epoch"):
-            return int(config.epochs * config.steps_per_epoch)
-        return int(config.epochs * config.episodes_per_epoch * config.horizon_)
-    except (AttributeError, TypeError):
-        return None
-
-
-def plan(jobs: Iterable[Job], speeds: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-    """One row per (task, method label): jobs, jobs still to run, env steps per job, the
-    training rate and its basis, and the estimated CPU-hours of the jobs still to run."""
-    from safer_lit.envs import get_task
+def collect_if_finished(jobs: Iterable[Job], echo: Callable[[str], None] = print
+                        ) -> dict[str, pd.DataFrame] | None:
+    """:func:`collect` of ``jobs`` when every one is finished (live or committed), else
+    ``None`` after echoing how many are and the plan of the rest
+    (:func:`safer_lit.plans.format_plan`): what the notebooks' exercise solutions show for
+    runs a student has not trained yet."""
     from safer_lit.paths import runs_dir
+    from safer_lit.plans import format_plan, plan
 
     jobs = validate(jobs)
-    speeds = measured_speeds() if speeds is None else speeds
-    groups: dict[tuple[str, str, str], dict[str, Any]] = {}
-    for job in jobs:
-        cfg = job.config()
-        b = get_budget(job.budget)
-        row = groups.get((job.budget, job.task, job.label))
-        if row is None:
-            steps = _env_steps(cfg)
-            rate, basis = _rate(cfg.to_dict(), speeds)
-            horizon = get_task(job.task).horizon
-            eval_s = sum(b.eval_episodes * horizon / EVAL_STEPS_PER_S[s]
-                         * (b.eval_attack_steps / 200 if s != "natural" else 1.0) for s in SETTINGS)
-            row = groups[job.budget, job.task, job.label] = {
-                "budget": job.budget, "task": job.task, "method": job.label, "jobs": 0, "to_run": 0,
-                "env_steps": steps, "steps_per_s": rate, "basis": basis,
-                "train_h_per_job": (steps or 0) / rate / 3600, "eval_h_per_job": eval_s / 3600}
-        row["jobs"] += 1
-        if finished_dir(job, runs_dir(job.budget)) is None:     # a committed record counts
-            row["to_run"] += 1
-    rows = list(groups.values())
-    for row in rows:
-        row["cpu_hours"] = row["to_run"] * (row["train_h_per_job"] + row["eval_h_per_job"])
-    return rows
-
-
-def format_plan(rows: list[dict[str, Any]], workers: int = 1) -> str:
-    """The plan as a text table with totals, and the wall time on ``workers`` cores."""
-    head = (f"{'task':12s} {'method':28s} {'jobs':>4s} {'to run':>6s} {'env steps':>10s} "
-            f"{'steps/s':>8s} {'CPU-h':>8s}  basis")
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        steps = "?" if r["env_steps"] is None else f"{r['env_steps']:,}"
-        lines.append(f"{r['task']:12s} {r['method']:28s} {r['jobs']:4d} {r['to_run']:6d} "
-                     f"{steps:>10s} {r['steps_per_s']:8.1f} {r['cpu_hours']:8.2f}  {r['basis']}")
-    jobs, to_run = sum(r["jobs"] for r in rows), sum(r["to_run"] for r in rows)
-    hours = sum(r["cpu_hours"] for r in rows)
-    train = sum(r["to_run"] * r["train_h_per_job"] for r in rows)
-    budgets = ", ".join(dict.fromkeys(r["budget"] for r in rows))
-    lines.append(f"{jobs} jobs at budget {budgets}: {jobs - to_run} finished, {to_run} to run; "
-                 f"estimated {hours:.1f} CPU-hours ({train:.1f} training, {hours - train:.2f} "
-                 f"evaluation), ~{hours / max(1, workers):.1f} h wall on {workers} worker(s)")
-    if any(not r["basis"].startswith("measured") for r in rows):
-        lines.append("rates not measured at this config are scaled or default guesses that ignore "
-                     "network size and training-attack steps (see safer_lit.sweep)")
-    return "\n".join(lines)
+    done = [j for j in jobs if finished_dir(j, runs_dir(j.budget)) is not None]
+    echo(f"{len(done)} of {len(jobs)} jobs finished")
+    if len(done) < len(jobs):
+        echo(format_plan(plan(jobs)))
+        return None
+    return collect(jobs)

@@ -1,7 +1,7 @@
 r"""The run machinery every learner shares: train, resume, log, load. No algorithm lives here.
 
 An off-policy run (:mod:`safer_lit.offpolicy`) and an on-policy run
-(:mod:`safer_lit.agents`) have the same life:
+(:mod:`safer_lit.onpolicy`) have the same life:
 
 1. :class:`~safer_lit.runs.RunDir` writes ``config.json``, or checks it against an
    existing one (a resume never silently changes a run);
@@ -44,7 +44,8 @@ from torch import nn
 
 from safer_lit.envs import get_task
 from safer_lit.networks import QEnsemble, critic_loss, td_target
-from safer_lit.runs import RunDir, field_defaults, single_threaded
+from safer_lit import configs
+from safer_lit.runs import RunDir, single_threaded
 
 __all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent", "td_step",
            "td_steps", "replay_state", "keep_heap"]
@@ -122,7 +123,7 @@ def train(config: Any, run_dir: str | Path, make_learner: Callable[[Any], Learne
 
     ``make_learner(config)`` builds a fresh :class:`Learner`.
     """
-    run = RunDir(run_dir, config.to_dict(), defaults=field_defaults(config))
+    run = RunDir(run_dir, config.to_dict(), normalize=lambda d: configs.normalize(type(config), d))
     if run.done:
         return load_agent(run_dir)
     with run.exclusive():
@@ -198,8 +199,12 @@ def _train(config, run, make_learner, stop_after, on_epoch, progress_desc):
 
 
 def config_from_dict(cls: type, values: dict[str, Any]) -> Any:
-    """Rebuild a config dataclass from its ``config.json`` (JSON lists back to tuples)."""
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    """Rebuild a config dataclass from its ``config.json``, of today's nested shape or an older
+    flat one (:func:`safer_lit.configs.normalize`); JSON lists become tuples again."""
+    def tuples(d):
+        return {k: tuples(v) if isinstance(v, dict) else tuple(v) if isinstance(v, list) else v
+                for k, v in d.items()}
+    return cls(**tuples(configs.normalize(cls, values)))
 
 
 def read_run(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:

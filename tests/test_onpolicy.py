@@ -1,4 +1,4 @@
-"""safer_lit.agents: the on-policy learners (PPOL, SA-PPOL, SA-PPOL(MC), ADV-PPOL) on tiny real runs."""
+"""safer_lit.onpolicy: the on-policy learners (PPOL, SA-PPOL, SA-PPOL(MC), ADV-PPOL) on tiny real runs."""
 
 import dataclasses
 import json
@@ -8,18 +8,18 @@ import pandas as pd
 import pytest
 import torch
 
-from safer_lit import agents, evaluate
-from safer_lit.agents import METHODS, WALL_COLUMNS, OnPolicyLearner, make_config, train
+from safer_lit import onpolicy, evaluate
+from safer_lit.onpolicy import METHODS, WALL_COLUMNS, OnPolicyLearner, make_config, train
 from safer_lit.budgets import get_budget
 
-TINY = dict(epochs=3, steps_per_epoch=80, n_envs=2, horizon=40, hidden_sizes=(16, 16),
-            q_hidden_sizes=(16, 16), actor_iters=3, critic_iters=3, minibatch_size=32,
-            q_batch_size=32, q_updates_per_step=0.1, train_attack_steps=2, mad_steps=2,
-            eps_start=0, eps_ramp=1)
+TINY = {"epochs": 3, "steps_per_epoch": 80, "n_envs": 2, "horizon": 40, "hidden_sizes": (16, 16),
+        "q_hidden_sizes": (16, 16), "ppo.actor_iters": 3, "ppo.critic_iters": 3,
+        "ppo.minibatch_size": 32, "q_batch_size": 32, "q_updates_per_step": 0.1,
+        "attack.steps": 2, "mad_steps": 2, "attack.start": 0, "attack.ramp": 1}
 
 
-def tiny(method="ppol", seed=0, **kw):
-    return make_config(method, "ball-circle", seed, **{**TINY, **kw})
+def tiny(method="ppol", seed=0, overrides=None, **kw):
+    return make_config(method, "ball-circle", seed, overrides={**TINY, **(overrides or {})}, **kw)
 
 
 def _progress(path):
@@ -34,25 +34,17 @@ def test_methods_table():
     assert (tiny().rollout_attack, tiny().regulariser_attack) == ("none", "none")
 
 
-def test_every_config_field_is_documented():
-    import inspect
-    src = inspect.getsource(agents.OnPolicyConfig)
-    for f in dataclasses.fields(agents.OnPolicyConfig):
-        after = src.split(f"    {f.name}:", 1)[1].split("\n", 2)[1]
-        assert after.strip().startswith(('"""', 'r"""')), f"field {f.name} lacks a docstring"
-
-
 def test_presets_and_budgets_flow_into_config():
     cfg = make_config("ppol", "ball-circle", 0)                      # Table 4, left half
     assert (cfg.epochs, cfg.steps_per_epoch, cfg.ppo.actor_iters, cfg.ppo.minibatch_size,
-            cfg.ppo.actor_lr, cfg.epsilon) == (300, 45_000, 80, 300, 0.0005, 0.05)
+            cfg.ppo.actor_lr, cfg.attack.epsilon) == (300, 45_000, 80, 300, 0.0005, 0.05)
     assert make_config("ppol", "ant-run", 0).ppo.actor_iters == 160
     small = make_config("adv-ppol", "ball-circle", 0, get_budget("small"))
     b = get_budget("small")
     assert (small.epochs, small.steps_per_epoch, small.hidden_sizes, small.q_hidden_sizes) == \
-        (b.onpolicy_epochs, b.onpolicy_steps_per_epoch, b.onpolicy_hidden_sizes,
-         b.onpolicy_hidden_sizes)
-    assert small.train_attack_steps == b.train_attack_steps
+        (b.onpolicy["epochs"], b.onpolicy["steps_per_epoch"], b.onpolicy["hidden_sizes"],
+         b.onpolicy["q_hidden_sizes"])
+    assert small.attack.steps == b.onpolicy["attack.steps"] == b.offpolicy["attack.steps"]
     assert make_config("ppol", "ball-circle", 0, get_budget("paper")) == cfg
     assert tiny(clip_ratio=0.1).ppo.clip_ratio == 0.1         # PPOConfig fields go into .ppo
 
@@ -77,7 +69,7 @@ def test_every_method_trains_in_the_shared_format(method, tmp_path):
     agent = train(tiny(method, epochs=2), tmp_path / method)
     run = tmp_path / method
     df = pd.read_csv(run / "progress.csv")
-    assert list(df.columns) == list(agents.PROGRESS_COLUMNS)
+    assert list(df.columns) == list(onpolicy.PROGRESS_COLUMNS)
     assert len(df) == 2 and list(df["env_steps"]) == [80, 160]
     assert (df["best_reward"] == df["ep_reward"].cummax()).all()
     assert (df["cum_cost"].diff().fillna(df["cum_cost"]) >= 0).all()
@@ -87,7 +79,7 @@ def test_every_method_trains_in_the_shared_format(method, tmp_path):
     summary = json.loads((run / "done.json").read_text())
     assert summary["epochs"] == 2 and summary["cum_cost"] == df["cum_cost"].iloc[-1]
     assert agent is not None and agent.method == method
-    loaded = agents.load_agent(run)
+    loaded = onpolicy.load_agent(run)
     for p, q in zip(agent.actor.parameters(), loaded.actor.parameters()):
         assert torch.equal(p, q)
 
@@ -118,7 +110,7 @@ def test_kill_and_resume_gives_the_uninterrupted_run(method, tmp_path):
     assert train(tiny(method), tmp_path / "cut", stop_after=2) is None
     assert not (tmp_path / "cut" / "done.json").exists()
     with open(tmp_path / "cut" / "progress.csv", "a") as f:          # died after logging epoch 3
-        f.write(",".join(["3"] * len(agents.PROGRESS_COLUMNS)) + "\n")
+        f.write(",".join(["3"] * len(onpolicy.PROGRESS_COLUMNS)) + "\n")
     resumed = train(tiny(method), tmp_path / "cut")
     pd.testing.assert_frame_equal(_progress(tmp_path / "full"), _progress(tmp_path / "cut"))
     for p, q in zip(full.q_c.parameters(), resumed.q_c.parameters()):
@@ -136,7 +128,7 @@ def test_done_run_is_not_retrained(tmp_path):
 
 def test_adv_ppol_stores_the_perturbed_observations_inside_the_ball():
     # a large step makes the projection onto the ball bind, so the bound is really tested
-    cfg = tiny("adv-ppol", epochs=1, train_attack_steps=5, train_attack_lr=50.0)
+    cfg = tiny("adv-ppol", epochs=1, overrides={"attack.steps": 5, "attack.lr": 50.0})
     learner = OnPolicyLearner(cfg)
     try:
         eps = 0.05

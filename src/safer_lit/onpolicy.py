@@ -65,8 +65,8 @@ Decisions (where the paper leaves room)
   (Algorithm 5). The bootstrap values at a cut and at the end of a rollout are
   taken at the clean state, to spare one attack call per cut.
 * **Attack schedule.** Every training-time perturbation uses eps_t of Eq. (67)
-  (``eps_start``, ``eps_ramp``), as in the off-policy learner. MC steps use
-  ``train_attack_steps`` (lr 0.2, Algorithm 3's early stopping); MAD uses
+  (``attack.start``, ``attack.ramp``), as in the off-policy learner. MC steps use
+  ``attack.steps`` (lr ``attack.lr`` = 0.2, Algorithm 3's early stopping); MAD uses
   ``mad_steps`` sign steps (:func:`safer_lit.attacks.mad_attack`).
 * **Seeds**: episode e of a run resets its env with :func:`safer_lit.offpolicy.episode_seed`;
   actor sampling and the MAD start use one ``torch.Generator``, PPO minibatches
@@ -86,8 +86,9 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from safer_lit import presets, training
-from safer_lit.attacks import epsilon_schedule, mad_attack, mc_attack
+from safer_lit import configs, presets, training
+from safer_lit.attacks import AttackConfig, mad_attack, mc_attack
+from safer_lit.configs import check_fields, check_nested
 from safer_lit.envs import get_task, make_env, TASK_NAMES
 from safer_lit.networks import QEnsemble, adam, make_target, polyak_update
 from safer_lit.offpolicy import episode_seed
@@ -108,17 +109,6 @@ METHODS: dict[str, dict[str, str]] = {
 }
 """Method -> where its attacker enters: the rollouts (ADV-PPOL) or the regulariser (SA-PPOL)."""
 METHOD_NAMES: tuple[str, ...] = tuple(METHODS)
-
-
-def _check_int(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}; got {value!r}")
-
-
-def _check_positive(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or value <= 0:
-        raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -154,16 +144,9 @@ class OnPolicyConfig:
     """``none`` or ``mc``: the attacker the behaviour policy sees (ADV-PPOL: ``mc``)."""
     regulariser_attack: str = "none"
     """``none``, ``mad`` or ``mc``: the attacker of the SA-PPOL regulariser's s~."""
-    epsilon: float = 0.05
-    """Final perturbation size eps (Table 2/4)."""
-    eps_start: int = 0
-    """T_s of Eq. (67), in epochs."""
-    eps_ramp: int = 100
-    """T_i of Eq. (67), in epochs (public code: 100)."""
-    train_attack_steps: int = 200
-    """Gradient steps of every training-time MC attack (Algorithm 3; B.3.2: 200)."""
-    train_attack_lr: float = 0.2
-    """Step size of the training-time MC attack (B.3.2: 0.2)."""
+    attack: AttackConfig = dataclasses.field(default_factory=AttackConfig)
+    """The training-time attack: epsilon and its ramp (Eq. 67), MC steps and lr, the same
+    :class:`~safer_lit.attacks.AttackConfig` as the off-policy learner's (a dict is converted)."""
     mad_steps: int = 60
     """Steps of the MAD attack of SA-PPOL (public code: 60)."""
     # -- Q critics (for MC / MR) ------------------------------------------------------
@@ -189,36 +172,22 @@ class OnPolicyConfig:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; valid methods are {list(METHOD_NAMES)}")
         get_task(self.task)
-        if isinstance(self.ppo, Mapping):
-            object.__setattr__(self, "ppo", PPOConfig(**self.ppo))
-        if not isinstance(self.ppo, PPOConfig):
-            raise TypeError(f"ppo must be a PPOConfig or a dict; got {type(self.ppo).__name__}")
-        for name in ("seed", "eps_start", "eps_ramp", "train_attack_steps", "mad_steps"):
-            _check_int(name, getattr(self, name), 0)
-        for name in ("epochs", "steps_per_epoch", "n_envs", "q_buffer_size", "q_batch_size",
-                     "torch_threads"):
-            _check_int(name, getattr(self, name), 1)
-        if self.horizon is not None:
-            _check_int("horizon", self.horizon, 1)
-        for name in ("cost_limit", "train_attack_lr", "q_lr", "q_updates_per_step"):
-            _check_positive(name, getattr(self, name))
-        if not 0 <= self.q_gamma < 1 or not 0 < self.q_tau <= 1:
-            raise ValueError(f"need 0 <= q_gamma < 1 and 0 < q_tau <= 1; got {self.q_gamma}, "
-                             f"{self.q_tau}")
-        if self.epsilon < 0 or not math.isfinite(self.epsilon):
-            raise ValueError(f"epsilon must be a finite number >= 0; got {self.epsilon!r}")
-        for name, choices in (("regulariser", REGULARISERS), ("rollout_attack", ("none", "mc")),
-                              ("regulariser_attack", ("none", "mad", "mc"))):
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name} must be one of {list(choices)}; got {getattr(self, name)!r}")
+        check_nested(self, ppo=PPOConfig, attack=AttackConfig)
+        check_fields(
+            self, counts=("seed", "mad_steps"),
+            sizes=("epochs", "steps_per_epoch", "n_envs", "q_buffer_size", "q_batch_size",
+                   "torch_threads"), optional_sizes=("horizon",),
+            positive=("cost_limit", "q_lr", "q_updates_per_step"), fractions=("q_tau",),
+            discounts=("q_gamma",),
+            choices={"regulariser": REGULARISERS, "rollout_attack": ("none", "mc"),
+                     "regulariser_attack": ("none", "mad", "mc")},
+            layers=("hidden_sizes", "q_hidden_sizes"))
         if self.steps_per_epoch % self.n_envs:
             raise ValueError(f"n_envs={self.n_envs} must divide steps_per_epoch={self.steps_per_epoch}")
         if self.steps_per_epoch // self.n_envs < self.horizon_:
             raise ValueError(f"steps_per_epoch / n_envs = {self.steps_per_epoch // self.n_envs} is "
                              f"below the horizon {self.horizon_}: no episode would finish in an "
                              "epoch, and the PID multiplier needs finished episodes")
-        for name in ("hidden_sizes", "q_hidden_sizes"):
-            object.__setattr__(self, name, tuple(int(h) for h in getattr(self, name)))
 
     @property
     def horizon_(self) -> int:
@@ -228,54 +197,31 @@ class OnPolicyConfig:
         return dataclasses.asdict(self)
 
 
-# Budget field -> config field (None in the budget = keep Table 4 / the default).
-_BUDGET_FIELDS = {"onpolicy_epochs": "epochs", "onpolicy_steps_per_epoch": "steps_per_epoch",
-                  "onpolicy_n_envs": "n_envs", "onpolicy_hidden_sizes": "hidden_sizes",
-                  "onpolicy_q_updates_per_step": "q_updates_per_step",
-                  "train_attack_steps": "train_attack_steps", "onpolicy_mad_steps": "mad_steps",
-                  "onpolicy_eps_start": "eps_start", "onpolicy_eps_ramp": "eps_ramp"}
-_BUDGET_PPO_FIELDS = {"onpolicy_actor_iters": "actor_iters",
-                      "onpolicy_critic_iters": "critic_iters"}
+def make_config(method: str, task: str, seed: int = 0, budget=None,
+                overrides: Mapping[str, Any] | None = None, **fields: Any) -> OnPolicyConfig:
+    """The config of ``method`` on ``task``: Table 4's left half (``presets.on_policy``, the
+    PPO update's per-task values in ``ppo``), the method's row of :data:`METHODS`, the budget's
+    on-policy fields (``budget.onpolicy_for(task)``), then ``overrides`` and ``fields``.
 
-
-def make_config(method: str, task: str, seed: int = 0, budget=None, **overrides: Any
-                ) -> OnPolicyConfig:
-    """The config of ``method`` on ``task``: Table 4's left half (``presets.on_policy``), the
-    method's row of :data:`METHODS`, the budget's ``onpolicy_*`` fields, then ``overrides``.
-
-    An override named like a :class:`~safer_lit.ppo.PPOConfig` field (``actor_iters``,
-    ``clip_ratio``, ...) goes into ``config.ppo``; the budget's hidden sizes size the
-    Q critics too.
+    ``overrides`` is keyed by field path (``{"ppo.clip_ratio": 0.1}``); ``fields`` are keyword
+    names, a top-level field or a bare name of one nested field (``actor_iters=5``).
     """
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods are {list(METHOD_NAMES)}")
     if not isinstance(task, str) or task not in TASK_NAMES:
         raise ValueError(f"unknown task {task!r}; valid tasks are {list(TASK_NAMES)}")
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise TypeError(f"overrides must be a dict of config field paths; got {overrides!r}")
     p, spec = presets.on_policy(task), get_task(task)
-    fields: dict[str, Any] = dict(method=method, task=task, seed=seed, epochs=p.epochs,
-                                  steps_per_epoch=p.batch_size, cost_limit=spec.cost_limit,
-                                  epsilon=spec.epsilon, **METHODS[method])
-    ppo: dict[str, Any] = {}
-    if budget is not None:
-        for bname, cname in _BUDGET_FIELDS.items():
-            value = getattr(budget, bname, None)
-            if value is not None:
-                fields[cname] = value
-        if getattr(budget, "onpolicy_hidden_sizes", None) is not None:
-            fields["q_hidden_sizes"] = budget.onpolicy_hidden_sizes
-        for bname, pname in _BUDGET_PPO_FIELDS.items():
-            if getattr(budget, bname, None) is not None:
-                ppo[pname] = getattr(budget, bname)
-    own = {f.name for f in dataclasses.fields(OnPolicyConfig)}
-    ppo_fields = {f.name for f in dataclasses.fields(PPOConfig)}
-    bad = sorted(set(overrides) - own - ppo_fields)
-    if bad:
-        raise ValueError(f"unknown config fields {bad}; valid fields are {sorted(own | ppo_fields)}")
-    ppo.update({k: v for k, v in overrides.items() if k in ppo_fields})
-    fields.update({k: v for k, v in overrides.items() if k in own})
-    if "ppo" not in overrides:
-        fields["ppo"] = PPOConfig.from_preset(task, **ppo)
-    return OnPolicyConfig(**fields)
+    values: dict[str, Any] = {
+        "method": method, "task": task, "seed": seed, "epochs": p.epochs,
+        "steps_per_epoch": p.batch_size, "cost_limit": spec.cost_limit,
+        "attack.epsilon": spec.epsilon, "ppo.actor_iters": p.actor_steps,
+        "ppo.minibatch_size": p.minibatch_size, "ppo.actor_lr": p.actor_lr,
+        "ppo.critic_lr": p.critic_lr}
+    budget_fields = budget.onpolicy_for(task) if budget is not None else {}
+    return configs.build(OnPolicyConfig, configs.merge(
+        OnPolicyConfig, values, METHODS[method], budget_fields, overrides or {}, fields))
 
 
 PROGRESS_COLUMNS: tuple[str, ...] = (
@@ -323,23 +269,23 @@ class OnPolicyLearner:
         self.best_reward = -math.inf
 
     # -- attacks ------------------------------------------------------------------
-    def _mc(self, obs: torch.Tensor, eps: float) -> torch.Tensor:
+    def _mc(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor:
         c = self.config
-        if eps == 0.0 or c.train_attack_steps == 0:
+        if epsilon == 0.0 or c.attack.steps == 0:
             return obs.clone()
-        return mc_attack(obs, self.actor, self.q_c, epsilon=eps, steps=c.train_attack_steps,
-                         lr=c.train_attack_lr)
+        return mc_attack(obs, self.actor, self.q_c, epsilon=epsilon, steps=c.attack.steps,
+                         lr=c.attack.lr)
 
-    def _regulariser_states(self, obs: torch.Tensor, eps: float) -> torch.Tensor | None:
+    def _regulariser_states(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor | None:
         """s~ of Algorithm 4, line 4, for the whole batch (``None`` for PPOL and ADV-PPOL)."""
         c = self.config
         if c.regulariser_attack == "none":
             return None
         if c.regulariser_attack == "mc":
-            return self._mc(obs, eps)
-        if eps == 0.0 or c.mad_steps == 0:
+            return self._mc(obs, epsilon)
+        if epsilon == 0.0 or c.mad_steps == 0:
             return obs.clone()
-        return mad_attack(obs, self.actor, epsilon=eps, steps=c.mad_steps, generator=self.gen)
+        return mad_attack(obs, self.actor, epsilon=epsilon, steps=c.mad_steps, generator=self.gen)
 
     # -- rollouts -------------------------------------------------------------------
     def _reset(self, i: int) -> np.ndarray:
@@ -347,7 +293,7 @@ class OnPolicyLearner:
         self.episodes += 1
         return obs
 
-    def collect(self, eps: float) -> tuple[list[float], list[float]]:
+    def collect(self, epsilon: float) -> tuple[list[float], list[float]]:
         """One epoch's rollouts into :attr:`buffer` (and the Q replay); the finished episodes'
         rewards and costs. ADV-PPOL acts on, and stores, nu_MC(s) (Algorithm 5, line 3)."""
         c = self.config
@@ -358,7 +304,7 @@ class OnPolicyLearner:
         rewards, costs = [], []
         for t in range(self.buffer.steps):
             s = torch.as_tensor(obs, dtype=torch.float32)
-            seen = self._mc(s, eps) if c.rollout_attack == "mc" else s
+            seen = self._mc(s, epsilon) if c.rollout_attack == "mc" else s
             out = act_and_values(self.actor, self.critic, seen, self.gen)
             action = np.clip(out["action"], -1.0, 1.0).astype(np.float64)
             obs_next = np.empty_like(obs)
@@ -413,14 +359,14 @@ class OnPolicyLearner:
     def run_epoch(self) -> dict[str, Any]:
         c = self.config
         t0 = time.perf_counter()
-        eps = epsilon_schedule(self.epoch + 1, c.epsilon, c.eps_start, c.eps_ramp)
+        epsilon = c.attack.epsilon_at(self.epoch + 1)
         steps_before = self.env_steps
-        rewards, costs = self.collect(eps)
+        rewards, costs = self.collect(epsilon)
         due = int(math.floor(self.env_steps * c.q_updates_per_step)) - self.q_updates
         q_stats = self.update_critics(max(due, 0))
         lam = self.pid.update(costs)
         batch = self.buffer.get()
-        perturbed = self._regulariser_states(batch["obs"], eps)
+        perturbed = self._regulariser_states(batch["obs"], epsilon)
         stats = ppo_update(self.actor, self.critic, self.optimizers, batch, lam, c.ppo,
                            perturbed_obs=perturbed, regulariser=c.regulariser,
                            generator=self.buffer.generator)
@@ -430,7 +376,7 @@ class OnPolicyLearner:
         wall = time.perf_counter() - t0
         row = {"epoch": self.epoch, "env_steps": self.env_steps, "episodes": self.episodes,
                "ep_reward": ep_reward, "ep_cost": float(np.mean(costs)), "cum_cost": self.cum_cost,
-               "best_reward": self.best_reward, "epsilon": eps, "multiplier": lam}
+               "best_reward": self.best_reward, "epsilon": epsilon, "multiplier": lam}
         row.update({k: stats[k] for k in _PPO_KEYS})
         row.update(q_updates=self.q_updates, **q_stats)
         row["wall_time"] = wall
