@@ -94,3 +94,93 @@ def test_parse_parameter_reads_shell_booleans_and_literals():
     assert parse_parameter("task=ball-circle") == ("task", "ball-circle")
     with pytest.raises(ValueError, match="NAME=VALUE"):
         parse_parameter("epochs")
+
+
+def test_cli_run_shows_every_code_cell_and_no_tcp_warning(tmp_path):
+    """The terminal names each code cell as it runs, k/n; the kernels print no TCP warning."""
+    import os
+    import re
+
+    from safer_lit.notebooks import CellProgress, _read
+
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "SAFER_LIT_QUIET")}
+    proc = subprocess.run([sys.executable, "-m", "safer_lit.cli", "notebooks", "run", "--budget",
+                           "smoke", "--only", "00_index", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "without encryption" not in proc.stdout + proc.stderr
+    # papermill adds the injected-parameters cell to the notebook's own code cells
+    n = sum(CellProgress.executes(c) for c in _read(NOTEBOOKS["00_index"]).cells) + 1
+    shown = [tuple(map(int, m)) for m in re.findall(r"^    cell (\d+)/(\d+): ", proc.stderr, re.M)]
+    assert shown == [(k, n) for k in range(1, n + 1)], proc.stderr
+
+
+BAR_NOTEBOOK = '''# %% [markdown]
+# A notebook whose long cell shows a progress bar
+
+# %% tags=["parameters"]
+BUDGET = "small"
+
+# %%
+import json, time
+from ipykernel.connect import get_connection_info
+from safer_lit.progress import progress
+print(json.loads(get_connection_info())["transport"])
+
+# %%
+for epoch in progress(range(4), desc="epochs"):
+    time.sleep(0.5)
+
+# %%
+done = True
+'''
+
+
+class _Terminal:
+    """A stream that says it is a terminal, and records what was written to it."""
+
+    def __init__(self):
+        self.text = ""
+
+    def isatty(self):
+        return True
+
+    def write(self, text):
+        self.text += text
+
+    def flush(self):
+        pass
+
+
+def test_kernel_bars_reach_the_terminal_while_their_cell_runs(tmp_path, monkeypatch):
+    import io
+
+    monkeypatch.delenv("CI", raising=False)
+    monkeypatch.delenv("SAFER_LIT_QUIET", raising=False)
+    nb_dir = tmp_path / "notebooks"
+    nb_dir.mkdir()
+    (nb_dir / "91_bar.py").write_text(BAR_NOTEBOOK)
+    terminal = _Terminal()
+    [result] = run_notebooks("smoke", out=tmp_path / "out", directory=nb_dir,
+                             echo=lambda line: None, stream=terminal)
+    assert result.ok, result.error
+    text = terminal.text
+    finished = text.index("epochs: 100%")
+    # the bar's first state is drawn live (a redraw, no newline) before the bar finishes,
+    # while cell 4/5 runs; the finished bar stays, and cell 5/5 comes after it
+    first = text.index("epochs:   0%")
+    assert first < finished and "\n" not in text[first:text.index("\r", first)]
+    assert text.index("    cell 4/5: for epoch in progress") < first
+    assert text.index("| 4/4 [", finished) < text.index("    cell 5/5: done = True")
+    assert text.endswith("\r\x1b[K")            # the status is gone when the notebook ends
+    executed = json.loads((tmp_path / "out" / "91_bar.ipynb").read_text())
+    assert executed["cells"][3]["outputs"][0]["text"] == ["ipc\n"]
+
+    # quiet: nothing on the terminal (and no bar inside the kernel either)
+    monkeypatch.setenv("SAFER_LIT_QUIET", "1")
+    quiet_stream = io.StringIO()
+    [result] = run_notebooks("smoke", out=tmp_path / "quiet", directory=nb_dir,
+                             echo=lambda line: None, stream=quiet_stream)
+    assert result.ok and quiet_stream.getvalue() == ""
+    executed = json.loads((tmp_path / "quiet" / "91_bar.ipynb").read_text())
+    assert not [o for o in executed["cells"][4]["outputs"] if "epochs" in "".join(o.get("text", ""))]

@@ -2,6 +2,7 @@
 
     safer-lit notebooks run [--budget smoke|small|paper] [--only NAME ...] [--out DIR] [--param K=V ...]
     safer-lit notebooks list
+    safer-lit notebooks html [--budget B] [--only NAME ...] [--source DIR] [--out DIR]
     safer-lit tasks
     safer-lit budgets
     safer-lit report
@@ -42,6 +43,21 @@ def _cmd_notebooks_run(args) -> int:
         where = f"cell {r.cell}" if r.cell is not None else "before any cell"
         print(f"FAILED: {r.name} ({where}): {r.error}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def _cmd_notebooks_html(args) -> int:
+    from .notebooks import build_html
+
+    try:
+        written = build_html(args.budget, source=args.source, out=args.out, only=args.only)
+    except (ValueError, ModuleNotFoundError, FileNotFoundError) as err:
+        print(f"safer-lit: error: {err}", file=sys.stderr)
+        return 2
+    for folder, files in written.items():
+        print(f"{folder}: {len(files)} file(s) in {files[0].parent}")
+    page = written["html"][0]
+    print(f"open {page.as_uri()} (works offline: MathJax is in {page.parent.parent / 'mathjax'})")
+    return 0
 
 
 def _cmd_notebooks_list(args) -> int:
@@ -119,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    nb = sub.add_parser("notebooks", help="run or list the notebooks")
+    nb = sub.add_parser("notebooks", help="run, render or list the notebooks")
     nb_sub = nb.add_subparsers(dest="action", required=True)
     run = nb_sub.add_parser("run", help="execute notebooks headless with papermill")
     run.add_argument("--budget", type=_budget, default=DEFAULT_BUDGET,
@@ -129,6 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                      help="extra notebook parameter, e.g. SEED=1 (repeatable)")
     run.set_defaults(func=_cmd_notebooks_run)
+    html = nb_sub.add_parser("html", help="render executed notebooks as HTML pages that work "
+                             "offline, with student versions",
+                             description="Render build/<budget>/NN_*.ipynb (from `notebooks run`) "
+                             "into html/, html-student/ and student/ beside them, with a copy of "
+                             "MathJax in mathjax/ so the pages need no network.")
+    html.add_argument("--budget", type=_budget, default=DEFAULT_BUDGET,
+                      help=f"one of {', '.join(BUDGET_NAMES)} (default {DEFAULT_BUDGET})")
+    html.add_argument("--only", nargs="+", metavar="NAME", help="notebook names, e.g. 01_cmdp")
+    html.add_argument("--source", metavar="DIR",
+                      help="folder of executed notebooks (default build/<budget>)")
+    html.add_argument("--out", metavar="DIR", help="output folder (default: the source folder)")
+    html.set_defaults(func=_cmd_notebooks_html)
     ls = nb_sub.add_parser("list", help="list the notebooks")
     ls.set_defaults(func=_cmd_notebooks_list)
 
