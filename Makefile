@@ -41,20 +41,16 @@ notebooks: venv
 	$(BIN)/jupytext --sync notebooks/[0-9][0-9]_*.py
 
 # HTML pages of the executed notebooks of a budget (run `make repro` first; figures are
-# embedded), and the student version: the same pages and notebooks without the cells tagged
-# `solution` (the `self-check` cells stay), in build/<budget>/html-student/ and student/.
-STUDENT := --TagRemovePreprocessor.enabled=True --TagRemovePreprocessor.remove_cell_tags='["solution"]'
-EXECUTED = $(wildcard build/$(BUDGET)/[0-9][0-9]_*.ipynb)
+# embedded) in build/<budget>/html/, and the student version: the same pages and notebooks
+# without the cells tagged `solution` (the `self-check` cells stay), in html-student/ and
+# student/. MathJax is copied to build/<budget>/mathjax/: the pages render offline.
 html: venv
-	@test -n "$(EXECUTED)" || { echo "no executed notebooks in build/$(BUDGET)/: run make repro (or safer-lit notebooks run --budget $(BUDGET)) first"; exit 1; }
-	$(BIN)/jupyter nbconvert --to html --embed-images --output-dir build/$(BUDGET)/html $(EXECUTED)
-	$(BIN)/jupyter nbconvert --to html --embed-images $(STUDENT) --output-dir build/$(BUDGET)/html-student $(EXECUTED)
-	$(BIN)/jupyter nbconvert --to notebook $(STUDENT) --output-dir build/$(BUDGET)/student $(EXECUTED)
+	$(BIN)/safer-lit notebooks html --budget $(BUDGET)
 
 # Re-resolve environment.lock from pyproject.toml with pip-tools' pip-compile.
 lock:
 	@test -x .venv-tools/bin/pip-compile || ($(PYTHON) -m venv .venv-tools && .venv-tools/bin/pip install --quiet pip-tools)
-	.venv-tools/bin/pip-compile --quiet --strip-extras --extra test --extra cluster \
+	.venv-tools/bin/pip-compile --quiet --strip-extras --extra test --extra cluster --extra html \
 	    --no-emit-index-url --no-emit-find-links -o environment.lock pyproject.toml
 
 # The speed peer (FSRL's CVPO) in its own venv; benchmarks use it when present.

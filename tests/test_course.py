@@ -1,7 +1,8 @@
 """Course material: every notebook's exercises have solutions a student version can hide.
 
 The student export is nbconvert's TagRemovePreprocessor with ``remove_cell_tags={"solution"}``
-(what ``make html`` runs), applied here in-process to the jupytext-read notebook: no kernel.
+(what ``make html``, i.e. ``safer_lit.notebooks.build_html``, runs), applied here in-process to
+the jupytext-read notebook: no kernel.
 """
 
 import copy
@@ -66,9 +67,13 @@ def test_student_export_on_a_known_notebook():
 
 
 def test_make_html_exports_student_version():
+    from safer_lit.notebooks import STUDENT_REMOVED_TAGS
+
     text = (repo_root() / "Makefile").read_text()
     html = text[text.index("\nhtml:"):]
     html = html[:html.index("\n\n")]
-    assert "build/$(BUDGET)/html-student" in html and "$(STUDENT)" in html
-    assert "remove_cell_tags='[\"solution\"]'" in text
+    # make html runs safer_lit.notebooks.build_html, which removes the same tags as here
+    # (tests/test_html_offline.py checks its student pages)
+    assert "safer-lit notebooks html --budget $(BUDGET)" in html
+    assert set(STUDENT_REMOVED_TAGS) == STUDENT["remove_cell_tags"]
     assert Path(repo_root() / "README.md").read_text().count("Course material") >= 1
