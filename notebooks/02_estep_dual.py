@@ -57,6 +57,8 @@ SEED = 0
 
 # %%
 import math
+import statistics
+import timeit
 import warnings
 
 import matplotlib.pyplot as plt
@@ -358,23 +360,35 @@ edge
 # %% [markdown]
 # ## 6. Speed
 #
-# The E-step runs at every gradient step, so its cost matters. `benchmark_solvers` times the
-# fast solver against cvxpy (Clarabel) and against SciPy's SLSQP with a finite-difference
+# The E-step runs at every gradient step, so its cost matters. Below, the fast solver is
+# timed against cvxpy (Clarabel) and against SciPy's SLSQP with a finite-difference
 # gradient, the way the public CVPO code solves Eq. (6) (bounds $(10^{-6}, 10^5)$, `ftol`
-# $10^{-3}$, 10 iterations), at this budget's size. The full grid ($N$ up to 4096, $K \in
-# \{32, 64\}$) is in `BENCHMARKS.md`, made by `python benchmarks/estep.py`. The relative dual
-# gap is measured against cvxpy with tight tolerances; note how far short the CVPO settings
-# stop.
+# $10^{-3}$, 10 iterations), on one instance of this budget's size. The full grid ($N$ up
+# to 4096, $K \in \{32, 64\}$, warm starts, converged SLSQP) is in `BENCHMARKS.md`, made
+# by `python benchmarks/estep.py`. The relative dual gap is measured against cvxpy with
+# tight tolerances; note how far short the CVPO settings stop.
 
 # %%
-timing = pd.DataFrame(estep.benchmark_solvers(
-    budget.estep_states, budget.estep_particles, instances=1,
-    repeats=budget.estep_timing_repeats, seed=SEED))
-timing["median_ms"] = 1e3 * timing["median_s"]
-ratios = pd.DataFrame(estep.speedup_rows(timing.to_dict("records"))).set_index(["N", "K"])
-assert abs(timing.set_index("solver").loc["newton", "rel_gap"]) < 1e-6
-print(ratios.round(1).to_string())
-timing[["solver", "median_ms", "iterations", "rel_gap", "kl_violation", "cost_violation"]]
+inst = estep.random_instance(budget.estep_states, budget.estep_particles, seed=SEED)
+args = inst.args()
+reference = estep.dual_cvxpy(*args, **estep.CVXPY_TIGHT)
+g_ref = estep.dual(reference.eta, reference.lam, *args).value
+solvers = {"newton (solve_dual)": (lambda: estep.solve_dual(*args), budget.estep_timing_repeats),
+           "slsqp, CVPO's settings": (lambda: estep.solve_dual_slsqp(*args),
+                                      budget.estep_timing_repeats),
+           "cvxpy, Clarabel's defaults": (lambda: estep.dual_cvxpy(*args), 1)}
+rows = []
+for name, (solve, repeats) in solvers.items():
+    seconds = timeit.repeat(solve, number=1, repeat=repeats)
+    sol = solve()
+    g = estep.dual(max(sol.eta, 0.0), sol.lam, *args).value
+    rows.append({"solver": name, "median_ms": 1e3 * statistics.median(seconds),
+                 "iterations": sol.iterations, "rel_gap": (g - g_ref) / abs(g_ref),
+                 "KL - delta": sol.kl - inst.delta, "cost - kappa": sol.cost - inst.kappa})
+timing = pd.DataFrame(rows).set_index("solver")
+timing["time / newton"] = timing.median_ms / timing.median_ms.iloc[0]
+assert abs(timing.rel_gap.iloc[0]) < 1e-6, "the Newton solver should reach the optimum of g"
+timing
 
 # %% [markdown]
 # ## Summary

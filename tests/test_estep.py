@@ -8,8 +8,10 @@ degenerate cases (lam* = 0, eta* = 0, K = 1, duplicate actions, infeasible).
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,7 +160,7 @@ def test_random_instances_agree(n, k, seed, regime, log_scale, delta, prior, cor
 
 
 def test_iterations_are_few_and_scale_free():
-    """A handful of Newton iterations, the same at every Q scale (decision 3)."""
+    """A handful of Newton iterations, the same at every Q scale (the normalised form)."""
     its = []
     for scale in (1e-3, 1.0, 1e4):
         inst = random_instance(256, 32, seed=3, scale=scale)
@@ -433,12 +435,17 @@ def test_statuses_are_documented():
 
 
 def test_benchmark_helpers_on_a_tiny_grid():
-    rows = estep.benchmark_solvers(16, 4, instances=1, repeats=1,
+    """The solver benchmark's harness (``benchmarks/estep.py``) on one tiny instance."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "estep.py"
+    spec = importlib.util.spec_from_file_location("benchmark_estep", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.benchmark_solvers(16, 4, instances=1, repeats=1,
                                    solvers=("newton", "slsqp-cvpo", "cvxpy"))
     assert {r["solver"] for r in rows} == {"newton", "slsqp-cvpo", "cvxpy", "cvxpy-tight"}
     newton = next(r for r in rows if r["solver"] == "newton")
     assert newton["all_optimal"] and abs(newton["rel_gap"]) <= 1e-6
-    ratios = estep.speedup_rows(rows)
+    ratios = bench.speedup_rows(rows)
     assert ratios[0]["N"] == 16 and ratios[0]["cvxpy / newton"] > 0
     with pytest.raises(ValueError):
-        estep.benchmark_solvers(4, 2, solvers=("nope",))
+        bench.benchmark_solvers(4, 2, solvers=("nope",))

@@ -1,17 +1,17 @@
-"""Checks of the fast paths inside safer_lit.estep (buffer reuse, centring, input checks)."""
+"""Checks of the fast paths behind safer_lit.estep (buffer reuse, centring, input checks)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from safer_lit import estep
+from safer_lit import _estep_problem, estep
 from safer_lit.estep import random_instance, solve_dual
 
 
 def _problem(inst, weights=None):
     r, c, kappa, delta, w = estep._check(*inst.args(), weights)
-    return estep._Problem(r, c, kappa, delta, w, workspace=True)
+    return _estep_problem.Problem(r, c, kappa, delta, w, workspace=True)
 
 
 @pytest.mark.parametrize("prior", ["uniform", "random"])
@@ -29,7 +29,7 @@ def test_weights_after_a_hessian_are_recomputed(prior):
 @pytest.mark.parametrize("offset", [1e3, 1e7, 1e12])
 def test_large_offsets_take_the_centred_path_and_agree(offset):
     """Offsets that dwarf the spread are centred before the moments are taken
-    (decision 3); the solution does not move."""
+    (the normalised form of safer_lit._estep_problem); the solution does not move."""
     inst = random_instance(64, 16, seed=7)
     base = solve_dual(*inst.args())
     shifted = solve_dual(inst.q_r + offset, inst.q_c + offset, inst.kappa + offset, inst.delta)
@@ -83,7 +83,7 @@ def test_hessian_near_the_exp_limit_does_not_overflow(prior):
     float64; the Hessian must still be the covariance of (u, c) under q (Eq. 5)."""
     inst = random_instance(16, 8, seed=4, prior=prior)
     prob = _problem(inst, inst.weights)
-    eta = float(prob.R.max()) / (estep._EXP_SAFE - 0.5)   # lam = 0: the top u is 699.5, no shift
+    eta = float(prob.R.max()) / (_estep_problem.EXP_SAFE - 0.5)   # lam = 0: the top u is 699.5, no shift
     u = prob.R / eta
     log_p = prob.logP if prior == "random" else np.zeros_like(u)
     z = u + log_p
