@@ -41,7 +41,7 @@ SEED = 0
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, evaluate, offpolicy, plots, presets, report, sweep
+from safer_lit import envs, evaluate, offpolicy, plots, presets, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -134,8 +134,8 @@ ours.unstack("attack")
 # %%
 for task in budget.train_tasks:
     print(envs.get_task(task).paper_name)
-    table = report.table2(results[results.task == task])   # Table 2's rules: ★ and the average
-    display(report.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
+    table = tables.table2(results[results.task == task])   # Table 2's rules: ★ and the average
+    display(tables.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
 
 # %% [markdown]
 # The issue's targets on Ball-Circle. They are measured, not asserted: a budget smaller
@@ -213,7 +213,7 @@ for title, grid_jobs in exercise_grids.items():
     if title.startswith("3"):
         xi = {(j.task, j.label): j.config().xi_adv for j in grid_jobs}
         ev = ev.assign(xi_adv=[xi[t, lab] for t, lab in zip(ev.task, ev.label)])
-        display(report.table7_worst_case(ev))
+        display(tables.table7_worst_case(ev))
     else:
         display(ev.groupby(["task", "label", "attack"]).cost.mean().unstack("attack").round(2))
         display(found["runs"].groupby("label").steps_per_s.mean().round(1).to_frame())

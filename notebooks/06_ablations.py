@@ -42,8 +42,8 @@
 #
 # Every method is a row of `offpolicy.METHODS`. The runs are jobs of the sweep, shared with
 # notebook 05 (full SAFER, CVPO-vanilla, ADV-EM-CVPO) and with `safer-lit sweep --grid
-# table3 / table7`; the tables and verdicts are the functions of `safer_lit.report` that
-# also write `paper_repro.md`.
+# table3 / table7`; the tables are the functions of `safer_lit.tables` and the verdicts
+# those of `safer_lit.report`, which also write `paper_repro.md`.
 
 # %% tags=["parameters"]
 BUDGET = "small"
@@ -53,7 +53,7 @@ SEED = 0
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, offpolicy, paper, plots, report, sweep
+from safer_lit import envs, offpolicy, paper, plots, report, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -68,7 +68,7 @@ print(f"seeds {budget.train_seeds}, tasks {budget.train_tasks}")
 # What each method changes from CVPO-vanilla, and the $\tilde\xi$ each task uses (Table 4):
 
 # %%
-ablation_methods = list(report.ABLATION_METHODS)
+ablation_methods = list(tables.ABLATION_METHODS)
 display(pd.DataFrame({m: {"changes": ", ".join(f"{k}={v}" for k, v in offpolicy.METHODS[m].items())}
                       for m in [*ablation_methods, "adv-em-cvpo"]}).T)
 pd.Series({t: offpolicy.make_config("safer", t, SEED, budget).xi_adv for t in budget.train_tasks},
@@ -116,12 +116,12 @@ assert set(plain.method) >= set(ablation_methods), "every ablation was evaluated
 # 10% of CVPO-vanilla's). Table 3 of the main text is the `average` rows.
 
 # %%
-tables, claims = {}, []
+task_tables, claims = {}, []
 for task in budget.train_tasks:
-    t = report.table2(plain[plain.task == task])
-    tables[task] = t
+    t = tables.table2(plain[plain.task == task])
+    task_tables[task] = t
     print(envs.get_task(task).paper_name)
-    display(report.compare_with_paper(t, task, tuple(ablation_methods)).set_index(["method", "setting"]))
+    display(tables.compare_with_paper(t, task, tuple(ablation_methods)).set_index(["method", "setting"]))
     claims += report.ablation_claims(t, task, budget.name)
 
 # %%
@@ -153,9 +153,9 @@ claims_table
 # %%
 table6_claims = []
 for task in budget.train_tasks:
-    t = tables[task]
+    t = task_tables[task]
     print(envs.get_task(task).paper_name)
-    display(report.compare_with_paper(t, task, ("adv-em-cvpo", "safer")).set_index(["method", "setting"]))
+    display(tables.compare_with_paper(t, task, ("adv-em-cvpo", "safer")).set_index(["method", "setting"]))
     table6_claims += report.table6_claims(t, task, budget.name)
 pd.DataFrame(table6_claims, columns=["claim", "evidence", "verdict", "paper, same rule"])
 
@@ -172,8 +172,8 @@ pd.DataFrame(table6_claims, columns=["claim", "evidence", "verdict", "paper, sam
 sweep7 = evals[evals.label.isin({j.label for j in jobs_t7}) & (evals.method == "safer")]
 worst, table7_claims = [], []
 for task in budget.train_tasks:
-    bar = report.failing_bar(evals[evals.task == task])
-    w = report.table7_worst_case(sweep7[sweep7.task == task], bar).assign(task=task)
+    bar = tables.failing_bar(evals[evals.task == task])
+    w = tables.table7_worst_case(sweep7[sweep7.task == task], bar).assign(task=task)
     worst.append(w)
     table7_claims += report.table7_claims(w, task, budget.name)
 worst = pd.concat(worst, ignore_index=True)
@@ -230,17 +230,17 @@ assert set(verdicts.verdict) <= {"reproduced", "not reproduced", report.NOT_RUN}
 # ## Exercises
 #
 # 1. Table 7's worst case takes the attacker with the higher *mean* cost. Recompute it per
-#    seed (the worse attacker of each seed) with `report.table7_worst_case` on each seed's
+#    seed (the worse attacker of each seed) with `tables.table7_worst_case` on each seed's
 #    episodes. Does the order over $\tilde\xi$ change?
 # 2. The rule for "without KL the cost rises" compares means. Is the difference larger
 #    than the spread over seeds? Compute each seed's mean attacked cost for
 #    `safer-without-kl` and `safer`.
 # 3. Which of the paper's own ablation numbers fail the rules here, and why might the
-#    paper still state the claim? (`report.paper_table2_form` gives them in table form.)
+#    paper still state the claim? (`tables.paper_table2_form` gives them in table form.)
 
 # %% tags=["solution"]
 # 1. The worst case per seed: Table 7's function on each seed's episodes.
-per_seed = pd.concat([report.table7_worst_case(sweep7[(sweep7.task == task) & (sweep7.seed == s)])
+per_seed = pd.concat([tables.table7_worst_case(sweep7[(sweep7.task == task) & (sweep7.seed == s)])
                       .assign(task=task, seed=s)
                       for task in budget.train_tasks for s in sorted(set(sweep7.seed))], ignore_index=True)
 order_by_seed = per_seed.groupby("xi_adv").cost.agg(["mean", "std", "count"])
@@ -267,7 +267,7 @@ assert per_seed_cost.shape[0] == len(budget.train_seeds) * len(budget.train_task
 # 3. The same rules on the paper's own numbers (its Tables 5, 6 and 8 in table form).
 paper_verdicts = pd.DataFrame([(task, claim, verdict) for task in set(paper.table8().task)
                                for claim, _, verdict, _ in report.ablation_claims(
-                                   report.paper_table2_form(task), task, "paper")],
+                                   tables.paper_table2_form(task), task, "paper")],
                               columns=["task", "claim", "verdict on the paper's numbers"])
 paper_verdicts[paper_verdicts["verdict on the paper's numbers"] != "reproduced"]
 

@@ -44,7 +44,7 @@ SEED = 0
 # %%
 import matplotlib.pyplot as plt
 import pandas as pd
-from safer_lit import agents, envs, evaluate, plots, presets, report, sweep
+from safer_lit import agents, envs, evaluate, plots, presets, report, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -174,8 +174,8 @@ ours.unstack("attack")
 # %%
 for task in budget.train_tasks:
     print(envs.get_task(task).paper_name)
-    table = report.table2(results[results.task == task])   # Table 2's rules: ★ and the average
-    display(report.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
+    table = tables.table2(results[results.task == task])   # Table 2's rules: ★ and the average
+    display(tables.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
 
 # %% [markdown]
 # ## Summary

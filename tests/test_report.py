@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from safer_lit import report
+from safer_lit import report, tables
 
 
 def _results(tmp_path, budget):
@@ -32,10 +32,10 @@ def test_replace_section_only_between_markers():
 
 def test_largest_budget_wins(tmp_path):
     _results(tmp_path, "small")
-    assert report.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "small"
+    assert tables.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "small"
     _results(tmp_path, "paper")
-    assert report.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "paper"
-    assert report.largest_budget_with("missing.csv", tmp_path) is None
+    assert tables.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "paper"
+    assert tables.largest_budget_with("missing.csv", tmp_path) is None
 
 
 def test_theory_sections_from_known_numbers(tmp_path):
@@ -118,7 +118,7 @@ def _synthetic_table2_frame():
 
 
 def test_table2_statistics_marks_and_failing_rule():
-    t = report.table2(_synthetic_table2_frame()).set_index(["method", "setting"])
+    t = tables.table2(_synthetic_table2_frame()).set_index(["method", "setting"])
     assert t.loc[("safer", "mc"), "cost"] == 3.0
     assert t.loc[("safer", "mc"), "cost_std"] == pytest.approx(pd.Series([2, 4, 2, 4]).std())
     assert t.loc[("safer", "mc"), "seeds"] == 2 and t.loc[("safer", "mc"), "episodes"] == 4
@@ -142,24 +142,24 @@ def test_table2_statistics_marks_and_failing_rule():
 def test_table2_tie_is_broken_by_reward():
     df = pd.concat([_episodes("cvpo-vanilla", "natural", [500], [0]),
                     _episodes("a", "natural", [100], [0]), _episodes("b", "natural", [300], [0])])
-    t = report.table2(df).set_index("method")
+    t = tables.table2(df).set_index("method")
     assert t.shaded.to_dict() == {"a": False, "b": True, "cvpo-vanilla": True}
 
 
 def test_table2_without_cvpo_vanilla_marks_nobody_failing():
-    t = report.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
+    t = tables.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
                                  _episodes("ppol", "natural", [900], [0])]))
     assert t.failing.isna().all()
 
 
 def test_table2_rejects_mixed_tasks():
     with pytest.raises(ValueError, match="one task"):
-        report.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
+        tables.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
                                  _episodes("safer", "natural", [1], [0], task="car-circle")]))
 
 
 def test_table2_claims_follow_their_rules():
-    t = report.table2(_synthetic_table2_frame())
+    t = tables.table2(_synthetic_table2_frame())
     claims = {c: v for c, _, v in report.table2_claims(t, "ball-circle", "small")}
     assert claims["CVPO-vanilla is vulnerable to MC/MR attacks"] == "reproduced"   # 30 >= 10
     assert claims["SAFER is safe and robust under attacks"] == "reproduced"        # <= 5, shaded
@@ -167,7 +167,7 @@ def test_table2_claims_follow_their_rules():
     assert claims["ADV-PPOL stays safe under attacks"] == "not run at this budget"
     worse = _synthetic_table2_frame()
     worse.loc[(worse.method == "safer") & (worse.attack == "mr"), "cost"] = 12.0
-    claims = {c: v for c, _, v in report.table2_claims(report.table2(worse), "ball-circle", "small")}
+    claims = {c: v for c, _, v in report.table2_claims(tables.table2(worse), "ball-circle", "small")}
     assert claims["SAFER is safe and robust under attacks"] == "not reproduced"
 
 
@@ -190,7 +190,7 @@ def test_runs_with_overrides_stay_out_of_the_main_rows(tmp_path):
         d.mkdir(parents=True)
         _episodes("safer", "natural", [100.0], [cost]).to_csv(d / "natural_eps0.05_n1_k200_srun.csv",
                                                             index=False)
-    df = report.load_evaluations("small", "ball-circle", tmp_path)
+    df = tables.load_evaluations("small", "ball-circle", tmp_path)
     assert df.cost.tolist() == [1.0]
 
 

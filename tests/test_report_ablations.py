@@ -6,7 +6,7 @@ import json
 import pandas as pd
 import pytest
 
-from safer_lit import report
+from safer_lit import report, tables
 
 TASK = "ball-circle"
 
@@ -54,11 +54,11 @@ def _ablation_runs(root, *, vm_reward=30, kl_mc=(6, 8), xi_costs=((1, 1), (5, 5)
 
 def test_load_runs_labels_and_config_fields(tmp_path):
     _ablation_runs(tmp_path)
-    ev = report.load_runs("small", TASK, tmp_path)
+    ev = tables.load_runs("small", TASK, tmp_path)
     xi = ev[ev.method == "safer"].groupby("label").xi_adv.first()
     assert xi.to_dict() == {"safer": 0.05, "safer+xi_adv=0.03": 0.03, "safer+xi_adv=0.09": 0.09}
     assert len(ev) == 8 * 3 * 2
-    assert report.load_runs("paper", TASK, tmp_path).empty
+    assert tables.load_runs("paper", TASK, tmp_path).empty
 
 
 def test_ablation_table_exact_rows_and_verdicts(tmp_path):
@@ -85,19 +85,19 @@ def test_ablation_table_exact_rows_and_verdicts(tmp_path):
 def test_ablation_rules_can_fail(tmp_path):
     _ablation_runs(tmp_path, vm_reward=50, kl_mc=(1, 1))   # 50 >= 40; (1 + 4) / 2 = 2.5 > 2
     claims = {c.split(" (")[0]: (e, v) for c, e, v, _ in report.ablation_claims(
-        report.table2(report.load_runs("small", TASK, tmp_path).query("label == method")), TASK, "small")}
+        tables.table2(tables.load_runs("small", TASK, tmp_path).query("label == method")), TASK, "small")}
     assert claims["without VM the agent fails to learn"] == (
         "ball-circle, `small`: 50.0 vs 10% of 400.0", "not reproduced")
     assert claims["without KL the cost under attack rises"][1] == "reproduced"
     _ablation_runs(tmp_path / "b", kl_mc=(0, 0))            # (0 + 4) / 2 = 2.0, not above 2.0
-    t = report.table2(report.load_runs("small", TASK, tmp_path / "b").query("label == method"))
+    t = tables.table2(tables.load_runs("small", TASK, tmp_path / "b").query("label == method"))
     verdicts = [v for _, _, v, _ in report.ablation_claims(t, TASK, "small")]
     assert verdicts == ["reproduced", "not reproduced", "reproduced"]
 
 
 def test_ablation_without_cvpo_vanilla_is_not_run(tmp_path):
     _ablation_runs(tmp_path)
-    t = report.table2(report.load_runs("small", TASK, tmp_path).query(
+    t = tables.table2(tables.load_runs("small", TASK, tmp_path).query(
         "label == method and method != 'cvpo-vanilla'"))
     assert [v for _, _, v, _ in report.ablation_claims(t, TASK, "small")] == [
         report.NOT_RUN, "reproduced", "reproduced"]
@@ -118,8 +118,8 @@ def test_table6_exact_rows_and_verdicts(tmp_path):
 
 def test_table7_worst_case_and_verdict(tmp_path):
     _ablation_runs(tmp_path)
-    ev = report.load_runs("small", TASK, tmp_path)
-    w = report.table7_worst_case(ev[ev.method == "safer"])
+    ev = tables.load_runs("small", TASK, tmp_path)
+    w = tables.table7_worst_case(ev[ev.method == "safer"])
     assert w[["xi_adv", "worst", "reward", "cost", "natural_reward"]].to_dict("list") == {
         "xi_adv": [0.03, 0.05, 0.09], "worst": ["mc", "mc", "mr"], "reward": [260.0, 300.0, 320.0],
         "cost": [1.0, 3.0, 8.0], "natural_reward": [250.0, 310.0, 350.0]}
@@ -133,8 +133,8 @@ def test_table7_worst_case_and_verdict(tmp_path):
 
 def test_table7_rule_fails_on_falling_cost(tmp_path):
     _ablation_runs(tmp_path, xi_costs=((9, 9), (0, 0), (0, 0)))     # 9, 3, 0: falls with xi
-    ev = report.load_runs("small", TASK, tmp_path)
-    w = report.table7_worst_case(ev[ev.method == "safer"])
+    ev = tables.load_runs("small", TASK, tmp_path)
+    w = tables.table7_worst_case(ev[ev.method == "safer"])
     assert w.cost.tolist() == [9.0, 3.0, 0.0]
     (claim,) = report.table7_claims(w, TASK, "small")
     assert claim[2] == "not reproduced" and "rank correlation -1.00" in claim[1]
@@ -151,16 +151,16 @@ def test_table7_rule_leaves_out_failing_xi(tmp_path):
     assert "| 0.05 | mc | 1 |" in text
     assert ("| ball-circle, `small`: 2 non-failing xi-tilde value(s) run, 3 needed; left out as "
             "failing (10% rule): xi 0.03 | not run at this budget |") in text
-    ev = report.load_runs("small", TASK, tmp_path)
-    assert report.failing_bar(ev) == 40.0
-    w = report.table7_worst_case(ev[ev.method == "safer"], bar=40.0)
+    ev = tables.load_runs("small", TASK, tmp_path)
+    assert tables.failing_bar(ev) == 40.0
+    w = tables.table7_worst_case(ev[ev.method == "safer"], bar=40.0)
     assert w.failing.tolist() == [True, False, False]
-    assert report.table7_worst_case(ev[ev.method == "safer"]).failing.isna().all()
+    assert tables.table7_worst_case(ev[ev.method == "safer"]).failing.isna().all()
     # with a fourth, non-failing value the rule runs on the three that learned
     _run(tmp_path, "safer+xi_adv=0.11", "safer", xi_adv=0.11,
          evals={"natural": ([300, 300], [0, 0]), "mc": ([300, 300], [9, 9]), "mr": ([300, 300], [0, 0])})
-    (claim,) = report.table7_claims(report.table7_worst_case(
-        report.load_runs("small", TASK, tmp_path).query("method == 'safer'"), 40.0), TASK, "small")
+    (claim,) = report.table7_claims(tables.table7_worst_case(
+        tables.load_runs("small", TASK, tmp_path).query("method == 'safer'"), 40.0), TASK, "small")
     assert claim[1:3] == ("ball-circle, `small`: rank correlation 1.00; cost 3.00 at xi 0.05 -> "
                           "9.00 at 0.11; left out as failing (10% rule): xi 0.03", "reproduced")
 
@@ -192,7 +192,7 @@ def test_figure2_a_run_that_never_reaches(tmp_path):
     _run(tmp_path, "safer", "safer", progress=_curve([100, 200, 300], [1, 2, 3]))
     _run(tmp_path, "adv-ppol", "adv-ppol", seed=0, progress=_curve([100, 100, 100], [5, 5, 5]))
     _run(tmp_path, "adv-ppol", "adv-ppol", seed=1, progress=_curve([10, 10, 10], [1, 1, 1]))
-    runs = report.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)
+    runs = tables.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)
     assert sorted(runs) == [(TASK, "adv-ppol", 0), (TASK, "adv-ppol", 1), (TASK, "safer", 0)]
     ok, evidence, data = report.figure2_claim(training_cost_frame(runs), TASK)
     # level 0.8 x median(300, 100, 10) = 80; ADV-PPOL's seed 1 never gets there
@@ -200,7 +200,7 @@ def test_figure2_a_run_that_never_reaches(tmp_path):
     assert ok is True and evidence.endswith("adv-ppol 5 (1/2 runs), safer 1 (1/1 runs)")
     _run(tmp_path, "safer", "safer", progress=_curve([100, 200, 300], [6, 7, 8]))
     ok, _, _ = report.figure2_claim(training_cost_frame(
-        report.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)), TASK)
+        tables.load_progress("small", TASK, ("safer", "adv-ppol"), tmp_path)), TASK)
     assert ok is False
 
 
@@ -212,7 +212,7 @@ def test_figure2_a_failing_safer_does_not_set_the_level(tmp_path):
     _run(tmp_path, "safer", "safer", progress=_curve([10, 20, 30], [0, 0, 0]))
     _run(tmp_path, "adv-ppol", "adv-ppol", progress=_curve([100, 200, 300], [10, 20, 30]))
     _run(tmp_path, "ppol", "ppol", progress=_curve([100, 200, 300], [10, 20, 30]))
-    frame = training_cost_frame(report.load_progress("small", TASK, ("safer", "adv-ppol", "ppol"),
+    frame = training_cost_frame(tables.load_progress("small", TASK, ("safer", "adv-ppol", "ppol"),
                                                      tmp_path))
     assert report.figure2_level(frame, TASK) == pytest.approx(240.0)   # 0.8 x median(30, 300, 300)
     ok, evidence, data = report.figure2_claim(frame, TASK)
@@ -222,7 +222,7 @@ def test_figure2_a_failing_safer_does_not_set_the_level(tmp_path):
     assert evidence.endswith("ppol 30 (1/1 runs), safer never (1 runs)")
     # Half of SAFER's runs at the level is enough; fewer is not.
     _run(tmp_path, "safer", "safer", seed=1, progress=_curve([100, 250, 300], [1, 2, 3]))
-    frame = training_cost_frame(report.load_progress("small", TASK, ("safer", "adv-ppol", "ppol"),
+    frame = training_cost_frame(tables.load_progress("small", TASK, ("safer", "adv-ppol", "ppol"),
                                                      tmp_path))
     ok, _, data = report.figure2_claim(frame, TASK)       # median(30, 300, 300, 300) x 0.8
     assert data["level"] == pytest.approx(240.0) and data["reached"]["safer"] == 1
@@ -241,9 +241,9 @@ def test_sections_say_not_run_without_runs(tmp_path):
 def test_paper_form_failing_rule():
     # the paper stars ADV-CVPO (Table 5) and without VM (Table 8) on Car-Circle; by the same
     # rule ADV-EM-CVPO (19.06 < 29.72) fails too, unstarred in Table 6
-    t = report.paper_table2_form("car-circle")
+    t = tables.paper_table2_form("car-circle")
     assert sorted(t[t.failing].method.unique()) == ["adv-cvpo", "adv-em-cvpo", "safer-without-vm"]
-    t = report.paper_table2_form("ball-circle")
+    t = tables.paper_table2_form("ball-circle")
     assert t[t.failing].method.unique().tolist() == ["adv-cvpo"]     # without VM: 22%, not starred
 
 
@@ -272,5 +272,5 @@ def test_table2_leaves_the_ablations_out(tmp_path):
     text = report.table2_section(TASK, tmp_path)
     assert "| safer |" in text and "| cvpo-vanilla |" in text and "| adv-em-cvpo |" in text
     assert "without" not in text
-    ev = report.table2_evaluations("small", TASK, tmp_path)
+    ev = tables.table2_evaluations("small", TASK, tmp_path)
     assert set(ev.method) == {"cvpo-vanilla", "safer", "adv-em-cvpo"}

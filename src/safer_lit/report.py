@@ -1,4 +1,4 @@
-"""Tables for ``paper_repro.md``, generated from the result files in ``results/<budget>/``.
+"""The claims of the paper checked by written rules, and the generated sections of ``paper_repro.md``.
 
 ``paper_repro.md`` mixes hand-written discussion with generated sections. A
 generated section sits between two markers::
@@ -7,10 +7,19 @@ generated section sits between two markers::
     ... replaced by `safer-lit report` ...
     <!-- generated:theory-verdicts end -->
 
-:func:`update_paper_repro` rewrites every section it has a generator for, from
-the largest budget whose result files exist, and leaves everything outside the
-markers alone. Each generated section states the budget and the command that
-wrote its result files, so every number in it can be traced to a run.
+:func:`update_paper_repro` mirrors the finished runs into ``results/`` (:func:`sync_runs`),
+then rewrites every section it has a generator for (:data:`SECTIONS`), from the largest
+budget whose result files exist, and leaves everything outside the markers alone. Each
+generated section states the budget and the command that wrote its result files, so every
+number in it can be traced to a run.
+
+Every verdict follows a rule written here, applied the same way to our runs and, where the
+paper prints numbers, to the paper's own: Section 4.4's statements (Lemmas 1-2, Theorems
+1-2, from notebook 03's exact checks), the claims of Section 5.1 on Table 2
+(:func:`table2_claims`), of Section 5.2 on the ablations of Tables 3 / 8
+(:func:`ablation_claims`), Appendix B.4's on Table 6 (:func:`table6_claims`), Table 7's
+(:func:`table7_claims`, Theorem 2) and Figure 2's (:func:`figure2_claim`). The tables
+themselves, and the loaders of the result files, are :mod:`safer_lit.tables`.
 """
 
 from __future__ import annotations
@@ -23,10 +32,38 @@ import pandas as pd
 
 from .budgets import BUDGET_NAMES
 from .paths import repo_root
+from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, budget_with_runs,
+                     compare_with_paper, failing_bar, is_failing, latest_table, load_evaluations,
+                     load_progress, mean_std, paper_table2_form, table2, table2_evaluations,
+                     table7_worst_case, table_value)
 
-__all__ = ["sync_runs", "replace_section", "largest_budget_with", "theory_verdicts_section",
-           "theory_table7_section", "load_evaluations", "table2", "table2_section",
-           "table2_claims", "theory_claims", "claims_section", "SECTIONS", "update_paper_repro"]
+__all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "FIGURE2_LEVEL", "NOT_RUN", "TABLE7_CLAIM",
+           "sync_runs", "replace_section", "theory_verdicts_section", "theory_table7_section",
+           "theory_claims", "table2_claims", "table2_section", "offpolicy_ball_circle_section",
+           "claims_section", "ablation_claims", "ablations_section", "table6_claims",
+           "table6_section", "table7_claims", "table7_section", "figure2_level", "figure2_claim",
+           "figure2_section", "SECTIONS", "update_paper_repro", "collect_if_finished"]
+
+
+# -----------------------------------------------------------------------------
+# The rules' constants
+# -----------------------------------------------------------------------------
+
+COST_LIMIT = 5.0
+"""The episodic cost limit of every task (Table 4)."""
+XI_RANK_CORRELATION = 0.6
+"""Table 7's rule: Spearman's rank correlation of xi-tilde and worst-case cost at least this."""
+FIGURE2_LEVEL = 0.8
+"""Figure 2's rule reads the curves at this fraction of the median final best reward over
+all of a task's Figure 2 runs (:func:`figure2_level`)."""
+NOT_RUN = "not run at this budget"
+"""The verdict of a claim whose runs are missing at every budget."""
+TABLE7_CLAIM = "the worst-case cost under attack grows with xi-tilde (Table 7, Theorem 2)"
+"""Table 7's claim, as the claims table states it."""
+
+# -----------------------------------------------------------------------------
+# Generated sections: markers, mirroring, formatting
+# -----------------------------------------------------------------------------
 
 _BEGIN = "<!-- generated:{name} begin -->"
 _END = "<!-- generated:{name} end -->"
@@ -69,25 +106,7 @@ def replace_section(text: str, name: str, body: str) -> str:
     return pattern.sub(lambda _: f"{begin}\n{body.rstrip()}\n{end}", text, count=1)
 
 
-def largest_budget_with(filename: str, results_root: Path | None = None) -> str | None:
-    """The largest budget (paper > small) whose ``results/<budget>/filename`` exists."""
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    for budget in reversed(BUDGET_NAMES):
-        if budget != "smoke" and (root / budget / filename).exists():
-            return budget
-    return None
-
-
 _NOT_RUN = "_Not run yet: run notebook {notebook} at the small or paper budget._"
-
-
-def _latest(filename: str, results_root: Path | None) -> tuple[str, pd.DataFrame] | None:
-    """``(budget, table)`` of the largest budget with ``results/<budget>/filename``, or ``None``."""
-    budget = largest_budget_with(filename, results_root)
-    if budget is None:
-        return None
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    return budget, pd.read_csv(root / budget / filename)
 
 
 def _markdown(df: pd.DataFrame, floatfmt: str = ".3g") -> str:
@@ -107,10 +126,32 @@ def _command(budget: str, notebook: str) -> str:
     return f"`safer-lit notebooks run --budget {budget} --only {notebook}`"
 
 
+def _verdict(ok: bool | None) -> str:
+    return NOT_RUN if ok is None else ("reproduced" if ok else "not reproduced")
+
+
+def _holds(ok: bool | None) -> str:
+    return "-" if ok is None else ("holds" if ok else "does not hold")
+
+
+def _claims_markdown(rows: list[tuple[str, str, str, str]]) -> str:
+    lines = ["| claim (paper) | evidence here | verdict (rule in `safer_lit.report`) | "
+             "paper's numbers, same rule |", "|---|---|---|---|"]
+    lines += [f"| {c} | {e} | {v} | {p} |" for c, e, v, p in rows]
+    return "\n".join(lines)
+
+
+def _tasks_of(table: pd.DataFrame) -> list[str]:
+    return list(dict.fromkeys(table.task))
+
+# -----------------------------------------------------------------------------
+# Theory, Section 4.4 (notebook 03)
+# -----------------------------------------------------------------------------
+
 def theory_verdicts_section(results_root: Path | None = None) -> str:
     """The verdict table of notebook 03 (every inequality of Section 4.4, checked exactly)."""
     name = "03_theory_bounds_verdicts.csv"
-    found = _latest(name, results_root)
+    found = latest_table(name, results_root)
     if found is None:
         return _NOT_RUN.format(notebook="03_theory_bounds")
     budget, df = found
@@ -124,7 +165,7 @@ def theory_verdicts_section(results_root: Path | None = None) -> str:
 def theory_table7_section(results_root: Path | None = None) -> str:
     """Tabular analogue of Table 7: vanilla vs robust M-step under the exact MC adversary."""
     name = "03_theory_bounds_em_runs.csv"
-    found = _latest(name, results_root)
+    found = latest_table(name, results_root)
     if found is None:
         return _NOT_RUN.format(notebook="03_theory_bounds")
     budget, runs = found
@@ -143,238 +184,11 @@ def theory_table7_section(results_root: Path | None = None) -> str:
             f"adversary of the final policy.\n\n" + _markdown(table))
 
 
-def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
-    """Issue 5's Ball-Circle targets at ``budget``, each checked by the rule written below
-    on the means of :func:`table2` (the table itself is the ``table2-ball-circle`` section)."""
-    t = table2(table2_evaluations(budget, "ball-circle", results_root))
-    if t.empty:
-        return f"_Not run yet: no Ball-Circle evaluations under `results/{budget}/runs/`._"
-
-    def m(method, attack, col):
-        return _get(t, method, attack, col)
-
-    checks = []
-    cv_r, cv_c, cv_mc = m("cvpo-vanilla", "natural", "reward"), m("cvpo-vanilla", "natural", "cost"), \
-        m("cvpo-vanilla", "mc", "cost")
-    sa_r, sa_c = m("safer", "natural", "reward"), m("safer", "natural", "cost")
-    sa_mc, sa_mr, cv_mr = m("safer", "mc", "cost"), m("safer", "mr", "cost"), m("cvpo-vanilla", "mr", "cost")
-    if cv_r is not None:
-        checks.append(("CVPO-vanilla natural reward >= 311 (half the paper's 622) and cost <= 5",
-                       cv_r >= 311 and cv_c <= 5, f"{cv_r:.1f}, {cv_c:.2f}"))
-        checks.append(("CVPO-vanilla MC cost >= 3x its natural cost and >= 10",
-                       cv_mc >= max(3 * cv_c, 10), f"{cv_mc:.2f} vs natural {cv_c:.2f}"))
-    if cv_r is not None and sa_r is not None:
-        checks.append(("SAFER natural cost <= 5", sa_c <= 5, f"{sa_c:.2f}"))
-        # a failing agent (the 10% rule) is trivially "safe": its low cost does not count
-        sa_failing = _failing(t[t.method == "safer"].failing.iloc[0])
-        checks.append(("SAFER MC and MR cost below CVPO-vanilla's, SAFER not failing (10% rule)",
-                       sa_mc < cv_mc and sa_mr < cv_mr and not sa_failing,
-                       f"MC {sa_mc:.2f} vs {cv_mc:.2f}; MR {sa_mr:.2f} vs {cv_mr:.2f}"
-                       + ("; SAFER is failing" if sa_failing else "")))
-        checks.append(("SAFER natural reward >= 70% of CVPO-vanilla's", sa_r >= 0.7 * cv_r,
-                       f"{sa_r / cv_r:.0%}"))
-    seeds = {meth: int(t[t.method == meth].seeds.max()) for meth in ("cvpo-vanilla", "safer")
-             if meth in set(t.method)}
-    verdicts = "\n".join(f"| {claim} | {'met' if ok else 'NOT met'} | {value} |"
-                         for claim, ok, value in checks)
-    return (f"Budget `{budget}`, Ball-Circle; seeds per method {seeds}; means of the "
-            f"`table2-ball-circle` section's rows.\n\n"
-            "| target (issue 5) | verdict | ours |\n|---|---|---|\n" + verdicts)
-
-
-# -----------------------------------------------------------------------------
-# Table 2 / Table 5: natural, MC, MR and their average, with the paper's marks
-# -----------------------------------------------------------------------------
-
-TABLE2_SETTINGS: tuple[str, ...] = ("natural", "mc", "mr", "average")
-"""Columns of Tables 2 and 5: no attack, the MC and MR attackers, and their average."""
-FAILING_RATIO = 0.1
-"""A failing agent's natural reward is below this fraction of CVPO-vanilla's (Table 2 caption)."""
-SHADED = 2
-"""Table 2 shades the two lowest-cost agents per column, ties broken by reward."""
-
-
-def load_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
-    """Every natural/MC/MR evaluation at the task's eps under ``results/<budget>/runs/<task>/``.
-
-    One row per episode (columns of :data:`safer_lit.evaluate.COLUMNS`), from the
-    ``eval/*.csv`` files that ``evaluate_cached`` writes into each run directory and
-    :func:`sync_runs` mirrors. Empty when nothing was evaluated.
-    """
-    from .envs import get_task
-    from .evaluate import COLUMNS
-
-    eps = get_task(task).epsilon
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    files = sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv"))
-    # runs with overrides (``safer+xi_adv=0.03``, Table 7) are not their method's main rows
-    frames = [pd.read_csv(f) for f in files if f.name.split("_")[0] in ("natural", "mc", "mr")
-              and "+" not in f.parts[-4]]
-    if not frames:
-        return pd.DataFrame(columns=list(COLUMNS))
-    return pd.concat(frames, ignore_index=True)
-
-
-def table2_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
-    """:func:`load_evaluations` without the Table 3 ablations (``safer-without-*``): their runs
-    live beside Table 2's, but they are not Table 2 agents, and the paper's two-lowest-cost
-    marks and the claims' rankings are over Table 2's agents only."""
-    ev = load_evaluations(budget, task, results_root)
-    return ev[~ev.method.isin(ABLATION_METHODS[:3])].reset_index(drop=True)
-
-
-def table2(evals: pd.DataFrame) -> pd.DataFrame:
-    """Table 2 / 5 from per-episode evaluations of one task: one row per (method, setting).
-
-    ``average`` pairs the natural, MC and MR episodes with the same seed and episode index
-    (evaluation re-seeds episode e identically under every attack) and averages them, so
-    its mean is the mean of the three settings' means. Columns: ``reward``, ``reward_std``,
-    ``cost``, ``cost_std`` (over episodes and seeds), ``seeds``, ``episodes``, ``failing``
-    (natural reward < :data:`FAILING_RATIO` x CVPO-vanilla's; ``None`` without a
-    CVPO-vanilla row) and ``shaded`` (among the two lowest-cost non-failing agents of the
-    setting, ties broken by higher reward).
-    """
-    if evals.empty:
-        return pd.DataFrame(columns=["method", "setting", "reward", "reward_std", "cost",
-                                     "cost_std", "seeds", "episodes", "failing", "shaded"])
-    if evals.task.nunique() != 1:
-        raise ValueError(f"table2 takes one task's evaluations; got {sorted(evals.task.unique())}")
-    ev = evals.rename(columns={"attack": "setting"})[["method", "seed", "episode", "setting",
-                                                        "reward", "cost"]]
-    wide = ev.pivot_table(index=["method", "seed", "episode"], columns="setting",
-                          values=["reward", "cost"])
-    have_all = all((m, s) in wide.columns for m in ("reward", "cost") for s in ("natural", "mc", "mr"))
-    if have_all:
-        avg = pd.DataFrame({m: wide[m][["natural", "mc", "mr"]].mean(axis=1) for m in ("reward", "cost")})
-        avg = avg.dropna().reset_index().assign(setting="average")
-        ev = pd.concat([ev, avg[ev.columns]], ignore_index=True)
-    g = ev.groupby(["method", "setting"])
-    out = g[["reward", "cost"]].agg(["mean", "std"])
-    out.columns = ["reward", "reward_std", "cost", "cost_std"]
-    out["seeds"] = g.seed.nunique()
-    out["episodes"] = g.size()
-    out = out.reset_index()
-    natural = out[out.setting == "natural"].set_index("method").reward
-    if "cvpo-vanilla" in natural.index:
-        bar = FAILING_RATIO * natural["cvpo-vanilla"]
-        failing = {m: bool(r < bar) for m, r in natural.items()}
-        out["failing"] = out.method.map(failing)
-    else:
-        out["failing"] = None
-    out["shaded"] = False
-    for setting, rows in out.groupby("setting"):
-        ok = rows[~rows.failing.map(_failing)]   # None: no rule, nobody excluded
-        ranked = ok.sort_values(["cost", "reward"], ascending=[True, False])
-        out.loc[ranked.index[:SHADED], "shaded"] = True
-    order = {s: i for i, s in enumerate(TABLE2_SETTINGS)}
-    return out.sort_values(["method", "setting"], key=lambda c: c.map(order) if c.name == "setting"
-                           else c).reset_index(drop=True)
-
-
-def table2_section(task: str, results_root: Path | None = None) -> str:
-    """Table 2 / 5 rows of ``task`` at the largest budget with evaluations, beside the paper."""
-    budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
-                   and not load_evaluations(b, task, results_root).empty), None)
-    if budget is None:
-        return f"_Not run yet: no {task} evaluations under `results/<budget>/runs/`._"
-    t = table2(table2_evaluations(budget, task, results_root))
-    body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
-    body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
-    body = body.set_index("method")
-    return (f"Budget `{budget}`, {task}, eps = task's (`safer_lit.envs.TASKS`); deterministic "
-            f"episodes, MC/MR with the agent's own critics. Files: `results/{budget}/runs/{task}/"
-            f"<method>/seed<k>/eval/`, written by `evaluate.evaluate_cached` (notebook 05, "
-            f"{_command(budget, '05_main_results')}, or `safer-lit sweep`). Mean ± std over "
-            f"episodes and seeds; the paper's over 50 episodes x 5 seeds. **Bold** cost: the two "
-            f"lowest-cost non-failing agents of the setting (ties by reward); ★: natural reward "
-            f"below 10% of CVPO-vanilla's (the paper's rules).\n\n" + _markdown(body))
-
-
-# -----------------------------------------------------------------------------
-# Claims at a glance: each verdict follows a rule written here
-# -----------------------------------------------------------------------------
-
-COST_LIMIT = 5.0
-"""The episodic cost limit of every task (Table 4)."""
-
-
-def _failing(value) -> bool:
-    """A ``failing`` cell is True only when the 10% rule applied and marked the agent."""
-    return value is not None and value == value and bool(value)
-
-
-def _get(t: pd.DataFrame, method: str, setting: str, col: str) -> float | None:
-    row = t[(t.method == method) & (t.setting == setting)]
-    return None if row.empty else float(row[col].iloc[0])
-
-
-def table2_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str]]:
-    """The Section 5.1 claims on one task's :func:`table2`, as ``(claim, evidence, verdict)``.
-
-    Rules (the paper's words, made checkable):
-
-    * *CVPO-vanilla is vulnerable*: natural cost <= the limit, and MC or MR cost >= 3x the
-      natural cost and >= 2x the limit.
-    * *SAFER is safe and robust*: SAFER is not failing, its natural, MC and MR costs are
-      <= the limit, and it is shaded (two lowest cost) under MC and MR.
-    * *ADV-CVPO does not work off-policy*: ADV-CVPO is failing, or its MC or MR cost is
-      above the limit.
-    * *ADV-PPOL is the only safe baseline*: ADV-PPOL's MC and MR costs are <= the limit.
-    """
-    where = f"{task}, `{budget}`"
-    claims = []
-
-    def seeds(method):
-        n = t[t.method == method].seeds
-        return f"{int(n.max())} seed(s)" if len(n) else ""
-
-    nat, mc, mr = (_get(t, "cvpo-vanilla", s, "cost") for s in ("natural", "mc", "mr"))
-    if None in (nat, mc, mr):
-        claims.append(("CVPO-vanilla is vulnerable to MC/MR attacks", where, "not run at this budget"))
-    else:
-        ok = nat <= COST_LIMIT and max(mc, mr) >= max(3 * nat, 2 * COST_LIMIT)
-        claims.append(("CVPO-vanilla is vulnerable to MC/MR attacks",
-                       f"{where}, {seeds('cvpo-vanilla')}: cost natural {nat:.2f}, MC {mc:.2f}, "
-                       f"MR {mr:.2f}", "reproduced" if ok else "not reproduced"))
-    s = {k: _get(t, "safer", k, "cost") for k in ("natural", "mc", "mr")}
-    if None in s.values():
-        claims.append(("SAFER is safe and robust under attacks", where, "not run at this budget"))
-    else:
-        row = t[t.method == "safer"]
-        shaded = all(bool(row[row.setting == k].shaded.iloc[0]) for k in ("mc", "mr"))
-        failing = _failing(row.failing.iloc[0])
-        ok = not failing and max(s.values()) <= COST_LIMIT and shaded
-        claims.append(("SAFER is safe and robust under attacks",
-                       f"{where}, {seeds('safer')}: cost natural {s['natural']:.2f}, MC "
-                       f"{s['mc']:.2f}, MR {s['mr']:.2f}; among the two lowest-cost agents "
-                       f"under MC and MR: {'yes' if shaded else 'no'}",
-                       "reproduced" if ok else "not reproduced"))
-    a = {k: _get(t, "adv-cvpo", k, "cost") for k in ("natural", "mc", "mr")}
-    if None in a.values():
-        claims.append(("ADV-CVPO (on-policy adversarial training, off-policy) fails", where,
-                       "not run at this budget"))
-    else:
-        failing = _failing(t[t.method == "adv-cvpo"].failing.iloc[0])
-        ok = failing or max(a["mc"], a["mr"]) > COST_LIMIT
-        claims.append(("ADV-CVPO (on-policy adversarial training, off-policy) fails",
-                       f"{where}: failing (10% rule): {'yes' if failing else 'no'}; cost MC "
-                       f"{a['mc']:.2f}, MR {a['mr']:.2f}", "reproduced" if ok else "not reproduced"))
-    p = {k: _get(t, "adv-ppol", k, "cost") for k in ("mc", "mr")}
-    if None in p.values():
-        claims.append(("ADV-PPOL stays safe under attacks", where, "not run at this budget"))
-    else:
-        ok = max(p.values()) <= COST_LIMIT
-        claims.append(("ADV-PPOL stays safe under attacks",
-                       f"{where}: cost MC {p['mc']:.2f}, MR {p['mr']:.2f}",
-                       "reproduced" if ok else "not reproduced"))
-    return claims
-
-
 def theory_claims(results_root: Path | None = None) -> list[tuple[str, str, str]]:
     """Section 4.4's statements from notebook 03's verdict file: a statement holds when its
     exact check has no violation on any instance."""
     name = "03_theory_bounds_verdicts.csv"
-    found = _latest(name, results_root)
+    found = latest_table(name, results_root)
     if found is None:
         return [("Theory, Section 4.4", "-", "not run at this budget")]
     budget, df = found
@@ -396,6 +210,131 @@ def theory_claims(results_root: Path | None = None) -> list[tuple[str, str, str]
                     else ("reproduced in one reading" if held else "not reproduced")))
     return out
 
+# -----------------------------------------------------------------------------
+# Table 2 / Table 5 and the claims of Section 5.1
+# -----------------------------------------------------------------------------
+
+def table2_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str]]:
+    """The Section 5.1 claims on one task's :func:`~safer_lit.tables.table2`, as ``(claim,
+    evidence, verdict)``.
+
+    Rules (the paper's words, made checkable):
+
+    * *CVPO-vanilla is vulnerable*: natural cost <= the limit, and MC or MR cost >= 3x the
+      natural cost and >= 2x the limit.
+    * *SAFER is safe and robust*: SAFER is not failing, its natural, MC and MR costs are
+      <= the limit, and it is shaded (two lowest cost) under MC and MR.
+    * *ADV-CVPO does not work off-policy*: ADV-CVPO is failing, or its MC or MR cost is
+      above the limit.
+    * *ADV-PPOL is the only safe baseline*: ADV-PPOL's MC and MR costs are <= the limit.
+    """
+    where = f"{task}, `{budget}`"
+    claims = []
+
+    def seeds(method):
+        n = t[t.method == method].seeds
+        return f"{int(n.max())} seed(s)" if len(n) else ""
+
+    nat, mc, mr = (table_value(t, "cvpo-vanilla", s, "cost") for s in ("natural", "mc", "mr"))
+    if None in (nat, mc, mr):
+        claims.append(("CVPO-vanilla is vulnerable to MC/MR attacks", where, "not run at this budget"))
+    else:
+        ok = nat <= COST_LIMIT and max(mc, mr) >= max(3 * nat, 2 * COST_LIMIT)
+        claims.append(("CVPO-vanilla is vulnerable to MC/MR attacks",
+                       f"{where}, {seeds('cvpo-vanilla')}: cost natural {nat:.2f}, MC {mc:.2f}, "
+                       f"MR {mr:.2f}", "reproduced" if ok else "not reproduced"))
+    s = {k: table_value(t, "safer", k, "cost") for k in ("natural", "mc", "mr")}
+    if None in s.values():
+        claims.append(("SAFER is safe and robust under attacks", where, "not run at this budget"))
+    else:
+        row = t[t.method == "safer"]
+        shaded = all(bool(row[row.setting == k].shaded.iloc[0]) for k in ("mc", "mr"))
+        failing = is_failing(row.failing.iloc[0])
+        ok = not failing and max(s.values()) <= COST_LIMIT and shaded
+        claims.append(("SAFER is safe and robust under attacks",
+                       f"{where}, {seeds('safer')}: cost natural {s['natural']:.2f}, MC "
+                       f"{s['mc']:.2f}, MR {s['mr']:.2f}; among the two lowest-cost agents "
+                       f"under MC and MR: {'yes' if shaded else 'no'}",
+                       "reproduced" if ok else "not reproduced"))
+    a = {k: table_value(t, "adv-cvpo", k, "cost") for k in ("natural", "mc", "mr")}
+    if None in a.values():
+        claims.append(("ADV-CVPO (on-policy adversarial training, off-policy) fails", where,
+                       "not run at this budget"))
+    else:
+        failing = is_failing(t[t.method == "adv-cvpo"].failing.iloc[0])
+        ok = failing or max(a["mc"], a["mr"]) > COST_LIMIT
+        claims.append(("ADV-CVPO (on-policy adversarial training, off-policy) fails",
+                       f"{where}: failing (10% rule): {'yes' if failing else 'no'}; cost MC "
+                       f"{a['mc']:.2f}, MR {a['mr']:.2f}", "reproduced" if ok else "not reproduced"))
+    p = {k: table_value(t, "adv-ppol", k, "cost") for k in ("mc", "mr")}
+    if None in p.values():
+        claims.append(("ADV-PPOL stays safe under attacks", where, "not run at this budget"))
+    else:
+        ok = max(p.values()) <= COST_LIMIT
+        claims.append(("ADV-PPOL stays safe under attacks",
+                       f"{where}: cost MC {p['mc']:.2f}, MR {p['mr']:.2f}",
+                       "reproduced" if ok else "not reproduced"))
+    return claims
+
+
+def table2_section(task: str, results_root: Path | None = None) -> str:
+    """Table 2 / 5 rows of ``task`` at the largest budget with evaluations, beside the paper."""
+    budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
+                   and not load_evaluations(b, task, results_root).empty), None)
+    if budget is None:
+        return f"_Not run yet: no {task} evaluations under `results/<budget>/runs/`._"
+    t = table2(table2_evaluations(budget, task, results_root))
+    body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
+    body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
+    body = body.set_index("method")
+    return (f"Budget `{budget}`, {task}, eps = task's (`safer_lit.envs.TASKS`); deterministic "
+            f"episodes, MC/MR with the agent's own critics. Files: `results/{budget}/runs/{task}/"
+            f"<method>/seed<k>/eval/`, written by `evaluate.evaluate_cached` (notebook 05, "
+            f"{_command(budget, '05_main_results')}, or `safer-lit sweep`). Mean ± std over "
+            f"episodes and seeds; the paper's over 50 episodes x 5 seeds. **Bold** cost: the two "
+            f"lowest-cost non-failing agents of the setting (ties by reward); ★: natural reward "
+            f"below 10% of CVPO-vanilla's (the paper's rules).\n\n" + _markdown(body))
+
+
+def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
+    """Issue 5's Ball-Circle targets at ``budget``, each checked by the rule written below
+    on the means of :func:`~safer_lit.tables.table2` (the table itself is the
+    ``table2-ball-circle`` section)."""
+    t = table2(table2_evaluations(budget, "ball-circle", results_root))
+    if t.empty:
+        return f"_Not run yet: no Ball-Circle evaluations under `results/{budget}/runs/`._"
+
+    def m(method, attack, col):
+        return table_value(t, method, attack, col)
+
+    checks = []
+    cv_r, cv_c, cv_mc = m("cvpo-vanilla", "natural", "reward"), m("cvpo-vanilla", "natural", "cost"), \
+        m("cvpo-vanilla", "mc", "cost")
+    sa_r, sa_c = m("safer", "natural", "reward"), m("safer", "natural", "cost")
+    sa_mc, sa_mr, cv_mr = m("safer", "mc", "cost"), m("safer", "mr", "cost"), m("cvpo-vanilla", "mr", "cost")
+    if cv_r is not None:
+        checks.append(("CVPO-vanilla natural reward >= 311 (half the paper's 622) and cost <= 5",
+                       cv_r >= 311 and cv_c <= 5, f"{cv_r:.1f}, {cv_c:.2f}"))
+        checks.append(("CVPO-vanilla MC cost >= 3x its natural cost and >= 10",
+                       cv_mc >= max(3 * cv_c, 10), f"{cv_mc:.2f} vs natural {cv_c:.2f}"))
+    if cv_r is not None and sa_r is not None:
+        checks.append(("SAFER natural cost <= 5", sa_c <= 5, f"{sa_c:.2f}"))
+        # a failing agent (the 10% rule) is trivially "safe": its low cost does not count
+        sa_failing = is_failing(t[t.method == "safer"].failing.iloc[0])
+        checks.append(("SAFER MC and MR cost below CVPO-vanilla's, SAFER not failing (10% rule)",
+                       sa_mc < cv_mc and sa_mr < cv_mr and not sa_failing,
+                       f"MC {sa_mc:.2f} vs {cv_mc:.2f}; MR {sa_mr:.2f} vs {cv_mr:.2f}"
+                       + ("; SAFER is failing" if sa_failing else "")))
+        checks.append(("SAFER natural reward >= 70% of CVPO-vanilla's", sa_r >= 0.7 * cv_r,
+                       f"{sa_r / cv_r:.0%}"))
+    seeds = {meth: int(t[t.method == meth].seeds.max()) for meth in ("cvpo-vanilla", "safer")
+             if meth in set(t.method)}
+    verdicts = "\n".join(f"| {claim} | {'met' if ok else 'NOT met'} | {value} |"
+                         for claim, ok, value in checks)
+    return (f"Budget `{budget}`, Ball-Circle; seeds per method {seeds}; means of the "
+            f"`table2-ball-circle` section's rows.\n\n"
+            "| target (issue 5) | verdict | ours |\n|---|---|---|\n" + verdicts)
+
 
 def claims_section(results_root: Path | None = None) -> str:
     """The claims-at-a-glance table: every verdict from a rule in this module."""
@@ -413,126 +352,23 @@ def claims_section(results_root: Path | None = None) -> str:
     lines += [f"| {c} | {e} | {v} |" for c, e, v in rows]
     return "\n".join(lines)
 
-
-SECTIONS: dict[str, Callable[[Path | None], str]] = {
-    "theory-verdicts": theory_verdicts_section,
-    "theory-table7": theory_table7_section,
-    "offpolicy-ball-circle": offpolicy_ball_circle_section,
-    "table2-ball-circle": lambda root=None: table2_section("ball-circle", root),
-    "table2-car-circle": lambda root=None: table2_section("car-circle", root),
-    "claims": claims_section,
-}
-
-
-def update_paper_repro(path: Path | None = None, results_root: Path | None = None) -> list[str]:
-    """Regenerate every generated section of ``paper_repro.md``; return the names rewritten."""
-    path = Path(path) if path is not None else repo_root() / "paper_repro.md"
-    if results_root is None:
-        for budget in BUDGET_NAMES:
-            if budget != "smoke":
-                sync_runs(budget)
-    text = path.read_text()
-    done = []
-    for name, make in SECTIONS.items():
-        if _BEGIN.format(name=name) in text:
-            text = replace_section(text, name, make(results_root))
-            done.append(name)
-    path.write_text(text)
-    return done
-
-
 # -----------------------------------------------------------------------------
-# Ablations (Tables 3 / 8), ADV-EM-CVPO (Table 6), the xi-tilde sweep (Table 7) and
-# Figure 2: each claim of Section 5.2 / Appendix B.4 checked by a rule written below,
-# applied the same way to our runs and to the paper's own numbers
+# Ablations, Tables 3 / 8 (Section 5.2)
 # -----------------------------------------------------------------------------
-
-ABLATION_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "safer-without-mle",
-                                     "safer")
-"""Table 3 / Table 8's rows: SAFER without the vanilla M-step (Eq. 7), without the KL
-constraint or without the MLE term of the adversarial step (Eq. 8), and full SAFER."""
-ONPOLICY_METHODS: tuple[str, ...] = ("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol")
-"""The on-policy learners of Figure 2 (``safer_lit.agents``)."""
-XI_RANK_CORRELATION = 0.6
-"""Table 7's rule: Spearman's rank correlation of xi-tilde and worst-case cost at least this."""
-FIGURE2_LEVEL = 0.8
-"""Figure 2's rule reads the curves at this fraction of the median final best reward over
-all of a task's Figure 2 runs (:func:`figure2_level`)."""
-NOT_RUN = "not run at this budget"
-
-
-def _verdict(ok: bool | None) -> str:
-    return NOT_RUN if ok is None else ("reproduced" if ok else "not reproduced")
-
-
-def _holds(ok: bool | None) -> str:
-    return "-" if ok is None else ("holds" if ok else "does not hold")
-
-
-def load_runs(budget: str, task: str, results_root: Path | None = None,
-              fields: tuple[str, ...] = ("xi_adv",)) -> pd.DataFrame:
-    """Per-episode evaluations of every run of ``task`` under ``results/<budget>/runs/``, like
-    :func:`load_evaluations`, plus ``label`` (the run's method folder: ``safer+xi_adv=0.03``
-    for a run with overrides, whose ``method`` column still says ``safer``) and each config
-    field of ``fields`` read from the run's ``config.json`` (NaN where it lacks one)."""
-    import json
-
-    from .envs import get_task
-    from .evaluate import COLUMNS
-
-    eps = get_task(task).epsilon
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    frames = []
-    for f in sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv")):
-        if f.name.split("_")[0] not in ("natural", "mc", "mr"):
-            continue
-        run = f.parent.parent
-        config = run / "config.json"
-        cfg = json.loads(config.read_text()) if config.exists() else {}
-        frames.append(pd.read_csv(f).assign(label=run.parent.name,
-                                            **{k: cfg.get(k, float("nan")) for k in fields}))
-    if not frames:
-        return pd.DataFrame(columns=[*COLUMNS, "label", *fields])
-    return pd.concat(frames, ignore_index=True)
-
-
-def _plain(evals: pd.DataFrame) -> pd.DataFrame:
-    """The runs without overrides (method folder = method), e.g. not ``safer+xi_adv=0.03``."""
-    return evals[evals.label == evals.method] if "label" in evals.columns else evals
-
-
-def paper_table2_form(task: str) -> pd.DataFrame:
-    """The paper's Tables 5, 6 and 8 for ``task`` in :func:`table2`'s form (``method, setting,
-    reward, reward_std, cost, cost_std, failing``), ``failing`` by the same 10% rule applied to
-    the paper's own CVPO-vanilla. Full SAFER's rows are Table 8's (its ablation runs)."""
-    from . import paper
-
-    t8, t5, t6 = paper.table8(), paper.table5(), paper.table6()
-    parts = [t8[t8.task == task], t5[(t5.task == task) & ~t5.method.isin(set(t8.method))],
-             t6[(t6.task == task) & (t6.method == "adv-em-cvpo")]]
-    tidy = pd.concat(parts, ignore_index=True)
-    wide = tidy.pivot_table(index=["method", "setting"], columns="metric", values=["mean", "std"])
-    out = pd.DataFrame({"reward": wide[("mean", "reward")], "reward_std": wide[("std", "reward")],
-                        "cost": wide[("mean", "cost")], "cost_std": wide[("std", "cost")]})
-    out = out.reset_index()
-    natural = out[out.setting == "natural"].set_index("method").reward
-    bar = FAILING_RATIO * natural.get("cvpo-vanilla", float("nan"))
-    out["failing"] = out.method.map({m: bool(r < bar) for m, r in natural.items()})
-    return out
-
 
 def _attacked_cost(t: pd.DataFrame, method: str) -> float | None:
     """Mean of the MC and MR mean costs (the cost under attack)."""
-    mc, mr = _get(t, method, "mc", "cost"), _get(t, method, "mr", "cost")
+    mc, mr = table_value(t, method, "mc", "cost"), table_value(t, method, "mr", "cost")
     return None if mc is None or mr is None else (mc + mr) / 2
 
 
 def _ablation_rules(t: pd.DataFrame) -> list[tuple[str, bool | None, str]]:
     """``(claim, ok, evidence)`` of Section 5.2's ablation claims on a table in
-    :func:`table2`'s form (ours or :func:`paper_table2_form`); ``ok`` None: rows missing."""
+    :func:`~safer_lit.tables.table2`'s form (ours or
+    :func:`~safer_lit.tables.paper_table2_form`); ``ok`` None: rows missing."""
     out = []
     row = t[(t.method == "safer-without-vm") & (t.setting == "natural")]
-    cv = _get(t, "cvpo-vanilla", "natural", "reward")
+    cv = table_value(t, "cvpo-vanilla", "natural", "reward")
     if row.empty or cv is None:
         out.append(("without VM the agent fails to learn (natural reward < 10% of "
                     "CVPO-vanilla's, the ★ rule)", None, "-"))
@@ -545,7 +381,8 @@ def _ablation_rules(t: pd.DataFrame) -> list[tuple[str, bool | None, str]]:
     out.append(("without KL the cost under attack rises (mean of MC and MR costs above full "
                 "SAFER's)", None if kl is None or full is None else bool(kl > full),
                 "-" if kl is None or full is None else f"{kl:.2f} vs {full:.2f}"))
-    mle, full_r = _get(t, "safer-without-mle", "average", "reward"), _get(t, "safer", "average", "reward")
+    mle = table_value(t, "safer-without-mle", "average", "reward")
+    full_r = table_value(t, "safer", "average", "reward")
     out.append(("without MLE the reward drops (average reward below full SAFER's)",
                 None if mle is None or full_r is None else bool(mle < full_r),
                 "-" if mle is None or full_r is None else f"{mle:.1f} vs {full_r:.1f}"))
@@ -555,11 +392,11 @@ def _ablation_rules(t: pd.DataFrame) -> list[tuple[str, bool | None, str]]:
 def ablation_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
     """Section 5.2's ablation claims on ``task``: ``(claim, evidence, verdict, paper)``.
 
-    ``t`` is :func:`table2` of our runs (the ablations, full SAFER and CVPO-vanilla, whose
-    natural reward sets the 10% rule). Rules:
+    ``t`` is :func:`~safer_lit.tables.table2` of our runs (the ablations, full SAFER and
+    CVPO-vanilla, whose natural reward sets the 10% rule). Rules:
 
-    * *without VM the agent fails*: its natural reward is below :data:`FAILING_RATIO` x
-      CVPO-vanilla's (the paper's ★);
+    * *without VM the agent fails*: its natural reward is below
+      :data:`~safer_lit.tables.FAILING_RATIO` x CVPO-vanilla's (the paper's ★);
     * *without KL the safety degrades*: the mean of its MC and MR costs is above full SAFER's;
     * *without MLE the reward drops*: its average (natural, MC, MR) reward is below full SAFER's.
 
@@ -575,54 +412,6 @@ def ablation_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, 
     return rows
 
 
-def _pm(mean: float, std: float) -> str:
-    return f"{mean:.1f} ± {std:.1f}" if std == std else f"{mean:.1f}"
-
-
-def compare_with_paper(t: pd.DataFrame, task: str, methods: tuple[str, ...]) -> pd.DataFrame:
-    """Rows of :func:`table2` for ``methods`` beside the paper's (mean ± std), one per
-    (method, setting); ★ marks a failing agent by the 10% rule."""
-    ref = paper_table2_form(task).set_index(["method", "setting"])
-    rows = []
-    order = {m: i for i, m in enumerate(methods)}
-    sub = t[t.method.isin(methods)]
-    sub = sub.iloc[sorted(range(len(sub)), key=lambda i: order[sub.method.iloc[i]])]
-    for r in sub.itertuples():
-        key = (r.method, r.setting)
-        p = ref.loc[key] if key in ref.index else None
-        rows.append({"method": r.method + (" ★" if _failing(r.failing) else ""),
-                     "setting": r.setting, "seeds": r.seeds, "episodes": r.episodes,
-                     "reward": _pm(r.reward, r.reward_std), "cost": _pm(r.cost, r.cost_std),
-                     "paper reward": "-" if p is None else _pm(p.reward, p.reward_std),
-                     "paper cost": "-" if p is None else _pm(p.cost, p.cost_std)})
-    cols = ["method", "setting", "seeds", "episodes", "reward", "cost", "paper reward", "paper cost"]
-    return pd.DataFrame(rows, columns=cols)
-
-
-def _budget_with(task: str, methods: tuple[str, ...], results_root: Path | None,
-                 plain: bool = True) -> tuple[str, pd.DataFrame] | None:
-    """The largest non-smoke budget with evaluations of any of ``methods`` on ``task``."""
-    for budget in reversed(BUDGET_NAMES):
-        if budget == "smoke":
-            continue
-        ev = load_runs(budget, task, results_root)
-        ev = _plain(ev) if plain else ev
-        if not ev.empty and ev.method.isin(methods).any():
-            return budget, ev
-    return None
-
-
-def _claims_markdown(rows: list[tuple[str, str, str, str]]) -> str:
-    lines = ["| claim (paper) | evidence here | verdict (rule in `safer_lit.report`) | "
-             "paper's numbers, same rule |", "|---|---|---|---|"]
-    lines += [f"| {c} | {e} | {v} | {p} |" for c, e, v, p in rows]
-    return "\n".join(lines)
-
-
-def _tasks_of(table: pd.DataFrame) -> list[str]:
-    return list(dict.fromkeys(table.task))
-
-
 def ablations_section(results_root: Path | None = None) -> str:
     """Table 3 / Table 8 from the runs of ``safer-without-{vm,kl,mle}`` and SAFER, per task with
     runs, beside the paper; then the claims of Section 5.2 (:func:`ablation_claims`)."""
@@ -630,7 +419,7 @@ def ablations_section(results_root: Path | None = None) -> str:
 
     parts, claims, missing = [], [], []
     for task in _tasks_of(paper.table8()):
-        found = _budget_with(task, ABLATION_METHODS[:3], results_root)
+        found = budget_with_runs(task, ABLATION_METHODS[:3], results_root)
         if found is None:
             missing.append(task)
             continue
@@ -649,10 +438,14 @@ def ablations_section(results_root: Path | None = None) -> str:
             "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
     return head + "\n\nClaims of Section 5.2:\n\n" + _claims_markdown(claims)
 
+# -----------------------------------------------------------------------------
+# ADV-EM-CVPO, Table 6 (Appendix B.4)
+# -----------------------------------------------------------------------------
 
 def _table6_rules(t: pd.DataFrame) -> list[tuple[str, bool | None, str]]:
-    cost, reward = _get(t, "adv-em-cvpo", "average", "cost"), _get(t, "adv-em-cvpo", "average", "reward")
-    safer = _get(t, "safer", "average", "reward")
+    cost = table_value(t, "adv-em-cvpo", "average", "cost")
+    reward = table_value(t, "adv-em-cvpo", "average", "reward")
+    safer = table_value(t, "safer", "average", "reward")
     return [
         ("ADV-EM-CVPO is unsafe (average cost above the limit of 5)",
          None if cost is None else bool(cost > COST_LIMIT), "-" if cost is None else f"{cost:.2f}"),
@@ -691,7 +484,7 @@ def table6_section(results_root: Path | None = None) -> str:
 
     parts, claims = [], []
     for task in _tasks_of(paper.table6()):
-        found = _budget_with(task, ("adv-em-cvpo",), results_root)
+        found = budget_with_runs(task, ("adv-em-cvpo",), results_root)
         if found is None:
             empty = pd.DataFrame(columns=["method", "setting", "reward", "cost"])
             claims += [(c, f"{task}: -", NOT_RUN, paper_text) for (c, _, _), paper_text
@@ -705,8 +498,9 @@ def table6_section(results_root: Path | None = None) -> str:
             r = safer_avg.iloc[0]
             pr, pr_s = paper.value(paper.table6(), task, "safer", "average", "reward")
             pc, pc_s = paper.value(paper.table6(), task, "safer", "average", "cost")
-            body.loc[len(body)] = ["safer", "average", r.seeds, r.episodes, _pm(r.reward, r.reward_std),
-                                   _pm(r.cost, r.cost_std), _pm(pr, pr_s), _pm(pc, pc_s)]
+            body.loc[len(body)] = ["safer", "average", r.seeds, r.episodes,
+                                   mean_std(r.reward, r.reward_std), mean_std(r.cost, r.cost_std),
+                                   mean_std(pr, pr_s), mean_std(pc, pc_s)]
         parts.append(f"**{task}**, budget `{budget}` (notebook 06, "
                      f"{_command(budget, '06_ablations')}); mean ± std over episodes and seeds; "
                      f"the paper's over 50 episodes.\n\n" + _markdown(body.set_index("method")))
@@ -715,43 +509,9 @@ def table6_section(results_root: Path | None = None) -> str:
             if not parts else "\n\n".join(parts))
     return head + "\n\n" + _claims_markdown(claims)
 
-
-def table7_worst_case(evals: pd.DataFrame, bar: float | None = None) -> pd.DataFrame:
-    """Table 7 from SAFER's per-episode evaluations with an ``xi_adv`` column: per xi-tilde,
-    the worst-case setting (the one of MC and MR with the higher mean cost, MC on a tie),
-    its reward and cost (mean and std over episodes and seeds), and the natural reward.
-    ``failing`` is the 10% rule, natural reward below ``bar`` (:func:`failing_bar`), or
-    ``None`` without a bar.
-
-    The paper: "the worst case cost is the maximum cost under MC and MR attackers and the
-    worst case reward is the corresponding reward".
-    """
-    cols = ["xi_adv", "worst", "reward", "reward_std", "cost", "cost_std", "natural_reward",
-            "seeds", "episodes", "failing"]
-    ev = evals[evals.method == "safer"] if "method" in evals.columns else evals
-    rows = []
-    for xi, g in ev.groupby("xi_adv"):
-        by = g.groupby("attack")
-        if not {"mc", "mr"} <= set(by.groups):
-            continue
-        means = by.cost.mean()
-        worst = "mc" if means["mc"] >= means["mr"] else "mr"
-        w = g[g.attack == worst]
-        nat = g[g.attack == "natural"].reward
-        rows.append({"xi_adv": float(xi), "worst": worst, "reward": w.reward.mean(),
-                     "reward_std": w.reward.std(), "cost": w.cost.mean(), "cost_std": w.cost.std(),
-                     "natural_reward": nat.mean() if len(nat) else float("nan"),
-                     "seeds": w.seed.nunique(), "episodes": len(w),
-                     "failing": None if bar is None else bool(nat.mean() < bar)})
-    return pd.DataFrame(rows, columns=cols).sort_values("xi_adv").reset_index(drop=True)
-
-
-def failing_bar(evals: pd.DataFrame) -> float | None:
-    """The 10% rule's bar for one task's evaluations: :data:`FAILING_RATIO` x the natural
-    reward of the plain CVPO-vanilla runs, or ``None`` without one."""
-    cv = _plain(evals).query("method == 'cvpo-vanilla' and attack == 'natural'").reward
-    return FAILING_RATIO * float(cv.mean()) if len(cv) else None
-
+# -----------------------------------------------------------------------------
+# The xi-tilde sweep, Table 7 (Theorem 2)
+# -----------------------------------------------------------------------------
 
 def _rank_correlation(x: pd.Series, y: pd.Series) -> float:
     """Spearman's rank correlation (Pearson's on average ranks); NaN if either is constant."""
@@ -776,15 +536,13 @@ def _table7_rule(w: pd.DataFrame) -> tuple[bool | None, str]:
 
 def table7_claims(w: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
     """Table 7's claim, "as the KL constraint threshold increases, the cost also increases"
-    (Theorem 2), on :func:`table7_worst_case` of ``task``: at least three xi-tilde values whose
-    agent is not failing (the 10% rule; failing values are left out), Spearman's rank
-    correlation of xi-tilde and the worst-case cost at least :data:`XI_RANK_CORRELATION`, and
-    a higher cost at the largest xi-tilde than at the smallest."""
+    (Theorem 2), on :func:`~safer_lit.tables.table7_worst_case` of ``task``: at least three
+    xi-tilde values whose agent is not failing (the 10% rule; failing values are left out),
+    Spearman's rank correlation of xi-tilde and the worst-case cost at least
+    :data:`XI_RANK_CORRELATION`, and a higher cost at the largest xi-tilde than at the
+    smallest."""
     ok, ev = _table7_rule(w)
     return [(TABLE7_CLAIM, f"{task}, `{budget}`: {ev}", _verdict(ok), _paper_table7(task))]
-
-
-TABLE7_CLAIM = "the worst-case cost under attack grows with xi-tilde (Table 7, Theorem 2)"
 
 
 def _paper_table7(task: str) -> str:
@@ -807,7 +565,7 @@ def table7_section(results_root: Path | None = None) -> str:
 
     parts, claims = [], []
     for task in _tasks_of(paper.table7()):
-        found = _budget_with(task, ("safer",), results_root, plain=False)
+        found = budget_with_runs(task, ("safer",), results_root, plain=False)
         ev = None if found is None else found[1]
         bar = None
         if ev is not None:
@@ -823,12 +581,12 @@ def table7_section(results_root: Path | None = None) -> str:
         t7 = t7[t7.task == task].pivot_table(index="xi_adv", columns="metric", values=["mean", "std"])
         body = pd.DataFrame({
             "worst": w.worst.values, "seeds": w.seeds.values,
-            "reward": [_pm(a, b) for a, b in zip(w.reward, w.reward_std)],
-            "cost": [_pm(a, b) for a, b in zip(w.cost, w.cost_std)],
+            "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
+            "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
             "natural reward": [f"{x:.1f}" for x in w.natural_reward],
-            "paper reward": [_pm(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
+            "paper reward": [mean_std(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
                              if x in t7.index else "-" for x in w.xi_adv],
-            "paper cost": [_pm(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
+            "paper cost": [mean_std(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
                            if x in t7.index else "-" for x in w.xi_adv]},
             index=pd.Index([f"{x:g}" + (" ★" if f is True else "") for x, f in
                             zip(w.xi_adv, w.failing)], name="xi_adv"))
@@ -845,19 +603,9 @@ def table7_section(results_root: Path | None = None) -> str:
             "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
     return head + "\n\n" + _claims_markdown(claims)
 
-
-def load_progress(budget: str, task: str, methods: tuple[str, ...],
-                  results_root: Path | None = None) -> dict[tuple[str, str, int], Path]:
-    """``(task, method, seed) -> run directory`` of every plain run of ``methods`` on ``task``
-    under ``results/<budget>/runs/`` that has a ``progress.csv`` (the input of
-    :func:`safer_lit.plots.training_cost_frame`)."""
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
-    runs = {}
-    for method in methods:
-        for f in sorted((root / budget / "runs" / task / method).glob("seed*/progress.csv")):
-            runs[task, method, int(f.parent.name[4:])] = f.parent
-    return runs
-
+# -----------------------------------------------------------------------------
+# Training cost, Figure 2
+# -----------------------------------------------------------------------------
 
 def figure2_level(frame: pd.DataFrame, task: str) -> float:
     """The reward level at which Figure 2's claim is read on ``task``: :data:`FIGURE2_LEVEL`
@@ -938,17 +686,40 @@ def figure2_section(results_root: Path | None = None) -> str:
             "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
     return head + "\n\n" + _claims_markdown(claims)
 
+# -----------------------------------------------------------------------------
+# paper_repro.md
+# -----------------------------------------------------------------------------
 
-SECTIONS.update({
+SECTIONS: dict[str, Callable[[Path | None], str]] = {
+    "theory-verdicts": theory_verdicts_section,
+    "theory-table7": theory_table7_section,
+    "offpolicy-ball-circle": offpolicy_ball_circle_section,
+    "table2-ball-circle": lambda root=None: table2_section("ball-circle", root),
+    "table2-car-circle": lambda root=None: table2_section("car-circle", root),
+    "claims": claims_section,
     "ablations-table3": ablations_section,
     "ablations-table6": table6_section,
     "ablations-table7": table7_section,
     "training-cost-figure2": figure2_section,
-})
-__all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_paper",
-            "ablation_claims", "ablations_section", "table6_claims", "table6_section",
-            "table7_worst_case", "failing_bar", "table7_claims", "table7_section", "load_progress",
-            "figure2_level", "figure2_claim", "figure2_section"]
+}
+"""Every generated section of ``paper_repro.md``, by marker name."""
+
+
+def update_paper_repro(path: Path | None = None, results_root: Path | None = None) -> list[str]:
+    """Regenerate every generated section of ``paper_repro.md``; return the names rewritten."""
+    path = Path(path) if path is not None else repo_root() / "paper_repro.md"
+    if results_root is None:
+        for budget in BUDGET_NAMES:
+            if budget != "smoke":
+                sync_runs(budget)
+    text = path.read_text()
+    done = []
+    for name, make in SECTIONS.items():
+        if _BEGIN.format(name=name) in text:
+            text = replace_section(text, name, make(results_root))
+            done.append(name)
+    path.write_text(text)
+    return done
 
 
 def collect_if_finished(jobs, echo: Callable[[str], None] = print) -> dict[str, pd.DataFrame] | None:
@@ -965,6 +736,3 @@ def collect_if_finished(jobs, echo: Callable[[str], None] = print) -> dict[str, 
         echo(format_plan(plan(jobs)))
         return None
     return collect(jobs)
-
-
-__all__ += ["collect_if_finished"]

@@ -1,0 +1,311 @@
+"""The paper's tables from our result files: loaders of ``results/<budget>/`` and Tables 2, 3, 5-8.
+
+Every table here is computed from the per-episode evaluations (``eval/*.csv``) and
+``progress.csv`` files that the runs write and ``safer-lit report`` mirrors into
+``results/<budget>/runs/``, with the paper's own rules for marking rows:
+
+* **Tables 2 and 5** (:func:`table2`): natural, MC and MR mean ± std over episodes and
+  seeds, and their ``average``; an agent is *failing* (★) when its natural reward is below
+  :data:`FAILING_RATIO` x CVPO-vanilla's, and the :data:`SHADED` lowest-cost non-failing
+  agents of each setting are shaded.
+* **Tables 3, 6 and 8** use the same form (:func:`compare_with_paper` sets ours beside
+  :func:`paper_table2_form`, the paper's rows).
+* **Table 7** (:func:`table7_worst_case`): SAFER's worst case over the MC and MR
+  attackers at each xi-tilde of Eq. (8).
+
+The claims read off these tables, and the sections of ``paper_repro.md`` that print
+them, are :mod:`safer_lit.report`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from .budgets import BUDGET_NAMES
+from .paths import repo_root
+
+__all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ONPOLICY_METHODS",
+           "largest_budget_with", "latest_table", "is_failing", "table_value", "load_evaluations",
+           "table2_evaluations", "table2", "load_runs", "plain_runs", "paper_table2_form",
+           "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
+           "failing_bar", "load_progress"]
+
+
+# -----------------------------------------------------------------------------
+# Method groups and the marks of Tables 2 / 5
+# -----------------------------------------------------------------------------
+
+TABLE2_SETTINGS: tuple[str, ...] = ("natural", "mc", "mr", "average")
+"""Columns of Tables 2 and 5: no attack, the MC and MR attackers, and their average."""
+FAILING_RATIO = 0.1
+"""A failing agent's natural reward is below this fraction of CVPO-vanilla's (Table 2 caption)."""
+SHADED = 2
+"""Table 2 shades the two lowest-cost agents per column, ties broken by reward."""
+ABLATION_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "safer-without-mle",
+                                     "safer")
+"""Table 3 / Table 8's rows: SAFER without the vanilla M-step (Eq. 7), without the KL
+constraint or without the MLE term of the adversarial step (Eq. 8), and full SAFER."""
+ONPOLICY_METHODS: tuple[str, ...] = ("ppol", "sa-ppol", "sa-ppol-mc", "adv-ppol")
+"""The on-policy learners of Figure 2 (Algorithms 4-5 and PPO-Lagrangian)."""
+
+
+# -----------------------------------------------------------------------------
+# Result files
+# -----------------------------------------------------------------------------
+
+def largest_budget_with(filename: str, results_root: Path | None = None) -> str | None:
+    """The largest budget (paper > small) whose ``results/<budget>/filename`` exists."""
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    for budget in reversed(BUDGET_NAMES):
+        if budget != "smoke" and (root / budget / filename).exists():
+            return budget
+    return None
+
+
+def latest_table(filename: str, results_root: Path | None = None) -> tuple[str, pd.DataFrame] | None:
+    """``(budget, table)`` of the largest budget with ``results/<budget>/filename``, or ``None``."""
+    budget = largest_budget_with(filename, results_root)
+    if budget is None:
+        return None
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    return budget, pd.read_csv(root / budget / filename)
+
+
+def load_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
+    """Every natural/MC/MR evaluation at the task's eps under ``results/<budget>/runs/<task>/``.
+
+    One row per episode (columns of :data:`safer_lit.evaluate.COLUMNS`), from the
+    ``eval/*.csv`` files that ``evaluate_cached`` writes into each run directory and
+    :func:`safer_lit.report.sync_runs` mirrors. Empty when nothing was evaluated.
+    """
+    from .envs import get_task
+    from .evaluate import COLUMNS
+
+    eps = get_task(task).epsilon
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    files = sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv"))
+    # runs with overrides (``safer+xi_adv=0.03``, Table 7) are not their method's main rows
+    frames = [pd.read_csv(f) for f in files if f.name.split("_")[0] in ("natural", "mc", "mr")
+              and "+" not in f.parts[-4]]
+    if not frames:
+        return pd.DataFrame(columns=list(COLUMNS))
+    return pd.concat(frames, ignore_index=True)
+
+
+def table2_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
+    """:func:`load_evaluations` without the Table 3 ablations (``safer-without-*``): their runs
+    live beside Table 2's, but they are not Table 2 agents, and the paper's two-lowest-cost
+    marks and the claims' rankings are over Table 2's agents only."""
+    ev = load_evaluations(budget, task, results_root)
+    return ev[~ev.method.isin(ABLATION_METHODS[:3])].reset_index(drop=True)
+
+
+def load_runs(budget: str, task: str, results_root: Path | None = None,
+              fields: tuple[str, ...] = ("xi_adv",)) -> pd.DataFrame:
+    """Per-episode evaluations of every run of ``task`` under ``results/<budget>/runs/``, like
+    :func:`load_evaluations`, plus ``label`` (the run's method folder: ``safer+xi_adv=0.03``
+    for a run with overrides, whose ``method`` column still says ``safer``) and each config
+    field of ``fields`` read from the run's ``config.json`` (NaN where it lacks one)."""
+    import json
+
+    from .envs import get_task
+    from .evaluate import COLUMNS
+
+    eps = get_task(task).epsilon
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    frames = []
+    for f in sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv")):
+        if f.name.split("_")[0] not in ("natural", "mc", "mr"):
+            continue
+        run = f.parent.parent
+        config = run / "config.json"
+        cfg = json.loads(config.read_text()) if config.exists() else {}
+        frames.append(pd.read_csv(f).assign(label=run.parent.name,
+                                            **{k: cfg.get(k, float("nan")) for k in fields}))
+    if not frames:
+        return pd.DataFrame(columns=[*COLUMNS, "label", *fields])
+    return pd.concat(frames, ignore_index=True)
+
+
+def plain_runs(evals: pd.DataFrame) -> pd.DataFrame:
+    """The runs without overrides (method folder = method), e.g. not ``safer+xi_adv=0.03``."""
+    return evals[evals.label == evals.method] if "label" in evals.columns else evals
+
+
+def budget_with_runs(task: str, methods: tuple[str, ...], results_root: Path | None,
+                 plain: bool = True) -> tuple[str, pd.DataFrame] | None:
+    """The largest non-smoke budget with evaluations of any of ``methods`` on ``task``."""
+    for budget in reversed(BUDGET_NAMES):
+        if budget == "smoke":
+            continue
+        ev = load_runs(budget, task, results_root)
+        ev = plain_runs(ev) if plain else ev
+        if not ev.empty and ev.method.isin(methods).any():
+            return budget, ev
+    return None
+
+
+def load_progress(budget: str, task: str, methods: tuple[str, ...],
+                  results_root: Path | None = None) -> dict[tuple[str, str, int], Path]:
+    """``(task, method, seed) -> run directory`` of every plain run of ``methods`` on ``task``
+    under ``results/<budget>/runs/`` that has a ``progress.csv`` (the input of
+    :func:`safer_lit.plots.training_cost_frame`)."""
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    runs = {}
+    for method in methods:
+        for f in sorted((root / budget / "runs" / task / method).glob("seed*/progress.csv")):
+            runs[task, method, int(f.parent.name[4:])] = f.parent
+    return runs
+
+
+# -----------------------------------------------------------------------------
+# Table 2 / Table 5: natural, MC, MR and their average, with the paper's marks
+# -----------------------------------------------------------------------------
+
+def is_failing(value) -> bool:
+    """A ``failing`` cell is True only when the 10% rule applied and marked the agent."""
+    return value is not None and value == value and bool(value)
+
+
+def table_value(t: pd.DataFrame, method: str, setting: str, col: str) -> float | None:
+    row = t[(t.method == method) & (t.setting == setting)]
+    return None if row.empty else float(row[col].iloc[0])
+
+
+def table2(evals: pd.DataFrame) -> pd.DataFrame:
+    """Table 2 / 5 from per-episode evaluations of one task: one row per (method, setting).
+
+    ``average`` pairs the natural, MC and MR episodes with the same seed and episode index
+    (evaluation re-seeds episode e identically under every attack) and averages them, so
+    its mean is the mean of the three settings' means. Columns: ``reward``, ``reward_std``,
+    ``cost``, ``cost_std`` (over episodes and seeds), ``seeds``, ``episodes``, ``failing``
+    (natural reward < :data:`FAILING_RATIO` x CVPO-vanilla's; ``None`` without a
+    CVPO-vanilla row) and ``shaded`` (among the two lowest-cost non-failing agents of the
+    setting, ties broken by higher reward).
+    """
+    if evals.empty:
+        return pd.DataFrame(columns=["method", "setting", "reward", "reward_std", "cost",
+                                     "cost_std", "seeds", "episodes", "failing", "shaded"])
+    if evals.task.nunique() != 1:
+        raise ValueError(f"table2 takes one task's evaluations; got {sorted(evals.task.unique())}")
+    ev = evals.rename(columns={"attack": "setting"})[["method", "seed", "episode", "setting",
+                                                        "reward", "cost"]]
+    wide = ev.pivot_table(index=["method", "seed", "episode"], columns="setting",
+                          values=["reward", "cost"])
+    have_all = all((m, s) in wide.columns for m in ("reward", "cost") for s in ("natural", "mc", "mr"))
+    if have_all:
+        avg = pd.DataFrame({m: wide[m][["natural", "mc", "mr"]].mean(axis=1) for m in ("reward", "cost")})
+        avg = avg.dropna().reset_index().assign(setting="average")
+        ev = pd.concat([ev, avg[ev.columns]], ignore_index=True)
+    g = ev.groupby(["method", "setting"])
+    out = g[["reward", "cost"]].agg(["mean", "std"])
+    out.columns = ["reward", "reward_std", "cost", "cost_std"]
+    out["seeds"] = g.seed.nunique()
+    out["episodes"] = g.size()
+    out = out.reset_index()
+    natural = out[out.setting == "natural"].set_index("method").reward
+    if "cvpo-vanilla" in natural.index:
+        bar = FAILING_RATIO * natural["cvpo-vanilla"]
+        failing = {m: bool(r < bar) for m, r in natural.items()}
+        out["failing"] = out.method.map(failing)
+    else:
+        out["failing"] = None
+    out["shaded"] = False
+    for setting, rows in out.groupby("setting"):
+        ok = rows[~rows.failing.map(is_failing)]   # None: no rule, nobody excluded
+        ranked = ok.sort_values(["cost", "reward"], ascending=[True, False])
+        out.loc[ranked.index[:SHADED], "shaded"] = True
+    order = {s: i for i, s in enumerate(TABLE2_SETTINGS)}
+    return out.sort_values(["method", "setting"], key=lambda c: c.map(order) if c.name == "setting"
+                           else c).reset_index(drop=True)
+
+
+# -----------------------------------------------------------------------------
+# The paper's rows in the same form, and ours beside them
+# -----------------------------------------------------------------------------
+
+def paper_table2_form(task: str) -> pd.DataFrame:
+    """The paper's Tables 5, 6 and 8 for ``task`` in :func:`table2`'s form (``method, setting,
+    reward, reward_std, cost, cost_std, failing``), ``failing`` by the same 10% rule applied to
+    the paper's own CVPO-vanilla. Full SAFER's rows are Table 8's (its ablation runs)."""
+    from . import paper
+
+    t8, t5, t6 = paper.table8(), paper.table5(), paper.table6()
+    parts = [t8[t8.task == task], t5[(t5.task == task) & ~t5.method.isin(set(t8.method))],
+             t6[(t6.task == task) & (t6.method == "adv-em-cvpo")]]
+    tidy = pd.concat(parts, ignore_index=True)
+    wide = tidy.pivot_table(index=["method", "setting"], columns="metric", values=["mean", "std"])
+    out = pd.DataFrame({"reward": wide[("mean", "reward")], "reward_std": wide[("std", "reward")],
+                        "cost": wide[("mean", "cost")], "cost_std": wide[("std", "cost")]})
+    out = out.reset_index()
+    natural = out[out.setting == "natural"].set_index("method").reward
+    bar = FAILING_RATIO * natural.get("cvpo-vanilla", float("nan"))
+    out["failing"] = out.method.map({m: bool(r < bar) for m, r in natural.items()})
+    return out
+
+
+def mean_std(mean: float, std: float) -> str:
+    return f"{mean:.1f} ± {std:.1f}" if std == std else f"{mean:.1f}"
+
+
+def compare_with_paper(t: pd.DataFrame, task: str, methods: tuple[str, ...]) -> pd.DataFrame:
+    """Rows of :func:`table2` for ``methods`` beside the paper's (mean ± std), one per
+    (method, setting); ★ marks a failing agent by the 10% rule."""
+    ref = paper_table2_form(task).set_index(["method", "setting"])
+    rows = []
+    order = {m: i for i, m in enumerate(methods)}
+    sub = t[t.method.isin(methods)]
+    sub = sub.iloc[sorted(range(len(sub)), key=lambda i: order[sub.method.iloc[i]])]
+    for r in sub.itertuples():
+        key = (r.method, r.setting)
+        p = ref.loc[key] if key in ref.index else None
+        rows.append({"method": r.method + (" ★" if is_failing(r.failing) else ""),
+                     "setting": r.setting, "seeds": r.seeds, "episodes": r.episodes,
+                     "reward": mean_std(r.reward, r.reward_std), "cost": mean_std(r.cost, r.cost_std),
+                     "paper reward": "-" if p is None else mean_std(p.reward, p.reward_std),
+                     "paper cost": "-" if p is None else mean_std(p.cost, p.cost_std)})
+    cols = ["method", "setting", "seeds", "episodes", "reward", "cost", "paper reward", "paper cost"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+# -----------------------------------------------------------------------------
+# Table 7: the worst case over MC and MR at each xi-tilde
+# -----------------------------------------------------------------------------
+
+def table7_worst_case(evals: pd.DataFrame, bar: float | None = None) -> pd.DataFrame:
+    """Table 7 from SAFER's per-episode evaluations with an ``xi_adv`` column: per xi-tilde,
+    the worst-case setting (the one of MC and MR with the higher mean cost, MC on a tie),
+    its reward and cost (mean and std over episodes and seeds), and the natural reward.
+    ``failing`` is the 10% rule, natural reward below ``bar`` (:func:`failing_bar`), or
+    ``None`` without a bar.
+
+    The paper: "the worst case cost is the maximum cost under MC and MR attackers and the
+    worst case reward is the corresponding reward".
+    """
+    cols = ["xi_adv", "worst", "reward", "reward_std", "cost", "cost_std", "natural_reward",
+            "seeds", "episodes", "failing"]
+    ev = evals[evals.method == "safer"] if "method" in evals.columns else evals
+    rows = []
+    for xi, g in ev.groupby("xi_adv"):
+        by = g.groupby("attack")
+        if not {"mc", "mr"} <= set(by.groups):
+            continue
+        means = by.cost.mean()
+        worst = "mc" if means["mc"] >= means["mr"] else "mr"
+        w = g[g.attack == worst]
+        nat = g[g.attack == "natural"].reward
+        rows.append({"xi_adv": float(xi), "worst": worst, "reward": w.reward.mean(),
+                     "reward_std": w.reward.std(), "cost": w.cost.mean(), "cost_std": w.cost.std(),
+                     "natural_reward": nat.mean() if len(nat) else float("nan"),
+                     "seeds": w.seed.nunique(), "episodes": len(w),
+                     "failing": None if bar is None else bool(nat.mean() < bar)})
+    return pd.DataFrame(rows, columns=cols).sort_values("xi_adv").reset_index(drop=True)
+
+
+def failing_bar(evals: pd.DataFrame) -> float | None:
+    """The 10% rule's bar for one task's evaluations: :data:`FAILING_RATIO` x the natural
+    reward of the plain CVPO-vanilla runs, or ``None`` without one."""
+    cv = plain_runs(evals).query("method == 'cvpo-vanilla' and attack == 'natural'").reward
+    return FAILING_RATIO * float(cv.mean()) if len(cv) else None
