@@ -47,7 +47,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from safer_lit import plots, tabular
+from safer_lit import plots, tabular, tabular_em, theory_checks
 from safer_lit import theory as th
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
@@ -104,7 +104,7 @@ pd.DataFrame([
 # %% [markdown]
 # ## 2. One instance, every quantity
 #
-# `th.random_instance(seed)` draws a CMDP (2–8 states, 2–4 actions, $\gamma \in [0.5, 0.97]$),
+# `theory_checks.random_instance(seed)` draws a CMDP (2–8 states, 2–4 actions, $\gamma \in [0.5, 0.97]$),
 # a full-support $\pi_i$, thresholds $\delta, \xi, \tilde\xi$ log-uniform on $[10^{-3}, 1]$ and an
 # attack size $\epsilon$. It then runs one exact EM step from $\pi_i$: the E-step of Eqs. (4)–(6)
 # (one $(\eta, \lambda)$ pair, solved through its dual to machine precision), the vanilla M-step
@@ -113,7 +113,7 @@ pd.DataFrame([
 # with cvxpy in `tests/test_theory.py`.
 
 # %%
-inst = th.random_instance(SEED)
+inst = theory_checks.random_instance(SEED)
 m = inst.cmdp
 print(f"S = {m.n_states}, A = {m.n_actions}, gamma = {m.gamma:.3f}, unsafe states {np.flatnonzero(m.unsafe)}, "
       f"max p_s = {tabular.p_s(m).max():.3f}, C_m = {m.c.max():.3f}")
@@ -123,7 +123,7 @@ print(f"E-step: eta* = {inst.estep.eta:.4f}, lambda* = {inst.estep.lam:.4f}, KL 
 print(f"vanilla M-step: beta = {inst.vanilla.beta:.4f}, KL = {inst.vanilla.kl:.4f} (<= xi)")
 print(f"robust M-step: beta = {inst.robust.beta:.4f}, beta-tilde = {inst.robust.beta_adv:.4f}, "
       f"KL = {inst.robust.kl:.4f} (<= xi), adversarial KL = {inst.robust.kl_adv:.4f} (<= xi-tilde)")
-one = th.check_instance(inst)
+one = theory_checks.check_instance(inst)
 pd.DataFrame([{"statement": k, "lhs (worst element)": b.worst()[0], "rhs": b.worst()[1],
                "slack": b.min_slack, "holds": b.holds(), "premises met": b.premises_met}
               for k, b in one.items()]).set_index("statement")
@@ -150,11 +150,11 @@ pd.Series({k: v for k, v in t1.parts.items() if k != "nu"}, name="Theorem 1 part
 seeds = range(SEED * 10 ** 6, SEED * 10 ** 6 + budget.theory_instances)
 instances, results = [], []
 for seed in tqdm(seeds, desc="instances"):
-    instances.append(th.random_instance(seed))
-    results.append(th.check_instance(instances[-1]))
-records = th.bound_records(results, instances)
+    instances.append(theory_checks.random_instance(seed))
+    results.append(theory_checks.check_instance(instances[-1]))
+records = theory_checks.bound_records(results, instances)
 records.to_csv(out_dir / "03_theory_bounds_records.csv", index=False)
-verdict = th.verdict_table(records)
+verdict = theory_checks.verdict_table(records)
 verdict.to_csv(out_dir / "03_theory_bounds_verdicts.csv")
 print(f"{len(instances)} instances: S in [{records.n_states.min()}, {records.n_states.max()}], "
       f"A in [{records.n_actions.min()}, {records.n_actions.max()}]; records in {out_dir}")
@@ -334,7 +334,7 @@ print(f"the proof's KL step fails for the worst-case adversary on {tr_fail:.1%} 
 # ## 5. Vanilla against robust M-step: a tabular Table 7
 #
 # Table 7 shows SAFER's worst-case cost rising with $\tilde\xi$. The tabular analogue:
-# `th.ablation_world(seed)` is a 12-state CMDP with tempting unsafe states (a reward bonus) and
+# `theory_checks.ablation_world(seed)` is a 12-state CMDP with tempting unsafe states (a reward bonus) and
 # a smooth starting policy $\pi_i$ (softmax of a linear function of the state embedding, a
 # stand-in for a neural policy), with $\kappa = V_c^{\pi_i}(\mu_0)$ and Table 4-like thresholds.
 #
@@ -346,10 +346,10 @@ print(f"the proof's KL step fails for the worst-case adversary on {tr_fail:.1%} 
 # (worst-case $\nu$) for the robust rows; `bound_corrected` is ours.
 
 # %%
-w = th.ABLATION_WORLD
-cmdp7, pi7, kappa7, eps7 = th.ablation_world(budget.seeds[0])
-comp = th.compare_msteps(cmdp7, pi7, kappa7, delta=w["delta"], xi=w["xi"], xi_adv_grid=th.XI_ADV_GRID,
-                         epsilon=eps7)
+w = theory_checks.ABLATION_WORLD
+cmdp7, pi7, kappa7, eps7 = theory_checks.ablation_world(budget.seeds[0])
+comp = theory_checks.compare_msteps(cmdp7, pi7, kappa7, delta=w["delta"], xi=w["xi"],
+                                    xi_adv_grid=theory_checks.XI_ADV_GRID, epsilon=eps7)
 print(f"kappa = {kappa7:.4f}, epsilon = {eps7:.4f}, least feasible xi-tilde (no vanilla constraint) "
       f"= {comp.kl_floor:.4g}; pi_i under MC: {tabular.optimal_adversary(cmdp7, pi7, eps7).v_c:.4f}")
 comp.table[["method", "xi_adv", "feasible", "v_r", "v_c", "v_c_train_adv", "v_c_mc", "kl", "kl_adv",
@@ -369,17 +369,17 @@ assert (comp.table.bound_corrected <= comp.table.bound_paper).all()
 #
 # ### 5.2 Many EM iterations
 #
-# `th.em_run` iterates E-step and M-step from $\pi_i$ (tabular CVPO with the vanilla M-step,
+# `theory_checks.em_run` iterates E-step and M-step from $\pi_i$ (tabular CVPO with the vanilla M-step,
 # tabular SAFER with the robust one), on each world of `budget.seeds`.
 
 # %%
 runs = []
-settings = [("vanilla", None)] + [("robust", x) for x in th.XI_ADV_GRID]
+settings = [("vanilla", None)] + [("robust", x) for x in theory_checks.XI_ADV_GRID]
 for seed in tqdm(budget.seeds, desc="worlds"):
-    cm, p0, kap, eps = th.ablation_world(seed)
+    cm, p0, kap, eps = theory_checks.ablation_world(seed)
     pi_mc0 = tabular.optimal_adversary(cm, p0, eps).v_c
     for method, x in settings:
-        run = th.em_run(cm, p0, kap, delta=w["delta"], xi=w["xi"], epsilon=eps,
+        run = theory_checks.em_run(cm, p0, kap, delta=w["delta"], xi=w["xi"], epsilon=eps,
                         iterations=w["iterations"], xi_adv=x)
         runs.append(run.assign(world=seed, method=method, xi_adv=np.nan if x is None else x, kappa=kap,
                                v_c_mc_start=pi_mc0))
@@ -409,7 +409,7 @@ axes[0].set_title(f"after {w['iterations']} EM iterations")
 axes[0].legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
 one_world = runs[runs.world == budget.seeds[0]]
 for (method, x), g in one_world.groupby(["method", "xi_adv"], dropna=False):
-    if method == "vanilla" or x in (th.XI_ADV_GRID[0], th.XI_ADV_GRID[-1]):
+    if method == "vanilla" or x in (theory_checks.XI_ADV_GRID[0], theory_checks.XI_ADV_GRID[-1]):
         lab = "CVPO" if method == "vanilla" else rf"SAFER, $\tilde\xi$={x:g}"
         line, = axes[1].plot(g.iteration, g.v_c_mc, marker=".", label=lab + " (exact)")
         axes[1].plot(g.iteration, g.bound_paper, ls=":", color=line.get_color(), label=lab + " (paper bound)")
@@ -434,7 +434,7 @@ gap
 # its worst-case cost *and* its reward rise with $\tilde\xi$: the robustness/reward trade-off
 # of Table 7 and Appendix B.4. Two caveats. Small $\tilde\xi$ are often infeasible against the
 # MC adversary of the current policy (no $\pi$ meets both trust regions); they are then raised to
-# `th.FLOOR_MARGIN` times the exact feasibility floor (`th.robust_kl_floor`), which is why
+# `theory_checks.FLOOR_MARGIN` times the exact feasibility floor (`tabular_em.robust_kl_floor`), which is why
 # `xi_adv_used` exceeds the requested value at the small end and the curves flatten there.
 # And the bounds are far above the exact costs throughout — orders of magnitude for Eq. (9) —
 # so they explain the direction of the effect, not its size.

@@ -1,4 +1,5 @@
-"""safer_lit.ppo: GAE, Eqs. (69)-(70), PID Lagrangian, target KL, SA-PPOL regulariser, buffer, update."""
+"""safer_lit.ppo and safer_lit.rollout: GAE, Eqs. (69)-(70), PID Lagrangian, target KL, SA-PPOL
+regulariser, rollout buffer, update; and the on-policy actor and critics of safer_lit.networks."""
 
 import copy
 import io
@@ -11,11 +12,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from safer_lit import presets
-from safer_lit.networks import GaussianActor, kl_full
-from safer_lit.ppo import (DiagonalGaussianActor, PIDLagrangian, PPOConfig, RolloutBuffer,
-                           ValueCritic, act_and_values, approx_kl, cost_surrogate, gae,
-                           kl_early_stop, make_optimizers, minibatch_indices, normalize_advantages,
-                           ppo_surrogate, ppo_update, ppol_loss, robustness_regulariser)
+from safer_lit.networks import DiagonalGaussianActor, GaussianActor, ValueCritic, kl_full
+from safer_lit.ppo import (PIDLagrangian, PPOConfig, approx_kl, cost_surrogate, kl_early_stop,
+                           make_optimizers, ppo_surrogate, ppo_update, ppol_loss,
+                           robustness_regulariser)
+from safer_lit.rollout import (RolloutBuffer, act_and_values, gae, minibatch_indices,
+                               normalize_advantages)
 
 torch.set_num_threads(1)
 

@@ -9,7 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safer_lit import tabular as tb
+from safer_lit import tabular_em as em
 from safer_lit import theory as th
+from safer_lit import theory_checks as tc
 
 SEEDS = range(30)
 """Seeded random instances on which the bounds the notebook reports as holding must hold."""
@@ -20,12 +22,12 @@ VIOLATED = ("Lemma 2 (Eq. 12), for every a", "Lemma 2, Eq. (17) per-action step"
 
 @pytest.fixture(scope="module")
 def instances():
-    return [th.random_instance(s) for s in SEEDS]
+    return [tc.random_instance(s) for s in SEEDS]
 
 
 @pytest.fixture(scope="module")
 def checks(instances):
-    return [th.check_instance(i) for i in instances]
+    return [tc.check_instance(i) for i in instances]
 
 
 def random_policy(cmdp, rng, conc=1.0):
@@ -102,9 +104,9 @@ def test_holding_statements_hold(checks):
 def test_theorems_use_at_most_half_their_excess(checks):
     """Our performance-difference argument: Eqs. (9)-(10) never use more than half of their excess over kappa."""
     for res in checks:
-        for name in th.STATEMENTS:
+        for name in tc.STATEMENTS:
             if name.startswith(("Theorem 1", "Theorem 2")):
-                ratio = th.excess_ratio(res[name])
+                ratio = tc.excess_ratio(res[name])
                 assert np.isnan(ratio) or ratio <= 0.5 + 1e-9, (name, ratio)
 
 
@@ -176,9 +178,9 @@ def test_eq17_itself_holds_on_its_counterexample_world():
                                         ("Lemma 2, Eq. (17) per-action step", 954)])
 def test_random_counterexamples_reproduce(name, seed):
     """The smallest random counterexamples of the verdict table (paper budget, SEED = 0)."""
-    inst = th.random_instance(seed)
+    inst = tc.random_instance(seed)
     assert inst.cmdp.n_states == 2
-    assert not th.check_instance(inst)[name].holds()
+    assert not tc.check_instance(inst)[name].holds()
 
 
 def test_theorem3_counterexample_trivial_ball():
@@ -277,16 +279,16 @@ def _cvx_mstep(pi_i, q, rho, xi, nu=None, xi_adv=None):
 
 @pytest.mark.parametrize("seed", [1, 3])
 def test_estep_matches_cvxpy_and_kkt(seed):
-    inst = th.random_instance(seed)
+    inst = tc.random_instance(seed)
     ev = tb.evaluate(inst.cmdp, inst.pi_i)
-    kappa = th.estep_threshold(inst.cmdp, inst.pi_i, inst.kappa)
+    kappa = em.estep_threshold(inst.cmdp, inst.pi_i, inst.kappa)
     e = inst.estep
     value, q = _cvx_estep(inst.pi_i, ev.q_r, ev.q_c, inst.rho, kappa, inst.delta)
     assert e.reward >= value - 1e-6 and e.reward == pytest.approx(value, abs=1e-6)
     np.testing.assert_allclose(e.q, q, atol=1e-4)
     assert e.dual == pytest.approx(e.reward, abs=1e-9)           # zero duality gap
     assert e.kl <= inst.delta * (1 + 1e-9) and e.cost <= kappa + 1e-9
-    if e.eta > th.ETA_MIN:
+    if e.eta > em.ETA_MIN:
         assert e.kl == pytest.approx(inst.delta, rel=1e-9)       # complementary slackness
     if e.lam > 0:
         assert e.cost == pytest.approx(kappa, abs=1e-9)
@@ -295,16 +297,16 @@ def test_estep_matches_cvxpy_and_kkt(seed):
 
 
 def test_estep_infeasible_raises():
-    inst = th.random_instance(1)
+    inst = tc.random_instance(1)
     ev = tb.evaluate(inst.cmdp, inst.pi_i)
-    least = th.estep(inst.pi_i, -ev.q_c, ev.q_c, inst.rho, np.inf, inst.delta).cost
+    least = em.estep(inst.pi_i, -ev.q_c, ev.q_c, inst.rho, np.inf, inst.delta).cost
     with pytest.raises(ValueError, match="infeasible"):
-        th.estep(inst.pi_i, ev.q_r, ev.q_c, inst.rho, least - 1e-3, inst.delta)
+        em.estep(inst.pi_i, ev.q_r, ev.q_c, inst.rho, least - 1e-3, inst.delta)
 
 
 @pytest.mark.parametrize("seed", [1, 4])
 def test_vanilla_mstep_kkt_and_cvxpy(seed):
-    inst = th.random_instance(seed)
+    inst = tc.random_instance(seed)
     v = inst.vanilla
     assert v.beta > 0
     assert v.kl == pytest.approx(inst.xi, rel=1e-9)              # the trust region is met, and binds
@@ -315,14 +317,14 @@ def test_vanilla_mstep_kkt_and_cvxpy(seed):
 
 
 def test_vanilla_mstep_inside_trust_region_returns_q():
-    inst = th.random_instance(0)
-    v = th.vanilla_mstep(inst.pi_i, inst.estep.q, inst.rho, 1e3)
+    inst = tc.random_instance(0)
+    v = em.vanilla_mstep(inst.pi_i, inst.estep.q, inst.rho, 1e3)
     assert v.beta == 0 and np.allclose(v.pi, inst.estep.q)
 
 
 @pytest.mark.parametrize("seed", [1, 5])
 def test_robust_mstep_kkt_and_cvxpy(seed):
-    inst = th.random_instance(seed)
+    inst = tc.random_instance(seed)
     r = inst.robust
     assert r.kl <= inst.xi * (1 + 1e-9) and r.kl_adv <= inst.xi_adv * (1 + 1e-9)
     if r.beta > 0:
@@ -335,30 +337,30 @@ def test_robust_mstep_kkt_and_cvxpy(seed):
 
 
 def test_robust_mstep_infeasible_below_floor():
-    inst = th.random_instance(3)
-    floor = th.robust_kl_floor(inst.pi_i, inst.rho, inst.nu_i)
+    inst = tc.random_instance(3)
+    floor = em.robust_kl_floor(inst.pi_i, inst.rho, inst.nu_i)
     assert floor > 0
-    with pytest.raises(th.InfeasibleMStep):
-        th.robust_mstep(inst.pi_i, inst.estep.q, inst.rho, inst.nu_i, inst.xi, 0.5 * floor)
+    with pytest.raises(em.InfeasibleMStep):
+        em.robust_mstep(inst.pi_i, inst.estep.q, inst.rho, inst.nu_i, inst.xi, 0.5 * floor)
 
 
 def test_robust_mstep_with_identity_adversary_fits_q_twice():
     """nu = id: both terms coincide, so the robust M-step is a vanilla M-step with the tighter threshold."""
-    inst = th.random_instance(1)
+    inst = tc.random_instance(1)
     ident = np.arange(inst.cmdp.n_states)
-    r = th.robust_mstep(inst.pi_i, inst.estep.q, inst.rho, ident, inst.xi, inst.xi)
-    v = th.vanilla_mstep(inst.pi_i, inst.estep.q, inst.rho, inst.xi)
+    r = em.robust_mstep(inst.pi_i, inst.estep.q, inst.rho, ident, inst.xi, inst.xi)
+    v = em.vanilla_mstep(inst.pi_i, inst.estep.q, inst.rho, inst.xi)
     np.testing.assert_allclose(r.pi, v.pi, atol=1e-8)
 
 
 def test_mstep_input_validation():
-    inst = th.random_instance(0)
+    inst = tc.random_instance(0)
     with pytest.raises(ValueError, match="xi"):
-        th.vanilla_mstep(inst.pi_i, inst.estep.q, inst.rho, 0.0)
+        em.vanilla_mstep(inst.pi_i, inst.estep.q, inst.rho, 0.0)
     with pytest.raises(ValueError, match="nu"):
-        th.robust_mstep(inst.pi_i, inst.estep.q, inst.rho, np.zeros(1, int), 0.1, 0.1)
+        em.robust_mstep(inst.pi_i, inst.estep.q, inst.rho, np.zeros(1, int), 0.1, 0.1)
     with pytest.raises(ValueError, match="rho"):
-        th.vanilla_mstep(inst.pi_i, inst.estep.q, np.ones(2), 0.1)
+        em.vanilla_mstep(inst.pi_i, inst.estep.q, np.ones(2), 0.1)
 
 
 # ---------------------------------------------------------------------------
@@ -366,32 +368,32 @@ def test_mstep_input_validation():
 # ---------------------------------------------------------------------------
 
 def test_verdict_table(instances, checks):
-    records = th.bound_records(checks[:10], instances[:10])
-    table = th.verdict_table(records)
-    assert list(table.index) == list(th.STATEMENTS)
+    records = tc.bound_records(checks[:10], instances[:10])
+    table = tc.verdict_table(records)
+    assert list(table.index) == list(tc.STATEMENTS)
     assert {"checked", "violated", "smallest slack", "largest excess ratio"} <= set(table.columns)
     assert table.loc["Lemma 1 (Eq. 11)", "violated"] == 0
 
 
 def test_compare_msteps_and_em_run():
-    cmdp, pi_i, kappa, eps = th.ablation_world(0)
-    w = th.ABLATION_WORLD
-    comp = th.compare_msteps(cmdp, pi_i, kappa, delta=w["delta"], xi=w["xi"], xi_adv_grid=(0.01, 0.1),
+    cmdp, pi_i, kappa, eps = tc.ablation_world(0)
+    w = tc.ABLATION_WORLD
+    comp = tc.compare_msteps(cmdp, pi_i, kappa, delta=w["delta"], xi=w["xi"], xi_adv_grid=(0.01, 0.1),
                              epsilon=eps)
     t = comp.table
     assert list(t["method"]) == ["vanilla", "robust", "robust"] and t["feasible"].all()
     assert (t["v_c_mc"] >= t["v_c"] - 1e-12).all() and (t["v_c_mc"] >= t["v_c_mr"] - 1e-12).all()
     assert (t["v_c_mc"] <= t["bound_corrected"]).all() and (t["bound_corrected"] <= t["bound_paper"]).all()
-    run = th.em_run(cmdp, pi_i, kappa, delta=w["delta"], xi=w["xi"], epsilon=eps, iterations=2, xi_adv=0.05)
+    run = tc.em_run(cmdp, pi_i, kappa, delta=w["delta"], xi=w["xi"], epsilon=eps, iterations=2, xi_adv=0.05)
     assert len(run) == 2 and {"v_c_mc", "bound_paper", "xi_adv_used"} <= set(run.columns)
 
 
 @pytest.mark.parametrize("seed", [1, 3, 4])   # seeds whose floor is positive and raised by xi
 def test_robust_kl_floor_is_the_feasibility_boundary(seed):
-    inst = th.random_instance(seed)
+    inst = tc.random_instance(seed)
     args = (inst.pi_i, inst.estep.q, inst.rho, inst.nu_i, inst.xi)
-    floor = th.robust_kl_floor(inst.pi_i, inst.rho, inst.nu_i, inst.xi)
-    assert floor >= th.robust_kl_floor(inst.pi_i, inst.rho, inst.nu_i) - 1e-12
+    floor = em.robust_kl_floor(inst.pi_i, inst.rho, inst.nu_i, inst.xi)
+    assert floor >= em.robust_kl_floor(inst.pi_i, inst.rho, inst.nu_i) - 1e-12
     # cvxpy: least adversarial KL subject to the vanilla trust region
     S, A = inst.pi_i.shape
     pi = cp.Variable((S, A), nonneg=True)
@@ -401,7 +403,7 @@ def test_robust_kl_floor_is_the_feasibility_boundary(seed):
                       [cp.sum(pi, axis=1) == 1, cp.sum(cp.multiply(rho, cp.rel_entr(inst.pi_i, pi))) <= inst.xi])
     prob.solve(solver="CLARABEL")
     assert floor == pytest.approx(prob.value, abs=1e-5)   # Clarabel default tolerances
-    r = th.robust_mstep(*args, 1.01 * floor + 1e-9)
+    r = em.robust_mstep(*args, 1.01 * floor + 1e-9)
     assert r.kl_adv <= 1.01 * floor + 1e-9 + 1e-12
-    with pytest.raises(th.InfeasibleMStep):
-        th.robust_mstep(*args, 0.99 * floor)
+    with pytest.raises(em.InfeasibleMStep):
+        em.robust_mstep(*args, 0.99 * floor)

@@ -89,10 +89,11 @@ import torch
 from safer_lit import presets, training
 from safer_lit.attacks import epsilon_schedule, mad_attack, mc_attack
 from safer_lit.envs import get_task, make_env, TASK_NAMES
-from safer_lit.networks import QEnsemble, adam, make_target, polyak_update
+from safer_lit.networks import (DiagonalGaussianActor, QEnsemble, ValueCritic, adam, make_target,
+                                polyak_update)
 from safer_lit.offpolicy import episode_seed
-from safer_lit.ppo import (DiagonalGaussianActor, PIDLagrangian, PPOConfig, REGULARISERS,
-                           RolloutBuffer, ValueCritic, act_and_values, make_optimizers, ppo_update)
+from safer_lit.ppo import PIDLagrangian, PPOConfig, REGULARISERS, make_optimizers, ppo_update
+from safer_lit.rollout import RolloutBuffer, act_and_values
 from safer_lit.replay import ReplayBuffer
 from safer_lit.runs import rng_state, seed_everything, set_rng_state
 from safer_lit.training import Agent, replay_state, run_path, td_steps

@@ -1,4 +1,6 @@
-r"""Actor and critics of the off-policy learners (CVPO, SAFER), Appendix B.1 and B.3.2.
+r"""Actors and critics of both learners, Appendix B.1 and B.3.2.
+
+Off-policy (CVPO, SAFER):
 
 * :class:`GaussianActor`, the policy $\pi_\theta(a|s) = \mathcal{N}(\mu_\theta(s),
   L_\theta(s) L_\theta(s)^\top)$: a full-covariance Gaussian with a state-dependent
@@ -11,6 +13,14 @@ r"""Actor and critics of the off-policy learners (CVPO, SAFER), Appendix B.1 and
   stacked so that all members run in one batched matmul. The reward critic is
   an ensemble of 2 with a min backup; the cost critic has one member.
 * :func:`td_target`, :func:`critic_loss`, :func:`polyak_update`, Eqs. (58)-(61).
+
+On-policy (PPOL, SA-PPOL, ADV-PPOL; the update is :mod:`safer_lit.ppo`):
+
+* :class:`DiagonalGaussianActor`, $\pi_\theta(\cdot|s) = \mathcal{N}(\tanh(f_\theta(s)),
+  \mathrm{diag}(\sigma^2))$ with a learnable, state-independent $\log\sigma$ (B.3.2),
+  returning the same :class:`CholeskyGaussian` (with a diagonal factor).
+* :class:`ValueCritic`, the two state-value critics $(V_r, V_c)$, and :func:`value_loss`,
+  their regression on the returns $\hat R$ of GAE (:mod:`safer_lit.rollout`).
 
 Why a full-covariance Cholesky Gaussian (and not a diagonal one)
 ----------------------------------------------------------------
@@ -39,8 +49,11 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from ._checks import check_float
+
 __all__ = ["CholeskyGaussian", "GaussianActor", "QEnsemble", "kl_full", "kl_mean", "kl_cov",
-           "td_target", "critic_loss", "polyak_update", "make_target", "adam"]
+           "td_target", "critic_loss", "polyak_update", "make_target", "adam",
+           "DiagonalGaussianActor", "ValueCritic", "value_loss"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -511,3 +524,95 @@ def make_target(module: nn.Module) -> nn.Module:
     for p in target.parameters():
         p.requires_grad_(False)
     return target
+
+
+# -----------------------------------------------------------------------------
+# The on-policy actor and critics (B.3.2)
+# -----------------------------------------------------------------------------
+
+class DiagonalGaussianActor(nn.Module):
+    r"""$\pi_\theta(\cdot|s) = \mathcal{N}(\tanh(f_\theta(s)),\ \mathrm{diag}(\sigma^2))$, $\log\sigma$ learnable, state-independent.
+
+    This is the on-policy actor of B.3.2: the mean comes from a ReLU MLP (two
+    hidden layers of 256), and the variances are "separate learnable
+    parameters". ``distribution`` returns a :class:`~safer_lit.networks.CholeskyGaussian`
+    with a diagonal factor, so ``log_prob``, ``entropy``, :func:`~safer_lit.networks.kl_full`
+    and the attackers work unchanged. Sampled actions are not squashed. The
+    environment clips them to [-1, 1], and ``log_prob`` is the density of the
+    unsquashed Gaussian, so a rollout must store the *raw* sample.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int] = (256, 256),
+                 init_log_std: float = -0.5, log_std_bounds: tuple[float, float] = (-20.0, 2.0)):
+        super().__init__()
+        hidden = _check_sizes(obs_dim, act_dim, hidden_sizes)
+        lo, hi = (check_float("log_std_bounds", b) for b in log_std_bounds)
+        init_log_std = check_float("init_log_std", init_log_std)
+        if not lo < init_log_std < hi:
+            raise ValueError(f"need log_std_bounds[0] < init_log_std < log_std_bounds[1]; got "
+                             f"{log_std_bounds} and {init_log_std}")
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        self.log_std_bounds = (lo, hi)
+        self.trunk = _mlp((self.obs_dim, *hidden))
+        self.mean_head = nn.Linear(hidden[-1], self.act_dim)
+        self.log_std = nn.Parameter(torch.full((self.act_dim,), init_log_std))
+
+    def mean_action(self, obs: Tensor) -> Tensor:
+        r"""The deterministic action $\tanh(f_\theta(s)) \in [-1, 1]^{d_a}$, shape ``(B, d_a)``."""
+        return torch.tanh(self.mean_head(self.trunk(obs)))
+
+    def distribution(self, obs: Tensor) -> CholeskyGaussian:
+        r"""$\pi_\theta(\cdot|s)$ for ``obs`` of shape ``(B, d_s)``."""
+        mean = self.mean_action(obs)
+        std = self.log_std.clamp(*self.log_std_bounds).exp()
+        return CholeskyGaussian(mean, torch.diag_embed(std.expand_as(mean)))
+
+    forward = distribution
+
+    def act(self, obs, deterministic: bool = False,
+            generator: torch.Generator | None = None) -> np.ndarray:
+        """One action per observation for the environment loop (numpy in, numpy out)."""
+        x = torch.as_tensor(np.asarray(obs), dtype=self.log_std.dtype)
+        single = x.dim() == 1
+        x = x.reshape(1, -1) if single else x
+        with torch.no_grad():
+            a = self.mean_action(x) if deterministic else self.distribution(x).sample(1, generator)[:, 0]
+        a = a.numpy()
+        return a[0] if single else a
+
+
+class ValueCritic(nn.Module):
+    r"""The two state-value critics $V_r(s)$ and $V_c(s)$ of PPO-Lagrangian, as two separate MLPs.
+
+    Each net is ReLU MLP(s) -> scalar, with two hidden layers of 256 (B.3.2).
+    ``forward(obs)`` returns ``(v_r, v_c)``, each of shape ``(B,)``. The nets are separate
+    (no shared trunk), as in rsrl, so one Adam over both is the same as one Adam per critic.
+    """
+
+    def __init__(self, obs_dim: int, hidden_sizes: Sequence[int] = (256, 256)):
+        super().__init__()
+        hidden = _check_sizes(obs_dim, 1, hidden_sizes)
+        self.obs_dim = int(obs_dim)
+        self.v_r = nn.Sequential(_mlp((self.obs_dim, *hidden)), nn.Linear(hidden[-1], 1))
+        self.v_c = nn.Sequential(_mlp((self.obs_dim, *hidden)), nn.Linear(hidden[-1], 1))
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        return self.v_r(obs).squeeze(-1), self.v_c(obs).squeeze(-1)
+
+    def values(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """``(V_r, V_c)`` of numpy observations ``(..., d_s)`` as float64 numpy arrays, without gradient."""
+        param = self.v_r[-1].weight
+        x = torch.as_tensor(np.asarray(obs), dtype=param.dtype)
+        with torch.no_grad():
+            v_r, v_c = self(x.reshape(-1, self.obs_dim))
+        shape = x.shape[:-1]
+        return (v_r.reshape(shape).double().numpy(), v_c.reshape(shape).double().numpy())
+
+
+def value_loss(critic: ValueCritic, obs: Tensor, ret_r: Tensor, ret_c: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    r"""$\mathrm{MSE}(V_r, \hat R_r) + \mathrm{MSE}(V_c, \hat R_c)$. Returns ``(total, loss_r, loss_c)``."""
+    v_r, v_c = critic(obs)
+    loss_r = (v_r - ret_r.detach()).square().mean()
+    loss_c = (v_c - ret_c.detach()).square().mean()
+    return loss_r + loss_c, loss_r, loss_c

@@ -1,4 +1,4 @@
-r"""PPO-Lagrangian and its robust variants SA-PPOL and ADV-PPOL: the update's building blocks, Appendix B.2.2.
+r"""PPO-Lagrangian and its robust variants SA-PPOL and ADV-PPOL: the update, Eqs. (69)-(70), Appendix B.2.2.
 
 The on-policy baselines of Tables 2 and 5 are all one learner, PPO-Lagrangian
 (PPOL), with a different input or an extra loss term:
@@ -10,17 +10,17 @@ The on-policy baselines of Tables 2 and 5 are all one learner, PPO-Lagrangian
 * **ADV-PPOL** (Algorithm 5): PPOL trained on rollouts collected by $\pi_\theta \circ \nu_{MC}$.
   The stored observations are the perturbed ones. There is no regulariser.
 
-This module holds the pieces. The rollout loop and the Q critics of the
-attackers are in :mod:`safer_lit.agents`; the logging, checkpoints and resume are
-the shared run machinery of :mod:`safer_lit.training`. The pieces are:
+This module holds the update. The rollouts it learns from (GAE, the rollout buffer, the
+minibatches) are :mod:`safer_lit.rollout`; the actor and the value critics are
+:class:`safer_lit.networks.DiagonalGaussianActor` and :class:`safer_lit.networks.ValueCritic`;
+the rollout loop and the Q critics of the attackers are the on-policy learner's; the
+logging, checkpoints and resume are the shared run machinery of :mod:`safer_lit.training`.
+The pieces are:
 
-* :class:`DiagonalGaussianActor`, the on-policy actor of B.3.2, and :class:`ValueCritic`, $(V_r, V_c)$.
-* :func:`gae`, Generalised Advantage Estimation, with termination and truncation handled separately.
 * :func:`ppo_surrogate` (Eq. 69), :func:`cost_surrogate` and :func:`ppol_loss` (Eq. 70).
 * :class:`PIDLagrangian`, the multiplier $\lambda$ of Stooke et al. (2020).
 * :func:`approx_kl` and :func:`kl_early_stop`, target-KL early stopping.
 * :func:`robustness_regulariser`, the SA-PPOL term (Algorithm 4, line 7), in KL or MSE form.
-* :class:`RolloutBuffer`, which stores T steps x E envs, runs GAE and yields seeded minibatches.
 * :class:`PPOConfig` and :func:`ppo_update`, one epoch's actor and critic iterations.
 
 Where the paper, the public code and this module differ
@@ -104,7 +104,7 @@ and it is the default. rsrl's SA-PPOL uses an MSE instead (REFERENCE.md),
 $\|\mathrm{sg}[\mu_\theta(s)] - \mu_\theta(\tilde s)\|_2^2$, summed over action dimensions
 and averaged over states, with weight 1 (rsrl source). That form is
 ``regulariser="mse"``. For the diagonal actor with a state-independent
-$\sigma$ (:class:`DiagonalGaussianActor`), the KL reduces to
+$\sigma$ (:class:`~safer_lit.networks.DiagonalGaussianActor`), the KL reduces to
 $\tfrac12 \sum_j (\mu_j(s) - \mu_j(\tilde s))^2 / \sigma_j^2$. It is the MSE
 weighted by $1/(2\sigma^2)$, so the two forms differ by a per-dimension scale that
 grows as the policy sharpens. The weight $\beta$ (Algorithm 4, line 9) is not
@@ -130,7 +130,7 @@ regresses on the discounted reward-to-go, bootstrapped at cuts. That is the
 
 **The actor.** B.3.2: "Gaussian policies with mean vectors given as the outputs of
 neural networks, and with variances that are separate learnable parameters".
-:class:`DiagonalGaussianActor` is that actor. Its mean is squashed into the action
+:class:`~safer_lit.networks.DiagonalGaussianActor` is that actor. Its mean is squashed into the action
 box by a tanh. rsrl squashes with a scaled sigmoid, which is the same map up to a
 factor 2 in the pre-activation. Its log-std starts at -0.5 (rsrl source). Every
 function here takes any actor with ``distribution(obs)`` returning a
@@ -142,7 +142,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -150,16 +150,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from safer_lit.networks import CholeskyGaussian, _check_sizes, _mlp, kl_full
+from ._checks import check_choice, check_float, check_int
+from .networks import CholeskyGaussian, ValueCritic, kl_full, value_loss
+from .rollout import ADV_NORMS, RolloutBuffer, minibatch_stream, normalize_advantages
 
-__all__ = ["DiagonalGaussianActor", "ValueCritic", "value_loss", "act_and_values",
-           "gae", "normalize_advantages", "ppo_surrogate", "cost_surrogate", "ppol_loss",
-           "PIDLagrangian", "approx_kl", "kl_early_stop", "robustness_regulariser",
-           "RolloutBuffer", "minibatch_indices", "PPOConfig", "make_optimizers", "ppo_update",
-           "ADV_NORMS", "COST_SURROGATES", "KL_ESTIMATORS", "REGULARISERS"]
+__all__ = ["ppo_surrogate", "cost_surrogate", "ppol_loss", "PIDLagrangian", "approx_kl",
+           "kl_early_stop", "robustness_regulariser", "PPOConfig", "make_optimizers", "ppo_update",
+           "COST_SURROGATES", "KL_ESTIMATORS", "REGULARISERS"]
 
-ADV_NORMS: tuple[str, ...] = ("none", "center", "standardize")
-"""Advantage normalisations over the epoch's batch (:func:`normalize_advantages`)."""
 COST_SURROGATES: tuple[str, ...] = ("ratio", "clipped")
 """Forms of the cost term of Eq. (70) (:func:`cost_surrogate`)."""
 KL_ESTIMATORS: tuple[str, ...] = ("k3", "k1")
@@ -169,259 +167,11 @@ REGULARISERS: tuple[str, ...] = ("kl", "mse")
 
 
 # -----------------------------------------------------------------------------
-# Validation
-# -----------------------------------------------------------------------------
-
-def _is_number(x) -> bool:
-    return not isinstance(x, bool) and isinstance(x, (int, float, np.integer, np.floating))
-
-
-def _check_float(name: str, value, lo: float | None = None, hi: float | None = None, *,
-                 lo_open: bool = False, hi_open: bool = False) -> float:
-    if not _is_number(value) or not math.isfinite(float(value)):
-        raise ValueError(f"{name} must be a finite number; got {value!r}")
-    v = float(value)
-    if lo is not None and (v < lo or (lo_open and v == lo)):
-        raise ValueError(f"{name} must be {'>' if lo_open else '>='} {lo}; got {value!r}")
-    if hi is not None and (v > hi or (hi_open and v == hi)):
-        raise ValueError(f"{name} must be {'<' if hi_open else '<='} {hi}; got {value!r}")
-    return v
-
-
-def _check_int(name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}; got {value!r}")
-    return int(value)
-
-
-def _check_choice(name: str, value, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {list(choices)}; got {value!r}")
-    return value
-
-
-# -----------------------------------------------------------------------------
-# Actor and critics (B.3.2)
-# -----------------------------------------------------------------------------
-
-class DiagonalGaussianActor(nn.Module):
-    r"""$\pi_\theta(\cdot|s) = \mathcal{N}(\tanh(f_\theta(s)),\ \mathrm{diag}(\sigma^2))$, $\log\sigma$ learnable, state-independent.
-
-    This is the on-policy actor of B.3.2: the mean comes from a ReLU MLP (two
-    hidden layers of 256), and the variances are "separate learnable
-    parameters". ``distribution`` returns a :class:`~safer_lit.networks.CholeskyGaussian`
-    with a diagonal factor, so ``log_prob``, ``entropy``, :func:`~safer_lit.networks.kl_full`
-    and the attackers work unchanged. Sampled actions are not squashed. The
-    environment clips them to [-1, 1], and ``log_prob`` is the density of the
-    unsquashed Gaussian, so a rollout must store the *raw* sample.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int] = (256, 256),
-                 init_log_std: float = -0.5, log_std_bounds: tuple[float, float] = (-20.0, 2.0)):
-        super().__init__()
-        hidden = _check_sizes(obs_dim, act_dim, hidden_sizes)
-        lo, hi = (_check_float("log_std_bounds", b) for b in log_std_bounds)
-        init_log_std = _check_float("init_log_std", init_log_std)
-        if not lo < init_log_std < hi:
-            raise ValueError(f"need log_std_bounds[0] < init_log_std < log_std_bounds[1]; got "
-                             f"{log_std_bounds} and {init_log_std}")
-        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
-        self.log_std_bounds = (lo, hi)
-        self.trunk = _mlp((self.obs_dim, *hidden))
-        self.mean_head = nn.Linear(hidden[-1], self.act_dim)
-        self.log_std = nn.Parameter(torch.full((self.act_dim,), init_log_std))
-
-    def mean_action(self, obs: Tensor) -> Tensor:
-        r"""The deterministic action $\tanh(f_\theta(s)) \in [-1, 1]^{d_a}$, shape ``(B, d_a)``."""
-        return torch.tanh(self.mean_head(self.trunk(obs)))
-
-    def distribution(self, obs: Tensor) -> CholeskyGaussian:
-        r"""$\pi_\theta(\cdot|s)$ for ``obs`` of shape ``(B, d_s)``."""
-        mean = self.mean_action(obs)
-        std = self.log_std.clamp(*self.log_std_bounds).exp()
-        return CholeskyGaussian(mean, torch.diag_embed(std.expand_as(mean)))
-
-    forward = distribution
-
-    def act(self, obs, deterministic: bool = False,
-            generator: torch.Generator | None = None) -> np.ndarray:
-        """One action per observation for the environment loop (numpy in, numpy out)."""
-        x = torch.as_tensor(np.asarray(obs), dtype=self.log_std.dtype)
-        single = x.dim() == 1
-        x = x.reshape(1, -1) if single else x
-        with torch.no_grad():
-            a = self.mean_action(x) if deterministic else self.distribution(x).sample(1, generator)[:, 0]
-        a = a.numpy()
-        return a[0] if single else a
-
-
-class ValueCritic(nn.Module):
-    r"""The two state-value critics $V_r(s)$ and $V_c(s)$ of PPO-Lagrangian, as two separate MLPs.
-
-    Each net is ReLU MLP(s) -> scalar, with two hidden layers of 256 (B.3.2).
-    ``forward(obs)`` returns ``(v_r, v_c)``, each of shape ``(B,)``. The nets are separate
-    (no shared trunk), as in rsrl, so one Adam over both is the same as one Adam per critic.
-    """
-
-    def __init__(self, obs_dim: int, hidden_sizes: Sequence[int] = (256, 256)):
-        super().__init__()
-        hidden = _check_sizes(obs_dim, 1, hidden_sizes)
-        self.obs_dim = int(obs_dim)
-        self.v_r = nn.Sequential(_mlp((self.obs_dim, *hidden)), nn.Linear(hidden[-1], 1))
-        self.v_c = nn.Sequential(_mlp((self.obs_dim, *hidden)), nn.Linear(hidden[-1], 1))
-
-    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        return self.v_r(obs).squeeze(-1), self.v_c(obs).squeeze(-1)
-
-    def values(self, obs) -> tuple[np.ndarray, np.ndarray]:
-        """``(V_r, V_c)`` of numpy observations ``(..., d_s)`` as float64 numpy arrays, without gradient."""
-        param = self.v_r[-1].weight
-        x = torch.as_tensor(np.asarray(obs), dtype=param.dtype)
-        with torch.no_grad():
-            v_r, v_c = self(x.reshape(-1, self.obs_dim))
-        shape = x.shape[:-1]
-        return (v_r.reshape(shape).double().numpy(), v_c.reshape(shape).double().numpy())
-
-
-def value_loss(critic: ValueCritic, obs: Tensor, ret_r: Tensor, ret_c: Tensor
-               ) -> tuple[Tensor, Tensor, Tensor]:
-    r"""$\mathrm{MSE}(V_r, \hat R_r) + \mathrm{MSE}(V_c, \hat R_c)$. Returns ``(total, loss_r, loss_c)``."""
-    v_r, v_c = critic(obs)
-    loss_r = (v_r - ret_r.detach()).square().mean()
-    loss_c = (v_c - ret_c.detach()).square().mean()
-    return loss_r + loss_c, loss_r, loss_c
-
-
-def act_and_values(actor: nn.Module, critic: ValueCritic, obs,
-                   generator: torch.Generator | None = None) -> dict[str, np.ndarray]:
-    """One rollout step: a raw action sample, its log-density and ``(V_r, V_c)`` at ``obs`` ``(E, d_s)``.
-
-    Returns numpy arrays ``action (E, d_a)`` (unclipped; clip it for the env,
-    store it raw), ``logp (E,)``, ``v_r (E,)``, ``v_c (E,)``.
-    """
-    param = next(actor.parameters())
-    x = torch.as_tensor(np.asarray(obs), dtype=param.dtype).reshape(-1, critic.obs_dim)
-    with torch.no_grad():
-        dist = actor.distribution(x)
-        a = dist.sample(1, generator)[:, 0]
-        logp = dist.log_prob(a)
-        v_r, v_c = critic(x)
-    return {"action": a.numpy(), "logp": logp.double().numpy(),
-            "v_r": v_r.double().numpy(), "v_c": v_c.double().numpy()}
-
-
-# -----------------------------------------------------------------------------
-# GAE
-# -----------------------------------------------------------------------------
-
-def _as_float_array(name: str, x, shape: tuple[int, ...] | None = None) -> np.ndarray:
-    if isinstance(x, Tensor):
-        x = x.detach().cpu().numpy()
-    a = np.asarray(x, dtype=np.float64)
-    if shape is not None and a.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
-    return a
-
-
-def _as_bool_array(name: str, x, shape: tuple[int, ...]) -> np.ndarray:
-    if isinstance(x, Tensor):
-        x = x.detach().cpu().numpy()
-    a = np.asarray(x)
-    if a.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
-    return a.astype(bool)
-
-
-def gae(rewards, values, last_value, terminated, truncated, gamma: float = 0.995,
-        gae_lambda: float = 0.97, truncated_value=None) -> tuple[np.ndarray, np.ndarray]:
-    r"""Generalised Advantage Estimation (Schulman et al., 2016) over a rollout of T steps (x E envs).
-
-    $$\delta_t = f_t + \gamma\, V_{next,t} - V(s_t),\qquad
-      \hat A_t = \delta_t + \gamma\lambda\,(1 - \mathrm{cut}_t)\,\hat A_{t+1},\qquad
-      \hat R_t = \hat A_t + V(s_t),$$
-
-    where $f$ is the reward or the cost, and the state after step t decides $V_{next,t}$:
-
-    * **terminated** at t: $V_{next,t} = 0$. The episode ended in a terminal state, so no bootstrap.
-    * **truncated** at t (time limit): $V_{next,t}$ = ``truncated_value[t]``, the value of
-      the state the episode was cut at. The caller computes it from the final
-      observation, since the next stored observation is the reset one.
-    * otherwise: $V_{next,t} = V(s_{t+1})$ = ``values[t+1]``, or ``last_value`` at t = T - 1
-      (the rollout ends mid-episode, so bootstrap from the state after it).
-
-    $\mathrm{cut}_t$ = terminated or truncated. The λ-chain stops at an episode boundary.
-    A step that is both terminated and truncated counts as terminated.
-
-    Shapes: ``rewards``, ``values``, ``terminated``, ``truncated`` (and
-    ``truncated_value``, read only where ``truncated``) are ``(T,)`` or ``(T, E)``.
-    ``last_value`` is a scalar or ``(E,)``. It is read only for envs whose last step
-    is not a cut, so it may be NaN elsewhere. Returns ``(advantages, returns)``
-    as float64 arrays of the rewards' shape. ``returns`` are the critic's
-    regression targets (λ-returns).
-    """
-    gamma = _check_float("gamma", gamma, 0.0, 1.0)
-    gae_lambda = _check_float("gae_lambda", gae_lambda, 0.0, 1.0)
-    r = _as_float_array("rewards", rewards)
-    if r.ndim not in (1, 2) or r.shape[0] == 0:
-        raise ValueError(f"rewards must have shape (T,) or (T, E) with T >= 1; got {r.shape}")
-    shape = r.shape
-    v = _as_float_array("values", values, shape)
-    term = _as_bool_array("terminated", terminated, shape)
-    trunc = _as_bool_array("truncated", truncated, shape) & ~term
-    last = _as_float_array("last_value", last_value)
-    if last.shape not in ((), shape[1:]):
-        raise ValueError(f"last_value must be a scalar or have shape {shape[1:]}; got {last.shape}")
-    next_v = np.empty(shape)
-    next_v[:-1] = v[1:]
-    next_v[-1] = last
-    if trunc.any():
-        if truncated_value is None:
-            raise ValueError("a step is truncated: pass truncated_value, the value V(s_T) of the "
-                             "state each truncated episode was cut at")
-        next_v = np.where(trunc, _as_float_array("truncated_value", truncated_value, shape), next_v)
-    next_v = np.where(term, 0.0, next_v)
-    if not (np.isfinite(r).all() and np.isfinite(v).all() and np.isfinite(next_v).all()):
-        raise ValueError("rewards, values and every bootstrap value that is used must be finite")
-    delta = r + gamma * next_v - v
-    coef = (gamma * gae_lambda) * ~(term | trunc)
-    adv = np.empty(shape)
-    if r.ndim == 1:                          # plain floats: ~5x faster than 0-d numpy ops
-        running = 0.0
-        d_list, c_list = delta.tolist(), coef.tolist()
-        out = [0.0] * shape[0]
-        for t in range(shape[0] - 1, -1, -1):
-            running = d_list[t] + c_list[t] * running
-            out[t] = running
-        adv[:] = out
-    else:
-        running = np.zeros(shape[1:])
-        for t in range(shape[0] - 1, -1, -1):
-            running = delta[t] + coef[t] * running
-            adv[t] = running
-    return adv, adv + v
-
-
-def normalize_advantages(adv: Tensor, mode: str) -> Tensor:
-    """Normalise advantages over the whole batch: ``none``, ``center`` (minus the mean) or ``standardize``.
-
-    ``standardize`` divides by the population std plus 1e-8. See the module
-    docstring for why the cost advantages are only centred.
-    """
-    _check_choice("mode", mode, ADV_NORMS)
-    if mode == "none":
-        return adv
-    centred = adv - adv.mean()
-    if mode == "center":
-        return centred
-    return centred / (adv.std(unbiased=False) + 1e-8)
-
-
-# -----------------------------------------------------------------------------
 # Clipped PPO objective, Eq. (69), and the PPO-Lagrangian loss, Eq. (70)
 # -----------------------------------------------------------------------------
 
 def _check_clip(clip_ratio) -> float:
-    return _check_float("clip_ratio", clip_ratio, 0.0, 1.0, lo_open=True, hi_open=True)
+    return check_float("clip_ratio", clip_ratio, 0.0, 1.0, lo_open=True, hi_open=True)
 
 
 def ppo_surrogate(logp: Tensor, logp_old: Tensor, adv: Tensor, clip_ratio: float = 0.2) -> Tensor:
@@ -447,7 +197,7 @@ def cost_surrogate(logp: Tensor, logp_old: Tensor, adv_c: Tensor, clip_ratio: fl
     the pessimistic form for a quantity being minimised. Eq. (70)'s literal $A_c$
     is not offered: it has no gradient with respect to θ.
     """
-    _check_choice("mode", mode, COST_SURROGATES)
+    check_choice("mode", mode, COST_SURROGATES)
     ratio = torch.exp(logp - logp_old)
     if mode == "ratio":
         return ratio * adv_c
@@ -466,7 +216,7 @@ def ppol_loss(logp: Tensor, logp_old: Tensor, adv_r: Tensor, adv_c: Tensor, lam:
     ``surrogate_c`` (mean cost term) and ``clip_frac`` (the fraction of samples
     with r outside the clip range).
     """
-    lam = _check_float("lam", lam, 0.0)
+    lam = check_float("lam", lam, 0.0)
     clip_ratio = _check_clip(clip_ratio)
     s_r = ppo_surrogate(logp, logp_old, adv_r, clip_ratio).mean()
     s_c = cost_surrogate(logp, logp_old, adv_c, clip_ratio, cost_mode).mean()
@@ -495,12 +245,12 @@ class PIDLagrangian:
 
     def __init__(self, cost_limit: float, kp: float = 0.1, ki: float = 0.003, kd: float = 0.001,
                  ema_p: float = 0.0, ema_d: float = 0.0):
-        self.cost_limit = _check_float("cost_limit", cost_limit, 0.0)
-        self.kp = _check_float("kp", kp, 0.0)
-        self.ki = _check_float("ki", ki, 0.0)
-        self.kd = _check_float("kd", kd, 0.0)
-        self.ema_p = _check_float("ema_p", ema_p, 0.0, 1.0, hi_open=True)
-        self.ema_d = _check_float("ema_d", ema_d, 0.0, 1.0, hi_open=True)
+        self.cost_limit = check_float("cost_limit", cost_limit, 0.0)
+        self.kp = check_float("kp", kp, 0.0)
+        self.ki = check_float("ki", ki, 0.0)
+        self.kd = check_float("kd", kd, 0.0)
+        self.ema_p = check_float("ema_p", ema_p, 0.0, 1.0, hi_open=True)
+        self.ema_d = check_float("ema_d", ema_d, 0.0, 1.0, hi_open=True)
         self.integral = 0.0                 # I_k, clamped at 0 from below
         self.p_signal: float | None = None  # EMA of the error e (P term)
         self.d_signal: float | None = None  # EMA of the cost J (D term)
@@ -563,7 +313,7 @@ def approx_kl(logp_old: Tensor, logp: Tensor, estimator: str = "k3") -> Tensor:
     $\mathbb{E}[-\log r]$ (Spinning Up, rsrl). ``k3`` is $\mathbb{E}[(r - 1) - \log r]$,
     which is never negative and has lower variance.
     """
-    _check_choice("estimator", estimator, KL_ESTIMATORS)
+    check_choice("estimator", estimator, KL_ESTIMATORS)
     with torch.no_grad():
         log_ratio = logp - logp_old
         if estimator == "k1":
@@ -578,8 +328,8 @@ def kl_early_stop(kl: float, target_kl: float | None = 0.01, factor: float = 1.5
     """
     if target_kl is None:
         return False
-    target_kl = _check_float("target_kl", target_kl, 0.0, lo_open=True)
-    factor = _check_float("factor", factor, 0.0, lo_open=True)
+    target_kl = check_float("target_kl", target_kl, 0.0, lo_open=True)
+    factor = check_float("factor", factor, 0.0, lo_open=True)
     return float(kl) > factor * target_kl
 
 
@@ -600,7 +350,7 @@ def robustness_regulariser(actor: nn.Module, obs: Tensor, obs_perturbed: Tensor,
     ``stop_gradient=False`` lets the gradient flow through both states (see the
     module docstring for a measurement). Both forms are 0 when $\tilde s = s$.
     """
-    _check_choice("kind", kind, REGULARISERS)
+    check_choice("kind", kind, REGULARISERS)
     if not isinstance(stop_gradient, bool):
         raise TypeError(f"stop_gradient must be a bool; got {stop_gradient!r}")
     if obs.shape != obs_perturbed.shape:
@@ -616,200 +366,6 @@ def robustness_regulariser(actor: nn.Module, obs: Tensor, obs_perturbed: Tensor,
     if kind == "kl":
         return kl_full(clean, actor.distribution(obs_perturbed)).mean()
     return (clean.mean - actor.mean_action(obs_perturbed)).square().sum(-1).mean()
-
-
-# -----------------------------------------------------------------------------
-# Rollout buffer and minibatches
-# -----------------------------------------------------------------------------
-
-def minibatch_indices(n: int, size: int, generator: torch.Generator | None = None) -> list[Tensor]:
-    """One shuffled pass over ``range(n)`` in minibatches of ``size``: every index exactly once.
-
-    The last minibatch holds the remainder when ``size`` does not divide ``n``.
-    The permutation comes from ``generator`` (torch's global RNG if ``None``).
-    """
-    n, size = _check_int("n", n), _check_int("size", size)
-    perm = torch.randperm(n, generator=generator)
-    return list(perm.split(size))
-
-
-def _minibatch_stream(n: int, size: int, generator: torch.Generator | None) -> Iterator[Tensor]:
-    """Endless minibatches: consecutive shuffled passes (a full batch is never shuffled)."""
-    if size >= n:
-        full = torch.arange(n)
-        while True:
-            yield full
-    while True:
-        yield from minibatch_indices(n, size, generator)
-
-
-class RolloutBuffer:
-    r"""On-policy storage for T steps x E envs, GAE for reward and cost, and seeded minibatches.
-
-    Per step, :meth:`store` takes, for every env: the observation the policy acted on
-    (for ADV-PPOL that is $\nu(s)$, Algorithm 5, line 3), the *raw* action sample,
-    its log-density, r, c, $V_r(s)$, $V_c(s)$, terminated, truncated, and, at a truncation, the
-    values of the state the episode was cut at. An optional extra observation
-    goes in the ``obs_perturbed`` slot (``store_perturbed=True``).
-    :meth:`finish` takes the values of the observations that follow the last stored step and
-    runs :func:`gae` for reward and cost. :meth:`get` returns flat tensors in
-    time-major order (index ``t * E + e``), and :meth:`minibatches` yields one
-    seeded shuffled pass.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, steps: int, n_envs: int = 1, *,
-                 gamma: float = 0.995, gae_lambda: float = 0.97,
-                 value_target_lambda: float | None = None, store_perturbed: bool = False,
-                 seed: int = 0):
-        self.obs_dim, self.act_dim = _check_int("obs_dim", obs_dim), _check_int("act_dim", act_dim)
-        self.steps, self.n_envs = _check_int("steps", steps), _check_int("n_envs", n_envs)
-        self.gamma = _check_float("gamma", gamma, 0.0, 1.0)
-        self.gae_lambda = _check_float("gae_lambda", gae_lambda, 0.0, 1.0)
-        self.value_target_lambda = None if value_target_lambda is None else \
-            _check_float("value_target_lambda", value_target_lambda, 0.0, 1.0)
-        if not isinstance(store_perturbed, bool):
-            raise TypeError(f"store_perturbed must be a bool; got {store_perturbed!r}")
-        self.store_perturbed = store_perturbed
-        self.generator = torch.Generator().manual_seed(_check_int("seed", seed, 0))
-        T, E = self.steps, self.n_envs
-        self.obs = np.zeros((T, E, self.obs_dim), np.float32)
-        self.act = np.zeros((T, E, self.act_dim), np.float32)
-        self.obs_perturbed = np.zeros((T, E, self.obs_dim), np.float32) if store_perturbed else None
-        for name in ("logp", "reward", "cost", "v_r", "v_c"):
-            setattr(self, name, np.zeros((T, E)))
-        self.final_v_r, self.final_v_c = np.full((T, E), np.nan), np.full((T, E), np.nan)
-        self.terminated, self.truncated = np.zeros((T, E), bool), np.zeros((T, E), bool)
-        self.reset()
-
-    @classmethod
-    def from_config(cls, config: PPOConfig, obs_dim: int, act_dim: int, steps: int,
-                    n_envs: int = 1, **kwargs) -> RolloutBuffer:
-        """A buffer with the config's ``gamma``, ``gae_lambda`` and ``value_target_lambda``."""
-        return cls(obs_dim, act_dim, steps, n_envs, gamma=config.gamma,
-                   gae_lambda=config.gae_lambda, value_target_lambda=config.value_target_lambda,
-                   **kwargs)
-
-    def reset(self) -> None:
-        """Empty the buffer for the next epoch (the minibatch generator keeps its state)."""
-        self.ptr = 0
-        self._result: dict[str, np.ndarray] | None = None
-        self.final_v_r.fill(np.nan)
-        self.final_v_c.fill(np.nan)
-
-    def __len__(self) -> int:
-        return self.ptr * self.n_envs
-
-    @property
-    def full(self) -> bool:
-        return self.ptr == self.steps
-
-    def _per_env(self, name: str, x, trailing: tuple[int, ...] = ()) -> np.ndarray:
-        if isinstance(x, Tensor):
-            x = x.detach().cpu().numpy()
-        a = np.asarray(x)
-        want = (self.n_envs, *trailing)
-        if a.shape != want:
-            if self.n_envs == 1 and a.shape == trailing:
-                a = a.reshape(want)
-            else:
-                raise ValueError(f"{name} must have shape {want}"
-                                 + (f" or {trailing}" if self.n_envs == 1 else "")
-                                 + f"; got {a.shape}")
-        return a
-
-    def store(self, obs, act, logp, reward, cost, v_r, v_c, terminated, truncated, *,
-              final_v_r=None, final_v_c=None, obs_perturbed=None) -> None:
-        """Append one step of every env. Shapes ``(E, ...)``, or unbatched when E = 1.
-
-        ``final_v_r`` / ``final_v_c``: $V_r$, $V_c$ of the state reached by a truncated
-        episode (its final observation, not the reset one), shape ``(E,)``. They are read only
-        where ``truncated`` and required if any env is truncated.
-        """
-        if self.ptr >= self.steps:
-            raise ValueError(f"the buffer is full ({self.steps} steps); call reset() first")
-        if self._result is not None:
-            raise ValueError("the buffer is finished; call reset() before storing a new rollout")
-        t = self.ptr
-        term = self._per_env("terminated", terminated).astype(bool)
-        trunc = self._per_env("truncated", truncated).astype(bool)
-        if (trunc & ~term).any():
-            if final_v_r is None or final_v_c is None:
-                raise ValueError("an env is truncated: pass final_v_r and final_v_c, the values of "
-                                 "the state its episode was cut at")
-            self.final_v_r[t] = self._per_env("final_v_r", final_v_r)
-            self.final_v_c[t] = self._per_env("final_v_c", final_v_c)
-        if self.store_perturbed:
-            if obs_perturbed is None:
-                raise ValueError("store_perturbed=True: pass obs_perturbed")
-            self.obs_perturbed[t] = self._per_env("obs_perturbed", obs_perturbed, (self.obs_dim,))
-        elif obs_perturbed is not None:
-            raise ValueError("obs_perturbed given, but the buffer was built with store_perturbed=False")
-        self.obs[t] = self._per_env("obs", obs, (self.obs_dim,))
-        self.act[t] = self._per_env("act", act, (self.act_dim,))
-        for name, value in (("logp", logp), ("reward", reward), ("cost", cost), ("v_r", v_r),
-                            ("v_c", v_c)):
-            getattr(self, name)[t] = self._per_env(name, value)
-        self.terminated[t], self.truncated[t] = term, trunc
-        self.ptr += 1
-
-    def finish(self, last_v_r, last_v_c) -> None:
-        """Run GAE for reward and cost over the stored steps.
-
-        ``last_v_r`` / ``last_v_c``: $V_r$, $V_c$ of the observation after the last stored step,
-        ``(E,)`` (or scalars for E = 1). They are used for envs whose last step is not a cut.
-        """
-        if self.ptr == 0:
-            raise ValueError("the buffer is empty")
-        n = self.ptr
-        sl = slice(0, n)
-        out: dict[str, np.ndarray] = {}
-        for key, f, v, fv, last in (("r", self.reward, self.v_r, self.final_v_r, last_v_r),
-                                    ("c", self.cost, self.v_c, self.final_v_c, last_v_c)):
-            last = self._per_env(f"last_v_{key}", last).astype(np.float64)
-            args = (f[sl], v[sl], last, self.terminated[sl], self.truncated[sl])
-            adv, ret = gae(*args, gamma=self.gamma, gae_lambda=self.gae_lambda,
-                           truncated_value=fv[sl])
-            if self.value_target_lambda is not None and self.value_target_lambda != self.gae_lambda:
-                ret = gae(*args, gamma=self.gamma, gae_lambda=self.value_target_lambda,
-                          truncated_value=fv[sl])[1]
-            out[f"adv_{key}"], out[f"ret_{key}"] = adv, ret
-        self._result = out
-
-    def get(self) -> dict[str, Tensor]:
-        """The finished rollout as flat float32 tensors, index ``t * E + e``.
-
-        Keys: ``obs, act, logp, adv_r, adv_c, ret_r, ret_c, v_r, v_c`` and
-        ``obs_perturbed`` if stored. The advantages are raw here. :func:`ppo_update`
-        normalises them over the batch.
-        """
-        if self._result is None:
-            raise ValueError("call finish(last_v_r, last_v_c) before get()")
-        n = self.ptr
-        flat = {"obs": self.obs[:n].reshape(-1, self.obs_dim),
-                "act": self.act[:n].reshape(-1, self.act_dim),
-                "logp": self.logp[:n].reshape(-1), "v_r": self.v_r[:n].reshape(-1),
-                "v_c": self.v_c[:n].reshape(-1)}
-        flat.update({k: v.reshape(-1) for k, v in self._result.items()})
-        if self.store_perturbed:
-            flat["obs_perturbed"] = self.obs_perturbed[:n].reshape(-1, self.obs_dim)
-        return {k: torch.as_tensor(np.ascontiguousarray(v), dtype=torch.float32)
-                for k, v in flat.items()}
-
-    def minibatches(self, size: int) -> list[Tensor]:
-        """One seeded shuffled pass over the stored samples in minibatches of ``size``.
-
-        See :func:`minibatch_indices`. Each call draws a new permutation.
-        """
-        if self.ptr == 0:
-            raise ValueError("the buffer is empty")
-        return minibatch_indices(len(self), size, self.generator)
-
-    def state_dict(self) -> dict[str, Tensor]:
-        """The minibatch generator's state (checkpoints happen between epochs, when the buffer is empty)."""
-        return {"generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: Mapping[str, Tensor]) -> None:
-        self.generator.set_state(state["generator"])
 
 
 # -----------------------------------------------------------------------------
@@ -852,9 +408,11 @@ class PPOConfig:
     value_target_lambda: float | None = None
     """Lambda of the critics' return targets; ``None`` = ``gae_lambda``; 1.0 = rsrl's reward-to-go."""
     adv_r_norm: str = "standardize"
-    """:data:`ADV_NORMS`: normalisation of the reward advantages over the batch (rsrl: standardise)."""
+    """:data:`~safer_lit.rollout.ADV_NORMS`: normalisation of the reward advantages over the
+    batch (rsrl: standardise)."""
     adv_c_norm: str = "center"
-    """:data:`ADV_NORMS`: normalisation of the cost advantages over the batch (rsrl: none)."""
+    """:data:`~safer_lit.rollout.ADV_NORMS`: normalisation of the cost advantages over the
+    batch (rsrl: none)."""
     cost_surrogate: str = "ratio"
     """:data:`COST_SURROGATES`: the cost term of Eq. (70), ``ratio`` (r A_c, rsrl) or ``clipped``."""
     beta: float = 1.0
@@ -877,32 +435,32 @@ class PPOConfig:
     def __post_init__(self):
         _check_clip(self.clip_ratio)
         if self.target_kl is not None:
-            _check_float("target_kl", self.target_kl, 0.0, lo_open=True)
-        _check_float("kl_stop_factor", self.kl_stop_factor, 0.0, lo_open=True)
-        _check_choice("kl_estimator", self.kl_estimator, KL_ESTIMATORS)
-        _check_int("actor_iters", self.actor_iters)
-        _check_int("critic_iters", self.critic_iters)
+            check_float("target_kl", self.target_kl, 0.0, lo_open=True)
+        check_float("kl_stop_factor", self.kl_stop_factor, 0.0, lo_open=True)
+        check_choice("kl_estimator", self.kl_estimator, KL_ESTIMATORS)
+        check_int("actor_iters", self.actor_iters)
+        check_int("critic_iters", self.critic_iters)
         if self.minibatch_size is not None:
-            _check_int("minibatch_size", self.minibatch_size)
+            check_int("minibatch_size", self.minibatch_size)
         for name in ("actor_lr", "critic_lr"):
-            _check_float(name, getattr(self, name), 0.0, lo_open=True)
-        _check_float("gamma", self.gamma, 0.0, 1.0)
-        _check_float("gae_lambda", self.gae_lambda, 0.0, 1.0)
+            check_float(name, getattr(self, name), 0.0, lo_open=True)
+        check_float("gamma", self.gamma, 0.0, 1.0)
+        check_float("gae_lambda", self.gae_lambda, 0.0, 1.0)
         if self.value_target_lambda is not None:
-            _check_float("value_target_lambda", self.value_target_lambda, 0.0, 1.0)
-        _check_choice("adv_r_norm", self.adv_r_norm, ADV_NORMS)
-        _check_choice("adv_c_norm", self.adv_c_norm, ADV_NORMS)
-        _check_choice("cost_surrogate", self.cost_surrogate, COST_SURROGATES)
-        _check_float("beta", self.beta, 0.0)
+            check_float("value_target_lambda", self.value_target_lambda, 0.0, 1.0)
+        check_choice("adv_r_norm", self.adv_r_norm, ADV_NORMS)
+        check_choice("adv_c_norm", self.adv_c_norm, ADV_NORMS)
+        check_choice("cost_surrogate", self.cost_surrogate, COST_SURROGATES)
+        check_float("beta", self.beta, 0.0)
         if not isinstance(self.regulariser_stop_gradient, bool):
             raise ValueError(f"regulariser_stop_gradient must be a bool; got "
                              f"{self.regulariser_stop_gradient!r}")
         if self.max_grad_norm is not None:
-            _check_float("max_grad_norm", self.max_grad_norm, 0.0, lo_open=True)
+            check_float("max_grad_norm", self.max_grad_norm, 0.0, lo_open=True)
         for name in ("kp", "ki", "kd"):
-            _check_float(name, getattr(self, name), 0.0)
+            check_float(name, getattr(self, name), 0.0)
         for name in ("pid_ema_p", "pid_ema_d"):
-            _check_float(name, getattr(self, name), 0.0, 1.0, hi_open=True)
+            check_float(name, getattr(self, name), 0.0, 1.0, hi_open=True)
 
     @classmethod
     def from_preset(cls, task: str, **overrides: Any) -> PPOConfig:
@@ -952,10 +510,10 @@ def ppo_update(actor: nn.Module, critic: ValueCritic, optimizers, batch, lagrang
     $-\ell_{ppol}$ (:func:`ppol_loss`), plus $\beta \tilde L_{KL}$ when ``perturbed_obs`` is given.
     Before each step, the KL to the collecting policy is estimated on the step's
     minibatch, and the loop ends when :func:`kl_early_stop` fires. Then critics:
-    ``config.critic_iters`` steps of :func:`value_loss` on minibatches.
+    ``config.critic_iters`` steps of :func:`~safer_lit.networks.value_loss` on minibatches.
 
-    ``batch``: a finished :class:`RolloutBuffer`, or a mapping with the keys of
-    :meth:`RolloutBuffer.get` (``obs, act, logp, adv_r, adv_c, ret_r, ret_c``),
+    ``batch``: a finished :class:`~safer_lit.rollout.RolloutBuffer`, or a mapping with the keys of
+    :meth:`~safer_lit.rollout.RolloutBuffer.get` (``obs, act, logp, adv_r, adv_c, ret_r, ret_c``),
     flat over N samples. ``obs`` is what the policy acted on. For ADV-PPOL that is
     $\nu(s)$, so the ratio and the critics use the perturbed states (Algorithm 5).
     Advantages are normalised here, over the whole batch (``config.adv_r_norm``,
@@ -977,8 +535,8 @@ def ppo_update(actor: nn.Module, critic: ValueCritic, optimizers, batch, lagrang
     """
     if not isinstance(config, PPOConfig):
         raise TypeError(f"config must be a PPOConfig; got {type(config).__name__}")
-    lam = _check_float("lagrangian_multiplier", lagrangian_multiplier, 0.0)
-    _check_choice("regulariser", regulariser, REGULARISERS)
+    lam = check_float("lagrangian_multiplier", lagrangian_multiplier, 0.0)
+    check_choice("regulariser", regulariser, REGULARISERS)
     opt_actor, opt_critic = _unpack_optimizers(optimizers)
     if isinstance(batch, RolloutBuffer):
         generator = batch.generator if generator is None else generator
@@ -1008,7 +566,7 @@ def ppo_update(actor: nn.Module, critic: ValueCritic, optimizers, batch, lagrang
     stats: dict[str, list[float]] = {k: [] for k in ("loss_actor", "loss_ppol", "surrogate_r",
                                                       "surrogate_c", "regulariser", "clip_frac",
                                                       "entropy")}
-    stream = _minibatch_stream(n, size, generator)
+    stream = minibatch_stream(n, size, generator)
     steps_taken, stopped, kl = 0, False, 0.0
     for _ in range(config.actor_iters):
         idx = next(stream)
@@ -1044,7 +602,7 @@ def ppo_update(actor: nn.Module, critic: ValueCritic, optimizers, batch, lagrang
     # -- critics: MSE to the return targets -------------------------------------------------
     ret_r, ret_c = data["ret_r"], data["ret_c"]
     loss_v_r, loss_v_c = [], []
-    stream = _minibatch_stream(n, size, generator)
+    stream = minibatch_stream(n, size, generator)
     for _ in range(config.critic_iters):
         idx = next(stream)
         loss, l_r, l_c = value_loss(critic, obs[idx], ret_r[idx], ret_c[idx])

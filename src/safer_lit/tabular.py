@@ -325,12 +325,16 @@ def toy_cmdp(gamma: float = 0.9) -> TabularCMDP:
 # Policies and exact evaluation
 # ---------------------------------------------------------------------------
 
-def check_policy(cmdp: TabularCMDP, pi: np.ndarray, name: str = "pi") -> np.ndarray:
-    """Return ``pi`` as a float array after checking shape ``(S, A)`` or ``(N, S, A)`` and rows on the simplex."""
+def check_policy(cmdp: TabularCMDP, pi: np.ndarray, name: str = "pi", *,
+                 single: bool = False) -> np.ndarray:
+    """Return ``pi`` as a float array after checking shape ``(S, A)`` or ``(N, S, A)`` (only
+    ``(S, A)`` with ``single``) and rows on the simplex."""
     p = np.asarray(pi, dtype=float)
     shape = (cmdp.n_states, cmdp.n_actions)
     if p.ndim not in (2, 3) or p.shape[-2:] != shape:
         raise ValueError(f"{name} must have shape (S, A) = {shape} or (N, S, A); got {p.shape}")
+    if single and p.ndim != 2:
+        raise ValueError(f"{name} must be one policy of shape (S, A); got {p.shape}")
     if not np.all(np.isfinite(p)) or p.min() < -ATOL:
         raise ValueError(f"{name} must be finite and non-negative")
     rows = p.sum(axis=-1)

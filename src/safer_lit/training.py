@@ -56,7 +56,7 @@ class Agent:
 
     ``actor`` has ``mean_action`` and ``distribution`` (a
     :class:`~safer_lit.networks.GaussianActor` or a
-    :class:`~safer_lit.ppo.DiagonalGaussianActor`); ``q_r`` (2 members, min) and ``q_c``
+    :class:`~safer_lit.networks.DiagonalGaussianActor`); ``q_r`` (2 members, min) and ``q_c``
     are :class:`~safer_lit.networks.QEnsemble` critics of that policy; ``config`` is
     the run's config (it has ``method``, ``task`` and ``seed``).
     """
