@@ -299,9 +299,9 @@ def test_estep_matches_cvxpy_and_kkt(seed):
 def test_estep_infeasible_raises():
     inst = tc.random_instance(1)
     ev = tb.evaluate(inst.cmdp, inst.pi_i)
-    least = em.estep(inst.pi_i, -ev.q_c, ev.q_c, inst.rho, np.inf, inst.delta).cost
+    least = em.exact_estep(inst.pi_i, -ev.q_c, ev.q_c, inst.rho, np.inf, inst.delta).cost
     with pytest.raises(ValueError, match="infeasible"):
-        em.estep(inst.pi_i, ev.q_r, ev.q_c, inst.rho, least - 1e-3, inst.delta)
+        em.exact_estep(inst.pi_i, ev.q_r, ev.q_c, inst.rho, least - 1e-3, inst.delta)
 
 
 @pytest.mark.parametrize("seed", [1, 4])

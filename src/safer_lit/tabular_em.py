@@ -5,7 +5,7 @@ sum, so the steps the deep learners approximate can be solved exactly, to machin
 precision, with one $(\eta, \lambda)$ pair (and one $(\beta, \tilde\beta)$ pair) for all
 states, as in the paper:
 
-* **E-step** (:func:`estep`), Eq. (4) through its dual, Eq. (6):
+* **E-step** (:func:`exact_estep`), Eq. (4) through its dual, Eq. (6):
   $\max_q \mathbb{E}_\rho\mathbb{E}_q Q_r$ s.t. $\mathbb{E}_\rho\mathbb{E}_q Q_c \le \kappa$,
   $\mathbb{E}_\rho D_{KL}[q\|\pi_i] \le \delta$, solved by
   $q^*(a|s) \propto \pi_i(a|s)\exp((Q_r - \lambda^* Q_c)/\eta^*)$ (Eq. 5).
@@ -33,9 +33,9 @@ from scipy.optimize import brentq
 from . import tabular as tb
 from .tabular import TabularCMDP
 
-__all__ = ["EStep", "ETA_MIN", "MULTIPLIER_MAX", "softmax", "estep", "estep_threshold",
-           "InfeasibleMStep", "MStep", "mstep_objective", "vanilla_mstep", "robust_kl_floor",
-           "robust_mstep"]
+__all__ = ["TabularEStep", "ETA_MIN", "MULTIPLIER_MAX", "softmax", "exact_estep",
+           "estep_threshold", "InfeasibleMStep", "TabularMStep", "mstep_objective", "vanilla_mstep",
+           "robust_kl_floor", "robust_mstep"]
 
 
 # ---------------------------------------------------------------------------
@@ -43,7 +43,7 @@ __all__ = ["EStep", "ETA_MIN", "MULTIPLIER_MAX", "softmax", "estep", "estep_thre
 # ---------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
-class EStep:
+class TabularEStep:
     r"""Solution of the tabular E-step, Eq. (4), in the form of Eq. (5)."""
 
     q: np.ndarray
@@ -102,8 +102,8 @@ def _check_rho(rho: np.ndarray, S: int) -> np.ndarray:
     return rho
 
 
-def estep(pi: np.ndarray, q_r: np.ndarray, q_c: np.ndarray, rho: np.ndarray, kappa: float,
-          delta: float) -> EStep:
+def exact_estep(pi: np.ndarray, q_r: np.ndarray, q_c: np.ndarray, rho: np.ndarray, kappa: float,
+                delta: float) -> TabularEStep:
     r"""Exact tabular E-step, Eqs. (4)-(6), one $(\eta, \lambda)$ pair for all states.
 
     Solves $\max_q \mathbb{E}_\rho\mathbb{E}_q Q_r$ s.t. $\mathbb{E}_\rho\mathbb{E}_q Q_c \le \kappa$,
@@ -161,8 +161,9 @@ def estep(pi: np.ndarray, q_r: np.ndarray, q_c: np.ndarray, rho: np.ndarray, kap
     zmax = z.max(axis=1)
     log_norm = zmax + np.log(np.exp(z - zmax[:, None]).sum(axis=1))
     dual = lam * kappa + eta * delta + eta * float(rho @ log_norm)
-    return EStep(q=q, eta=eta, lam=float(lam), kl=kl_of(q), cost=float(rho @ (q * q_c).sum(axis=1)),
-                 reward=float(rho @ (q * q_r).sum(axis=1)), dual=float(dual))
+    return TabularEStep(q=q, eta=eta, lam=float(lam), kl=kl_of(q),
+                        cost=float(rho @ (q * q_c).sum(axis=1)),
+                        reward=float(rho @ (q * q_r).sum(axis=1)), dual=float(dual))
 
 
 def estep_threshold(cmdp: TabularCMDP, pi: np.ndarray, kappa: float) -> float:
@@ -187,7 +188,7 @@ class InfeasibleMStep(ValueError):
 
 
 @dataclass(frozen=True, eq=False)
-class MStep:
+class TabularMStep:
     r"""Solution of a tabular M-step, Eq. (7) or Eqs. (7)+(8) as combined in Eq. (62)."""
 
     pi: np.ndarray
@@ -225,7 +226,7 @@ def _check_mstep_inputs(pi_i, q, rho):
     return pi_i, q, _check_rho(rho, pi_i.shape[0])
 
 
-def vanilla_mstep(pi_i: np.ndarray, q: np.ndarray, rho: np.ndarray, xi: float) -> MStep:
+def vanilla_mstep(pi_i: np.ndarray, q: np.ndarray, rho: np.ndarray, xi: float) -> TabularMStep:
     r"""Exact tabular vanilla M-step, Eq. (7): $\max_\pi \mathbb{E}_\rho\mathbb{E}_q\log\pi$ s.t. $\mathbb{E}_\rho D_{KL}[\pi_i\|\pi] \le \xi$.
 
     Closed form: the Lagrangian $\sum_s\rho(s)\sum_a(q + \beta\pi_i)(a|s)\log\pi(a|s)$ is maximised
@@ -244,8 +245,8 @@ def vanilla_mstep(pi_i: np.ndarray, q: np.ndarray, rho: np.ndarray, xi: float) -
     else:
         t = _increasing_root(lambda t: kl(t) - xi, 0.0, 1.0)
     pi = t * q + (1 - t) * pi_i
-    return MStep(pi=pi, beta=(1 - t) / t, beta_adv=0.0, kl=kl(t), kl_adv=float("nan"),
-                 objective=mstep_objective(q, pi, rho))
+    return TabularMStep(pi=pi, beta=(1 - t) / t, beta_adv=0.0, kl=kl(t), kl_adv=float("nan"),
+                        objective=mstep_objective(q, pi, rho))
 
 
 
@@ -284,7 +285,7 @@ def robust_kl_floor(pi_i: np.ndarray, rho: np.ndarray, nu: np.ndarray, xi: float
 
 
 def robust_mstep(pi_i: np.ndarray, q: np.ndarray, rho: np.ndarray, nu: np.ndarray, xi: float,
-                 xi_adv: float) -> MStep:
+                 xi_adv: float) -> TabularMStep:
     r"""Exact tabular robust M-step: Eqs. (7) and (8) together, as in the Lagrangian of Eq. (62).
 
     $\max_\pi \mathbb{E}_\rho\mathbb{E}_q[\log\pi(a|s) + \log\pi(a|\nu(s))]$ s.t.
@@ -349,5 +350,5 @@ def robust_mstep(pi_i: np.ndarray, q: np.ndarray, rho: np.ndarray, nu: np.ndarra
     beta = beta_star(beta_adv)
     pi = policy(beta, beta_adv)
     kl, kl_adv = kls(pi)
-    return MStep(pi=pi, beta=float(beta), beta_adv=float(beta_adv), kl=kl, kl_adv=kl_adv,
-                 objective=mstep_objective(q, pi, rho, nu))
+    return TabularMStep(pi=pi, beta=float(beta), beta_adv=float(beta_adv), kl=kl, kl_adv=kl_adv,
+                        objective=mstep_objective(q, pi, rho, nu))

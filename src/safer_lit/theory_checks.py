@@ -25,8 +25,8 @@ import numpy as np
 
 from . import tabular as tb
 from .tabular import TabularCMDP
-from .tabular_em import (EStep, InfeasibleMStep, MStep, estep, estep_threshold, robust_kl_floor,
-                         robust_mstep, softmax, vanilla_mstep)
+from .tabular_em import (InfeasibleMStep, TabularEStep, TabularMStep, estep_threshold, exact_estep,
+                         robust_kl_floor, robust_mstep, softmax, vanilla_mstep)
 from .theory import (Bound, attack_bound, corrected_theorem1, corrected_theorem2,
                      corrected_theorem3, lemma1, lemma2, lemma2_step17, theorem1, theorem2,
                      vanilla_benign_bound)
@@ -76,13 +76,13 @@ class TheoryInstance:
     r"""Norm order of the ball."""
     rho: np.ndarray
     r"""$\rho = d^{\pi_i}$, the state distribution of the trust regions."""
-    estep: EStep
+    estep: TabularEStep
     """The exact E-step from $\\pi_i$."""
     nu_i: np.ndarray
     r"""The training adversary: exact MC adversary of $\pi_i$ within $\epsilon$."""
-    vanilla: MStep
+    vanilla: TabularMStep
     r"""Vanilla M-step, $\pi^{(V)}_{i+1}$."""
-    robust: MStep
+    robust: TabularMStep
     r"""Robust M-step, $\pi^{(R)}_{i+1}$."""
 
 
@@ -96,7 +96,7 @@ def random_instance(seed: int, p: float = np.inf) -> TheoryInstance:
       $\kappa = V_c^{\pi_i}(\mu_0)$.
     * $\delta, \xi, \tilde\xi$ log-uniform on $[10^{-3}, 1]$ (Table 4 uses $10^{-3}$ to $0.1$);
       $\epsilon$ a distance quantile in $[0.05, 0.6]$.
-    * E-step (:func:`~safer_lit.tabular_em.estep`, threshold :func:`~safer_lit.tabular_em.estep_threshold`), vanilla and robust M-steps
+    * E-step (:func:`~safer_lit.tabular_em.exact_estep`, threshold :func:`~safer_lit.tabular_em.estep_threshold`), vanilla and robust M-steps
       with $\rho = d^{\pi_i}$; the robust M-step uses the exact MC adversary of $\pi_i$. A
       $\tilde\xi$ below :data:`FLOOR_MARGIN` times the feasibility floor (:func:`~safer_lit.tabular_em.robust_kl_floor`
       with $\xi$) is raised to it (recorded in ``xi_adv``).
@@ -114,7 +114,7 @@ def random_instance(seed: int, p: float = np.inf) -> TheoryInstance:
     ev = tb.evaluate(cmdp, pi_i)
     kappa = ev.v_c_mu0
     rho = ev.d_pi
-    e = estep(pi_i, ev.q_r, ev.q_c, rho, estep_threshold(cmdp, pi_i, kappa), delta)
+    e = exact_estep(pi_i, ev.q_r, ev.q_c, rho, estep_threshold(cmdp, pi_i, kappa), delta)
     nu_i = tb.optimal_adversary(cmdp, pi_i, epsilon, p, "mc").nu
     vanilla = vanilla_mstep(pi_i, e.q, rho, xi)
     xi_adv = max(xi_adv, FLOOR_MARGIN * robust_kl_floor(pi_i, rho, nu_i, xi))
@@ -304,7 +304,7 @@ class MStepComparison:
 
     table: Any
     r"""One row per M-step (``vanilla``, then ``robust`` per $\tilde\xi$); see :func:`compare_msteps`."""
-    estep: EStep
+    estep: TabularEStep
     r"""The E-step shared by all M-steps."""
     nu_i: np.ndarray
     r"""Training adversary: exact MC adversary of $\pi_i$."""
@@ -329,7 +329,7 @@ def compare_msteps(cmdp: TabularCMDP, pi_i: np.ndarray, kappa: float, *, delta: 
     pi_i = tb.check_policy(cmdp, pi_i, "pi_i", single=True)
     ev = tb.evaluate(cmdp, pi_i)
     rho = ev.d_pi
-    e = estep(pi_i, ev.q_r, ev.q_c, rho, estep_threshold(cmdp, pi_i, kappa), delta)
+    e = exact_estep(pi_i, ev.q_r, ev.q_c, rho, estep_threshold(cmdp, pi_i, kappa), delta)
     nu_i = tb.optimal_adversary(cmdp, pi_i, epsilon, p, "mc").nu
     steps = [("vanilla", float("nan"), vanilla_mstep(pi_i, e.q, rho, xi))]
     for x in xi_adv_grid:
@@ -388,10 +388,10 @@ def em_run(cmdp: TabularCMDP, pi_0: np.ndarray, kappa: float, *, delta: float, x
         kappa_t = max(float(kappa), ev.v_c_mu0)
         feasible = True
         try:
-            e = estep(pi, ev.q_r, ev.q_c, rho, estep_threshold(cmdp, pi, kappa), delta)
+            e = exact_estep(pi, ev.q_r, ev.q_c, rho, estep_threshold(cmdp, pi, kappa), delta)
         except ValueError:
             feasible = False
-            e = estep(pi, -ev.q_c, ev.q_c, rho, np.inf, delta)
+            e = exact_estep(pi, -ev.q_c, ev.q_c, rho, np.inf, delta)
         used = float("nan")
         if xi_adv is None:
             new = vanilla_mstep(pi, e.q, rho, xi).pi
