@@ -1,4 +1,4 @@
-"""The paper's four Bullet-Safety-Gym tasks as CMDPs (Sections 3.1 and 5, Table 4).
+r"""The paper's four Bullet-Safety-Gym tasks as CMDPs (Sections 3.1 and 5, Table 4).
 
 The tasks are the real ``bullet-safety-gym`` 1.4.0 environments on ``pybullet``.
 What this module adds:
@@ -10,7 +10,7 @@ What this module adds:
   in the paper although bullet-safety-gym 1.4.0 registers 200) and makes the
   env *actually* seedable (see :class:`SeededBulletEnv`).
 * :func:`cost_threshold`, the episodic-to-Q-value threshold conversion of
-  Appendix B.1.
+  Appendix B.1, $\kappa = \kappa_H (1 - \gamma^H) / (H (1 - \gamma))$, with H the horizon.
 
 Per-step cost is 0 or 1 and arrives in ``info["cost"]``. Circle tasks: cost 1
 when |x| > 6 (outside the safe strip). Run tasks: cost 1 when |y| > 2 or when

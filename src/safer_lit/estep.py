@@ -102,8 +102,7 @@ Statuses (:data:`STATUSES`)
     No weights within KL delta of the prior meet the cost bound (decision 4).
 ``"max_iter"``
     Neither path met the tolerance; the last iterate is returned and
-    ``message`` gives the KKT residuals. Not seen in the tests or in the
-    3,400-instance stress runs made while writing this; reported, never hidden.
+    ``message`` gives the KKT residuals: reported, never hidden.
 """
 
 from __future__ import annotations

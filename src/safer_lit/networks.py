@@ -12,7 +12,13 @@ Off-policy (CVPO, SAFER):
 * :class:`QEnsemble`, a critic made of ``n_members`` MLPs whose weights are
   stacked so that all members run in one batched matmul. The reward critic is
   an ensemble of 2 with a min backup; the cost critic has one member.
-* :func:`td_target`, :func:`critic_loss`, :func:`polyak_update`, Eqs. (58)-(61).
+* :func:`td_target`, :func:`critic_loss`, :func:`polyak_update`, Eqs. (58)-(61):
+
+  $$y_f = f + \gamma (1 - d)\, \mathbb{E}_{a' \sim \pi}[Q'_f(s', a')],\quad
+  \mathcal{L}(\phi_f) = \mathbb{E}_{\mathcal{D}}\big[(Q_f(s, a) - y_f)^2\big],\quad
+  \phi'_f \leftarrow \rho\,\phi'_f + (1 - \rho)\,\phi_f,$$
+
+  for the reward ($f = r$) and the cost ($f = c$) critic, $Q'$ the target critic.
 
 On-policy (PPOL, SA-PPOL, ADV-PPOL; the update is :mod:`safer_lit.ppo`):
 
@@ -254,8 +260,8 @@ class GaussianActor(nn.Module):
     ``min_std + (max_std - min_std) * sigmoid(.)`` and each off-diagonal entry is
     ``max_std * tanh(. / max_std)``, so every entry of L lies within ``max_std`` and the
     std of action dimension i is at most ``sqrt(i + 1) * max_std``. Not in the paper: an
-    option measured against SAFER's widening policy (``safer_lit.offpolicy``,
-    ``max_policy_std``).
+    option against the widening of SAFER's policy (``safer_lit.offpolicy``,
+    ``max_policy_std``; ``docs/offpolicy_findings.md``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int] = (256, 256),
@@ -372,13 +378,10 @@ class QEnsemble(nn.Module):
     observation block is computed once per state and broadcast over the K
     actions, and the ``(N K, d_s + d_a)`` concatenated input is never built.
 
-    Members run in a Python loop of ``F.linear`` calls. Stacking their weights
-    into ``(E, fan_in, fan_out)`` and using one ``torch.baddbmm`` per layer was
-    measured too (1 thread, 256 x 32 particles, E = 2): 28-33 ms against
-    20-23 ms for the loop, and no faster for a training batch. The evaluation is
-    compute-bound (about 1 GFLOP per member for the 256 x 256 layer), so
-    batching the members saves no work, and the batched kernel is slower than
-    two plain matmuls.
+    Members run in a Python loop of ``F.linear`` calls: the evaluation is compute-bound
+    (about 1 GFLOP per member for the 256 x 256 layer over the E-step's particles), so
+    stacking the members into one batched kernel per layer saves no work, and on one
+    thread ``torch.baddbmm`` over stacked weights ran slower than the plain matmuls.
 
     Shapes: ``obs (..., d_s)`` with ``act (..., d_a)`` of the same leading shape,
     or ``obs (N, d_s)`` with ``act (N, K, d_a)`` (K particles per state); the
@@ -401,7 +404,7 @@ class QEnsemble(nn.Module):
         sizes = (self.obs_dim + self.act_dim, *hidden, 1)
         self.n_layers = len(sizes) - 1
         # weights[j * n_layers + l] is member j's layer l, shape (fan_out, fan_in) as in
-        # nn.Linear (measured a little faster than (fan_in, fan_out) with torch.addmm)
+        # nn.Linear (a little faster than (fan_in, fan_out) with torch.addmm)
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for _ in range(self.n_members):

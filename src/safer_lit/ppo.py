@@ -23,119 +23,54 @@ The pieces are:
 * :func:`robustness_regulariser`, the SA-PPOL term (Algorithm 4, line 7), in KL or MSE form.
 * :class:`PPOConfig` and :func:`ppo_update`, one epoch's actor and critic iterations.
 
-Where the paper, the public code and this module differ
--------------------------------------------------------
-"rsrl" is the authors' public code (``../shared/REFERENCE.md``). Facts about it
-that REFERENCE.md does not list were read from its source. They are marked
-"(rsrl source)".
+Equations
+---------
+With $r = \pi_\theta(a|s)/\pi_{\theta_k}(a|s)$ and advantages $A_r$, $A_c$ of the data
+collected by $\pi_{\theta_k}$:
 
-**The cost term of Eq. (70).** Eq. (70) reads
-$\ell_{ppol} = \frac{1}{1+\lambda}(\ell_{ppo} - \lambda A_c^{\pi_{\theta_k}}(s,a))$.
-Read literally, $A_c$ is a constant of the data: it has no gradient with respect to
-$\theta$, so the cost would never enter the update and $\lambda$ would only
-rescale the reward objective. The term that trains is the importance-weighted
-cost advantage $\frac{\pi_\theta(a|s)}{\pi_{\theta_k}(a|s)} A_c$. Its gradient at
-$\theta_k$ is the policy gradient of $J_c$. rsrl uses it, unclipped (rsrl source:
-the ratio times the cost advantage times the multiplier), and so does this module:
-``cost_surrogate="ratio"``. ``cost_surrogate="clipped"`` is the pessimistic clipped
-form $\max(rA_c, \mathrm{clip}(r)A_c)$. It is offered for experiments, and it is
-not the default. The loss minimised is $-\ell_{ppol}$, averaged over the batch.
+$$\ell_{ppo} = \min\big(r A_r,\ \mathrm{clip}(r, 1-\epsilon, 1+\epsilon) A_r\big), \qquad (69)$$
 
-**Clip 0.2, not 0.02.** B.3.2 says "a clipping coefficient of 0.02". rsrl's PPO
-ratio clip is 0.2 (REFERENCE.md), the usual PPO value, and this module uses 0.2:
-``clip_ratio=0.2``. rsrl also clips the actor's *gradient norm* at 0.02 before
-every actor step (rsrl source). That is the likely origin
-of the paper's number, so ``max_grad_norm=0.02`` is the default too. Under Adam,
-a norm clip mostly rescales each step's gradient, so its effect on the update is small.
+$$\mathcal{L}_{ppol} = -\frac{1}{1+\lambda}\Big(\overline{\ell_{ppo}} - \lambda\,\overline{r A_c}\Big)
+\quad\text{(Eq. 70, minimised)},$$
 
-**Advantage normalisation.** It is done once over the whole epoch's batch, not
-per minibatch. Reward advantages are standardised to mean 0 and std 1
-(``adv_r_norm="standardize"``, as in rsrl). Cost advantages are only *centred*
-(``adv_c_norm="center"``). rsrl leaves them raw (rsrl source). Centring changes
-no expected gradient:
-$\nabla_\theta \mathbb{E}_{a\sim\pi_{\theta_k}}[\tfrac{\pi_\theta}{\pi_{\theta_k}} b] = b\,\nabla_\theta 1 = 0$.
-It only lowers the variance. Not rescaling keeps the units that $\lambda$ trades
-against. Both modes are configurable.
+plus $\beta\,\tilde L_{KL}$ for SA-PPOL, with the regulariser of Algorithm 4, line 7,
 
-**PID Lagrangian.** The error is $e_k = \bar J_{c,k} - d$, where $\bar J_{c,k}$ is the mean
-episodic cost of the epoch's finished episodes and $d$ is the cost limit. The
-paper writes that the controller acts on $V_c^\pi$. rsrl feeds it the measured
-episode cost (REFERENCE.md), and so does this module. Then
+$$\tilde L_{KL} = D_{KL}\big(\mathrm{sg}[\pi_\theta(\cdot|s)]\ \|\ \pi_\theta(\cdot|\tilde s)\big)
+\quad\text{(or, ``mse``: } \|\mathrm{sg}[\mu_\theta(s)] - \mu_\theta(\tilde s)\|_2^2).$$
+
+The multiplier is a PID controller on the epoch's mean episodic cost, $e_k = \bar J_{c,k} - d$:
 
 $$I_k = \max(0, I_{k-1} + e_k),\quad D_k = \max(0, \hat J_k - \hat J_{k-1}),\quad
-\lambda_k = \max\big(0,\ K_P \max(0, \hat e_k) + K_I I_k + K_D D_k\big).$$
+\lambda_k = \max\big(0,\ K_P \max(0, \hat e_k) + K_I I_k + K_D D_k\big),$$
 
-The integral is clamped at 0 from below (anti-windup) and has no upper cap. A long
-run of satisfied epochs therefore cannot bank a negative reserve that would
-delay the reaction to a later violation. The derivative is one-sided: a rising
-cost raises $\lambda$, a falling one does not lower it. $\hat e$ and $\hat J$ are
-exponential moving averages of $e$ and $J$ with rates ``ema_p`` and ``ema_d``, as
-in Stooke et al. (2020). The default is 0, no smoothing: the raw signals, as in rsrl.
-The derivative is 0 at the first update. rsrl starts from a previous error of 0,
-which gives a one-off kick of $K_D \max(0, e_0)$, at most 0.001 e_0 (rsrl source).
+with $\hat e$, $\hat J$ exponential moving averages (rates ``pid_ema_p``, ``pid_ema_d``; 0 =
+the raw signals). The actor loop stops when $k_3 = \mathbb{E}[(r - 1) - \log r]$, an
+estimate of $D_{KL}(\pi_{\theta_k}\|\pi_\theta)$ on the step's minibatch, exceeds
+``kl_stop_factor * target_kl``.
 
-**Iterations and minibatches.** One *iteration* is one gradient step on one
-minibatch of ``minibatch_size`` (Table 4: 300). Minibatches are drawn from
-shuffled passes over the batch. Each pass covers every sample exactly once, then
-a new permutation starts. The actor runs up to ``actor_iters`` steps (Table 4:
-80, 80, 80, 160) and stops early on the target KL. The critics run ``critic_iters``
-steps (80). ``minibatch_size=None`` makes every iteration a full-batch step,
-which is what rsrl does (rsrl source: actor and value updates on the whole
-epoch's data; its ``batch_size=300`` is the minibatch of the off-policy Q critics
-that the attackers use). Cost on this machine (1 thread, (256, 256) nets,
-Ball-Circle's 45,000 samples, 80 + 80 iterations with the regulariser): 0.8 s a
-call with minibatches of 300, against 112 s with full batches. With minibatches,
-80 actor steps see 24,000 samples, about half the epoch's batch.
+Readings
+--------
+Where the paper leaves room, the defaults read it as follows; ``docs/onpolicy.md`` says
+why, and ``docs/public_code.md`` what the authors' public code does.
 
-**Target KL.** Before each actor step, the KL between $\pi_{\theta_k}$ and the current
-$\pi_\theta$ is estimated on the step's minibatch. The step is skipped and the
-actor loop ends when the estimate exceeds ``1.5 * target_kl`` (REFERENCE.md). The
-estimator is $k_3 = \mathbb{E}[(r - 1) - \log r]$ with $r = \pi_\theta/\pi_{\theta_k}$.
-It is unbiased for $D_{KL}(\pi_{\theta_k}\|\pi_\theta)$, never negative, and has lower
-variance than $k_1 = \mathbb{E}[-\log r]$, which rsrl uses on its full batch.
-On a 300-sample minibatch $k_1$ can even be negative. ``kl_estimator="k1"`` is available.
-
-**The SA-PPOL regulariser.** Algorithm 4, line 7:
-$\tilde L_{KL} = D_{KL}(\pi(\cdot|s)\,\|\,\pi_\theta(\cdot|\tilde s))$, "no gradient from $\pi(s)$".
-Here $\pi(\cdot|s)$ is the *current* policy on the clean state with its gradient
-stopped, recomputed at every iteration, as in SA-PPO (Zhang et al., 2020a). The
-KL is the exact closed form between the two Gaussians (:func:`safer_lit.networks.kl_full`),
-and it is the default. rsrl's SA-PPOL uses an MSE instead (REFERENCE.md),
-$\|\mathrm{sg}[\mu_\theta(s)] - \mu_\theta(\tilde s)\|_2^2$, summed over action dimensions
-and averaged over states, with weight 1 (rsrl source). That form is
-``regulariser="mse"``. For the diagonal actor with a state-independent
-$\sigma$ (:class:`~safer_lit.networks.DiagonalGaussianActor`), the KL reduces to
-$\tfrac12 \sum_j (\mu_j(s) - \mu_j(\tilde s))^2 / \sigma_j^2$. It is the MSE
-weighted by $1/(2\sigma^2)$, so the two forms differ by a per-dimension scale that
-grows as the policy sharpens. The weight $\beta$ (Algorithm 4, line 9) is not
-given in the paper. It is ``beta=1.0``, rsrl's weight. The term is added after
-the division by $1 + \lambda$, as in Algorithm 4, line 9.
-The perturbed states are computed once per epoch, before the actor iterations
-(Algorithm 4, line 4). They are an input of :func:`ppo_update`.
-
-A measured caveat of the stop-gradient. The clean and the perturbed policy
-share θ. A step on $\mathrm{sg}[\pi(s)]$ moves $\pi_\theta(\cdot|s)$ almost as much
-as $\pi_\theta(\cdot|\tilde s)$, so the part of the step that shrinks the gap
-is only second order. In one test, the regulariser was optimised *alone* with
-Adam: the (256, 256) actor, 3,000 random 8-d states, $\tilde s = s \pm 0.05$,
-80 full-batch steps at lr 3e-4. With the stop-gradient the KL rose from
-4.3e-5 to 1.5e-3. With the gradient through both states it fell to 8.5e-7.
-Alongside the PPO loss the term is therefore a weak smoothness pressure.
-``regulariser_stop_gradient=False`` gives the two-sided form. The default
-keeps Algorithm 4.
-
-**Value targets.** The critics regress on the GAE λ-returns $A_t + V(s_t)$. rsrl
-regresses on the discounted reward-to-go, bootstrapped at cuts. That is the
-λ-return with λ = 1 and is ``value_target_lambda=1.0``.
-
-**The actor.** B.3.2: "Gaussian policies with mean vectors given as the outputs of
-neural networks, and with variances that are separate learnable parameters".
-:class:`~safer_lit.networks.DiagonalGaussianActor` is that actor. Its mean is squashed into the action
-box by a tanh. rsrl squashes with a scaled sigmoid, which is the same map up to a
-factor 2 in the pre-activation. Its log-std starts at -0.5 (rsrl source). Every
-function here takes any actor with ``distribution(obs)`` returning a
-:class:`~safer_lit.networks.CholeskyGaussian` and a ``mean_action(obs)``, so
-:class:`~safer_lit.networks.GaussianActor` works too.
+* The cost term of Eq. (70) is the importance-weighted $r A_c$ (``cost_surrogate="ratio"``;
+  Eq. 70's literal $A_c$ has no gradient in $\theta$); ``"clipped"`` is $\max(rA_c,
+  \mathrm{clip}(r)A_c)$.
+* The ratio clip is 0.2 and the actor's gradient norm is clipped at 0.02
+  (``clip_ratio``, ``max_grad_norm``): B.3.2's "clipping coefficient of 0.02" read as
+  the latter.
+* Advantages are normalised once over the epoch's batch: reward advantages
+  standardised, cost advantages only centred (``adv_r_norm``, ``adv_c_norm``).
+* One iteration is one Adam step on a minibatch of ``minibatch_size`` (Table 4: 300),
+  drawn from consecutive shuffled passes; ``None`` = full-batch steps.
+* $\pi(\cdot|s)$ in the regulariser is the current policy on the clean state, gradient
+  stopped (``regulariser_stop_gradient``), recomputed every iteration; $\beta = 1$; the
+  term is added after the division by $1 + \lambda$ (Algorithm 4, line 9). The perturbed
+  states are computed once per epoch (Algorithm 4, line 4), an input of :func:`ppo_update`.
+* Every function takes any actor with ``distribution(obs)`` returning a
+  :class:`~safer_lit.networks.CholeskyGaussian` and a ``mean_action(obs)``
+  (:class:`~safer_lit.networks.DiagonalGaussianActor`, B.3.2, or
+  :class:`~safer_lit.networks.GaussianActor`).
 """
 
 from __future__ import annotations
@@ -348,7 +283,7 @@ def robustness_regulariser(actor: nn.Module, obs: Tensor, obs_perturbed: Tensor,
     ``clean`` may pass $\pi_\theta(\cdot|s)$ if it is already computed. With
     ``stop_gradient`` (the default, Algorithm 4) it is detached here either way.
     ``stop_gradient=False`` lets the gradient flow through both states (see the
-    module docstring for a measurement). Both forms are 0 when $\tilde s = s$.
+    measurement in ``docs/onpolicy.md``). Both forms are 0 when $\tilde s = s$.
     """
     check_choice("kind", kind, REGULARISERS)
     if not isinstance(stop_gradient, bool):
@@ -384,7 +319,7 @@ class PPOConfig:
 
     clip_ratio: float = 0.2
     """PPO ratio clip epsilon of Eq. (69) (REFERENCE.md: 0.2; B.3.2's "0.02" is read as the
-    gradient-norm clip, see ``max_grad_norm`` and the module docstring)."""
+    gradient-norm clip, see ``max_grad_norm`` and ``docs/onpolicy.md``)."""
     target_kl: float | None = 0.01
     """Target KL of early stopping (B.3.2 delta_KL = 0.01); ``None`` disables it."""
     kl_stop_factor: float = 1.5

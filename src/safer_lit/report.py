@@ -297,8 +297,8 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
 
 
 def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
-    """Issue 5's Ball-Circle targets at ``budget``, each checked by the rule written below
-    on the means of :func:`~safer_lit.tables.table2` (the table itself is the
+    """The off-policy learners' Ball-Circle targets at ``budget``, each checked by the rule
+    written below on the means of :func:`~safer_lit.tables.table2` (the table itself is the
     ``table2-ball-circle`` section)."""
     t = table2(table2_evaluations(budget, "ball-circle", results_root))
     if t.empty:
@@ -613,9 +613,8 @@ def figure2_level(frame: pd.DataFrame, task: str) -> float:
     run's final best reward. At least half the runs reach it.
 
     Why the median of all runs: "at the same task reward" must be a reward the task's learners
-    actually earn. A level set by SAFER's or ADV-PPOL's own final reward (the rule before
-    session 6) let a failing SAFER run (Car-Circle, best reward 28) pick a level of 23, which
-    every method passes within a few epochs, so the comparison said nothing.
+    actually earn. A level set by one method's own final reward lets a failing run pick a
+    level that every method passes within a few epochs, and then the comparison says nothing.
     """
     sub = frame[frame.task == task]
     if sub.empty:

@@ -162,8 +162,8 @@ def gae(rewards, values, last_value, terminated, truncated, gamma: float = 0.995
 def normalize_advantages(adv: Tensor, mode: str) -> Tensor:
     """Normalise advantages over the whole batch: ``none``, ``center`` (minus the mean) or ``standardize``.
 
-    ``standardize`` divides by the population std plus 1e-8. See the module
-    docstring for why the cost advantages are only centred.
+    ``standardize`` divides by the population std plus 1e-8. ``docs/onpolicy.md`` says
+    why the cost advantages are only centred.
     """
     check_choice("mode", mode, ADV_NORMS)
     if mode == "none":
