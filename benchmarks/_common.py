@@ -1,6 +1,6 @@
 """Shared set-up of the benchmark scripts (not a benchmark itself: ``make bench`` skips ``_*.py``).
 
-One thread everywhere, the peer's matched settings (REFERENCE.md), and a learner
+One thread everywhere, the peer's matched settings (FSRL's CVPO, ``docs/public_code.md``), and a learner
 with a filled replay buffer and a few updates behind it, so that the critics are
 no longer at their initialisation when an update or an attack is timed.
 """
@@ -23,7 +23,7 @@ import torch  # noqa: E402
 TASK = "ball-circle"
 MATCHED = dict(particles=32, batch_size=256, updates_per_step=0.2, hidden_sizes=(128, 128),
                update_after=1000, torch_threads=1)
-"""The settings at which REFERENCE.md measured the FSRL peer (K, N, updates per step, nets)."""
+"""The settings at which the FSRL peer is run and matched (K, N, updates per step, nets)."""
 
 
 def machine_line(what: str, t0: float) -> str:

@@ -5,9 +5,9 @@ Runs in its own venv (FSRL needs numpy<2 and an old setuptools):
     make peer-venv                       # builds .venv-peer
     WANDB_MODE=disabled .venv-peer/bin/python benchmarks/peer_fsrl.py --steps 4000
 
-It trains FSRL's ``CVPOAgent.learn()`` at the settings REFERENCE.md matched
+It trains FSRL's ``CVPOAgent.learn()`` at the matched settings of ``_common.MATCHED``
 (K = 32 particles, batch 256, 0.2 updates per env step, 128x128 nets, one
-thread) and prints one JSON line with env steps, seconds and env steps/s.
+thread; ``docs/public_code.md`` says what FSRL is) and prints one JSON line with env steps, seconds and env steps/s.
 The safer-lit benchmarks call it as a subprocess when ``.venv-peer`` exists.
 """
 

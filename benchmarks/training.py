@@ -5,8 +5,8 @@
     .venv/bin/python benchmarks/training.py --baseline 92fd402     # also that commit's code: before/after
     .venv/bin/python benchmarks/training.py --baseline 92fd402,HEAD~1 --only cvpo-vanilla,safer
 
-Everything runs in this one benchmark run, on one thread, at the settings at which
-REFERENCE.md measured the peer: K = 32 particles, minibatch 256, 0.2 updates per env
+Everything runs in this one benchmark run, on one thread, at the peer's matched settings
+(``_common.MATCHED``): K = 32 particles, minibatch 256, 0.2 updates per env
 step, (128, 128) networks, 1000 env steps per epoch. The peer is FSRL's
 ``CVPOAgent.learn()`` (``benchmarks/peer_fsrl.py``), run from ``.venv-peer``
 (``make peer-venv``) when that venv exists. Every contestant runs in a fresh

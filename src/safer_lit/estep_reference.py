@@ -201,7 +201,7 @@ def solve_dual_slsqp(q_r: Any, q_c: Any, kappa: float, delta: float, weights: An
                      maxiter: int = 10, evaluator: str = "natural") -> DualSolution:
     """Baseline: SciPy SLSQP on Eq. (6) with a finite-difference gradient.
 
-    The defaults are those of the public CVPO code (REFERENCE.md): start
+    The defaults are those of the public CVPO code (``docs/public_code.md``): start
     (0.1, 0.1), bounds (1e-6, 1e5) on both variables, ``ftol`` 1e-3, at most 10
     iterations. ``evaluator="natural"`` writes g directly on (N, K) arrays, the
     way such code is usually written; ``"fast"`` reuses this module's one-pass

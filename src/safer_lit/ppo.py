@@ -257,7 +257,7 @@ def approx_kl(logp_old: Tensor, logp: Tensor, estimator: str = "k3") -> Tensor:
 
 
 def kl_early_stop(kl: float, target_kl: float | None = 0.01, factor: float = 1.5) -> bool:
-    """Whether to stop the actor iterations: ``kl > factor * target_kl`` (REFERENCE.md: 1.5 x 0.01).
+    """Whether to stop the actor iterations: ``kl > factor * target_kl`` (rsrl: 1.5 x 0.01).
 
     ``target_kl=None`` disables early stopping.
     """
@@ -311,31 +311,32 @@ def robustness_regulariser(actor: nn.Module, obs: Tensor, obs_perturbed: Tensor,
 class PPOConfig:
     """Hyperparameters of one PPO-Lagrangian update (the on-policy baselines of B.2.2 and B.3.2).
 
-    Defaults follow B.3.2 and REFERENCE.md. :meth:`from_preset` takes the
+    Defaults follow B.3.2 and, where it is silent, rsrl (``docs/public_code.md``).
+    :meth:`from_preset` takes the
     per-task values of Table 4 (left half). Run-level numbers (epochs, env steps per epoch,
     horizon, cost limit, attack epsilon) belong to the run config and are read from
     :mod:`safer_lit.presets` and :data:`safer_lit.envs.TASKS`.
     """
 
     clip_ratio: float = 0.2
-    """PPO ratio clip epsilon of Eq. (69) (REFERENCE.md: 0.2; B.3.2's "0.02" is read as the
+    """PPO ratio clip epsilon of Eq. (69) (rsrl: 0.2; B.3.2's "0.02" is read as the
     gradient-norm clip, see ``max_grad_norm`` and ``docs/onpolicy.md``)."""
     target_kl: float | None = 0.01
     """Target KL of early stopping (B.3.2 delta_KL = 0.01); ``None`` disables it."""
     kl_stop_factor: float = 1.5
-    """Stop the actor iterations when the estimated KL exceeds this times ``target_kl`` (REFERENCE.md)."""
+    """Stop the actor iterations when the estimated KL exceeds this times ``target_kl`` (rsrl: 1.5)."""
     kl_estimator: str = "k3"
     """:data:`KL_ESTIMATORS`: ``k3`` (non-negative, low variance) or ``k1`` (rsrl)."""
     actor_iters: int = 80
     """Maximum actor gradient steps per epoch (Table 4 "actor optimization step": 80, 80, 80, 160)."""
     critic_iters: int = 80
-    """Critic gradient steps per epoch (REFERENCE.md: 80)."""
+    """Critic gradient steps per epoch (rsrl: 80)."""
     minibatch_size: int | None = 300
     """Samples per gradient step (Table 4 "minibatch size"); ``None`` = the full batch, as rsrl does."""
     actor_lr: float = 3e-4
-    """Actor Adam learning rate (REFERENCE.md 3e-4; Table 4: 5e-4, 3e-4, 3e-4, 5e-4)."""
+    """Actor Adam learning rate (rsrl: 3e-4; Table 4: 5e-4, 3e-4, 3e-4, 5e-4)."""
     critic_lr: float = 1e-3
-    """Critic Adam learning rate (Table 4, REFERENCE.md: 1e-3)."""
+    """Critic Adam learning rate (Table 4 and rsrl: 1e-3)."""
     gamma: float = 0.995
     """Discount factor of GAE, for both reward and cost (B.3.2)."""
     gae_lambda: float = 0.97
