@@ -41,7 +41,7 @@ SEED = 0
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, evaluate, offpolicy, plots, presets, sweep, tables
+from safer_lit import envs, offpolicy, plots, presets, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -122,20 +122,17 @@ for task in budget.train_tasks:
 # `budget.eval_attack_steps` steps of lr 0.2 (the paper: 200), $\epsilon$ of Table 2.
 
 # %%
-results = files["evaluations"][list(evaluate.COLUMNS)]   # label = method here (no overrides)
-results.to_csv(results_dir(budget.name) / "05_main_results_episodes.csv", index=False)
-assert set(results.columns) == set(evaluate.COLUMNS)
-ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)
+# one output format for every method (evaluate.COLUMNS); label = method here (no overrides)
+results = tables.write_episodes(files["evaluations"],
+                                results_dir(budget.name) / "05_main_results_episodes.csv")
+ours = tables.evaluation_means(results)
 ours.unstack("attack")
 
 # %% [markdown]
 # Paper against ours (the paper: 50 episodes x 5 seeds, 0.6-0.9M env steps):
 
 # %%
-for task in budget.train_tasks:
-    print(envs.get_task(task).paper_name)
-    table = tables.table2(results[results.task == task])   # Table 2's rules: ★ and the average
-    display(tables.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
+tables.table2_beside_paper(results)   # Table 2's rules: ★ and the average
 
 # %% [markdown]
 # The issue's targets on Ball-Circle. They are measured, not asserted: a budget smaller

@@ -44,7 +44,7 @@ SEED = 0
 # %%
 import matplotlib.pyplot as plt
 import pandas as pd
-from safer_lit import agents, envs, evaluate, plots, presets, report, sweep, tables
+from safer_lit import agents, envs, plots, presets, report, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -161,10 +161,10 @@ for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cos
 # the same `evaluate.evaluate_cached` files as notebook 05 for SAFER.
 
 # %%
-results = files["evaluations"][list(evaluate.COLUMNS)]   # label = method here (no overrides)
-results.to_csv(results_dir(budget.name) / "07_training_cost_episodes.csv", index=False)
-assert list(results.columns) == list(evaluate.COLUMNS), "one output format for every method"
-ours = results.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)
+# one output format for every method (evaluate.COLUMNS); label = method here (no overrides)
+results = tables.write_episodes(files["evaluations"],
+                                results_dir(budget.name) / "07_training_cost_episodes.csv")
+ours = tables.evaluation_means(results)
 ours.unstack("attack")
 
 # %% [markdown]
@@ -172,10 +172,7 @@ ours.unstack("attack")
 # steps; it reports no PPOL row):
 
 # %%
-for task in budget.train_tasks:
-    print(envs.get_task(task).paper_name)
-    table = tables.table2(results[results.task == task])   # Table 2's rules: ★ and the average
-    display(tables.compare_with_paper(table, task, tuple(dict.fromkeys(table.method))))
+tables.table2_beside_paper(results)   # Table 2's rules: ★ and the average
 
 # %% [markdown]
 # ## Summary

@@ -139,6 +139,32 @@ def test_table2_statistics_marks_and_failing_rule():
     assert [m for (m, s), r in t.iterrows() if s == "mr" and r.shaded] == ["cvpo-random", "safer"]
 
 
+def test_notebook_evaluation_tables(tmp_path):
+    """What notebooks 05 and 07 show of their evaluations: the episodes file, the means, and
+    Table 2 beside the paper for each task."""
+    df = _synthetic_table2_frame()
+    mixed = pd.concat([df, _episodes("safer", "natural", [7, 9], [1, 3], task="car-circle")],
+                      ignore_index=True)
+    shuffled = mixed[["cost", "reward", "episode", "eps", "attack", "seed", "task", "method"]]
+    episodes = tables.write_episodes(shuffled.assign(extra=1), tmp_path / "episodes.csv")
+    assert list(episodes.columns) == ["method", "task", "seed", "attack", "eps", "episode",
+                                      "reward", "cost"]
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "episodes.csv"), episodes)
+    with pytest.raises(ValueError, match="episode"):
+        tables.write_episodes(df.drop(columns="episode"), tmp_path / "bad.csv")
+    means = tables.evaluation_means(episodes)
+    assert means.loc[("ball-circle", "safer", "mc"), "cost"] == 3.0
+    assert means.loc[("car-circle", "safer", "natural"), "reward"] == 8.0
+    assert means.unstack("attack").shape == (5, 6)         # 5 agents x (reward, cost) x 3 attacks
+    beside = tables.table2_beside_paper(episodes)
+    assert list(dict.fromkeys(beside.index.get_level_values("task"))) == ["Ball-Circle", "Car-Circle"]
+    expected = tables.compare_with_paper(tables.table2(df), "ball-circle",
+                                         ("adv-cvpo", "cvpo-random", "cvpo-vanilla", "safer"))
+    pd.testing.assert_frame_equal(beside.loc["Ball-Circle"].reset_index(drop=True),
+                                  expected.reset_index(drop=True))
+    assert tables.table2_beside_paper(episodes.iloc[:0]).empty
+
+
 def test_table2_tie_is_broken_by_reward():
     df = pd.concat([_episodes("cvpo-vanilla", "natural", [500], [0]),
                     _episodes("a", "natural", [100], [0]), _episodes("b", "natural", [300], [0])])

@@ -30,7 +30,8 @@ __all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ON
            "largest_budget_with", "latest_table", "is_failing", "table_value", "load_evaluations",
            "table2_evaluations", "table2", "load_runs", "plain_runs", "paper_table2_form",
            "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
-           "failing_bar", "load_progress"]
+           "failing_bar", "load_progress", "write_episodes", "evaluation_means",
+           "table2_beside_paper"]
 
 
 # -----------------------------------------------------------------------------
@@ -268,6 +269,41 @@ def compare_with_paper(t: pd.DataFrame, task: str, methods: tuple[str, ...]) -> 
                      "paper cost": "-" if p is None else mean_std(p.cost, p.cost_std)})
     cols = ["method", "setting", "seeds", "episodes", "reward", "cost", "paper reward", "paper cost"]
     return pd.DataFrame(rows, columns=cols)
+
+
+def write_episodes(evals: pd.DataFrame, path: Path) -> pd.DataFrame:
+    """The per-episode evaluations in the columns of :data:`safer_lit.evaluate.COLUMNS`, in
+    that order, also written to the CSV file ``path`` (a notebook's result file)."""
+    from .evaluate import COLUMNS
+
+    missing = [c for c in COLUMNS if c not in evals.columns]
+    if missing:
+        raise ValueError(f"evaluations lack the columns {missing}; they need {list(COLUMNS)}")
+    episodes = evals[list(COLUMNS)]
+    episodes.to_csv(path, index=False)
+    return episodes
+
+
+def evaluation_means(evals: pd.DataFrame) -> pd.DataFrame:
+    """Mean reward and cost per (task, method, attack), over episodes and seeds, rounded to
+    two decimals: columns ``reward`` and ``cost`` (``.unstack("attack")`` for one row per
+    agent)."""
+    return evals.groupby(["task", "method", "attack"])[["reward", "cost"]].mean().round(2)
+
+
+def table2_beside_paper(evals: pd.DataFrame) -> pd.DataFrame:
+    """Table 2 / 5 of every task in ``evals`` beside the paper's rows: :func:`table2` (★ and
+    the average) through :func:`compare_with_paper`, with the methods in the order they
+    first appear, one block per task under the task's paper name."""
+    from .envs import get_task
+
+    blocks = {}
+    for task in dict.fromkeys(evals.task):
+        t = table2(evals[evals.task == task])
+        blocks[get_task(task).paper_name] = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))
+    if not blocks:
+        return pd.DataFrame()
+    return pd.concat(blocks, names=["task", None])
 
 
 # -----------------------------------------------------------------------------
