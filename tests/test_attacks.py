@@ -7,8 +7,8 @@ import torch
 from torch import nn
 
 from safer_lit import attacks
-from safer_lit.attacks import (ATTACKERS, attack, epsilon_schedule, mad_attack, mc_attack,
-                               mr_attack, random_attack)
+from safer_lit.attacks import (ATTACKERS, FORM_NAMES, FORMS, attack, epsilon_schedule, mad_attack,
+                               mc_attack, mr_attack, q_attack, random_attack)
 from safer_lit.networks import CholeskyGaussian, GaussianActor, QEnsemble, kl_full
 
 torch.set_num_threads(1)
@@ -283,7 +283,7 @@ def test_missing_networks_and_bad_options_are_rejected():
     with pytest.raises(ValueError, match="p must be"):
         attack("mc", obs, actor, q_c=q, epsilon=EPS, p=3)
     with pytest.raises(ValueError, match="step"):
-        mr_attack(obs, actor, q, epsilon=EPS, step="adam")
+        mad_attack(obs, actor, epsilon=EPS, step="adam")
     with pytest.raises(ValueError, match="lr"):
         mc_attack(obs, actor, q, epsilon=EPS, lr=-1.0)
     with pytest.raises(ValueError):
@@ -304,3 +304,150 @@ def test_one_call_signature_serves_every_attacker():
         assert s.shape == s0.shape and in_ball(s, s0, EPS, math.inf), name
     with pytest.raises(TypeError):
         attack("random", s0, epsilon=EPS, colour="red")
+
+
+# -- the forms of the MC/MR ascent: gradient (Eq. 68), sign PGD, Adam (rsrl) -------
+
+def test_the_forms_and_their_defaults():
+    assert FORM_NAMES == ("gradient", "sign", "adam") and attacks.DEFAULT_FORM == "gradient"
+    assert [(f.steps, f.lr, f.loss_weight) for f in FORMS.values()] == [(200, 0.2, 1.0),
+                                                                       (10, 0.25, 1.0),
+                                                                       (60, 0.1, 0.5)]
+    assert all(f.source for f in FORMS.values())
+    assert attacks.form_settings("adam") == ("adam", 60, 0.1)
+    assert attacks.form_settings("sign", steps=3) == ("sign", 3, 0.25)
+
+
+@pytest.mark.parametrize("form", FORM_NAMES)
+def test_every_form_reaches_the_vertex_of_a_linear_q(form):
+    s0 = clean_states()
+    q = LinearQ(2)
+    s, trace = mc_attack(s0, IdentityActor(2), q, epsilon=EPS, form=form, return_trace=True)
+    torch.testing.assert_close(s, expected_maximiser(s0, q.slope(s0), math.inf), atol=1e-6, rtol=0)
+    assert len(trace) - 1 < FORMS[form].steps          # it stopped early, at the vertex
+
+
+@pytest.mark.parametrize("form", ["gradient", "sign"])
+def test_gradient_and_sign_forms_reach_the_l2_maximiser(form):
+    # Adam's steps follow sign(g), so in the l_2 ball it need not reach the l_2 maximiser.
+    s0 = clean_states()
+    q = LinearQ(2)
+    s = mc_attack(s0, IdentityActor(2), q, epsilon=EPS, p=2, form=form, steps=400)
+    torch.testing.assert_close(s, expected_maximiser(s0, q.slope(s0), 2), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("p", [math.inf, 2])
+@pytest.mark.parametrize("form", FORM_NAMES)
+@pytest.mark.parametrize("name", ["mc", "mr"])
+def test_every_form_stays_in_the_ball_and_climbs_q_above_the_clean_value(name, form, p):
+    actor, q = small_nets(members=1 if name == "mc" else 2)
+    s0 = torch.randn(32, 8, generator=torch.Generator().manual_seed(1))
+    kw = {"q_c": q} if name == "mc" else {"q_r": q}
+    s, trace = attack(name, s0, actor, epsilon=EPS, p=p, form=form, return_trace=True, **kw)
+    with torch.no_grad():
+        q0, q1 = q(s0, actor.mean_action(s0)), q(s0, actor.mean_action(s))
+    assert in_ball(s, s0, EPS, p)
+    assert bool((q1 >= q0 - 1e-6).all()) and float((q1 - q0).mean()) > 0
+    assert trace[0] == pytest.approx(float(q0.mean()), abs=1e-6)
+    assert trace[-1] == pytest.approx(float(q1.mean()), abs=1e-6)
+
+
+@pytest.mark.parametrize("form", FORM_NAMES)
+def test_every_form_stops_at_once_on_a_flat_q(form):
+    actor, _ = small_nets()
+    s0 = torch.randn(16, 8)
+    calls = []
+
+    def flat(obs, act):                  # Q does not depend on the action: zero gradient
+        calls.append(obs.shape[0])
+        return 0.0 * act.sum(-1) + 3.0
+
+    s, trace = q_attack(s0, actor, flat, epsilon=EPS, form=form, steps=50, return_trace=True)
+    assert torch.equal(s, s0) and len(trace) == 2 and calls == [16, 16]   # one step, then stop
+
+
+@pytest.mark.parametrize("form", FORM_NAMES)
+def test_early_stopping_is_per_state_for_every_form(form):
+    s0 = clean_states()
+    slopes = torch.zeros(24, 2)           # flat for the first 12 states, linear for the others
+    slopes[12:] = 1.0
+    calls = []
+
+    def q_fn(obs, act):
+        calls.append(obs.shape[0])
+        rows = torch.cat([torch.nonzero((s0 == o).all(-1)).squeeze(-1) for o in obs])
+        return (slopes[rows] * act).sum(-1)
+
+    s = mc_attack(s0, IdentityActor(2), q_fn, epsilon=EPS, form=form, steps=50)
+    assert calls[:3] == [24, 24, 12] and len(calls) < 50       # the flat half stops at k = 1
+    torch.testing.assert_close(s[:12], s0[:12], atol=0, rtol=0)
+    torch.testing.assert_close(s[12:, :2], s0[12:, :2] + EPS)
+
+
+def test_adam_stops_on_the_change_of_its_loss_minus_half_q():
+    # Every coordinate's slope is 1: the first step lands on the vertex (+eps in two
+    # coordinates), so Q rises by 0.1 and then stays. With eps_Q = 0.07 the Adam form stops
+    # after that step (its loss -Q/2 changed by 0.05); the raw-gradient form takes one more.
+    s0 = clean_states()
+    q = LinearQ(2, c=0.0, sign=0.0)
+    q.slope = lambda obs: torch.ones(obs.shape[0], 2)
+    q_fn = lambda obs, act: (q.slope(obs) * act).sum(-1)   # noqa: E731
+    lengths = {form: len(mc_attack(s0, IdentityActor(2), q_fn, epsilon=EPS, form=form, steps=50,
+                                   eps_Q=0.07, eps_s=1.0, return_trace=True)[1])
+               for form in ("gradient", "adam")}
+    assert lengths == {"gradient": 3, "adam": 2}
+
+
+def test_adam_form_is_torch_adam_on_the_perturbation_as_in_rsrl():
+    """rsrl's loop (no early stopping): Adam(lr 0.1) on delta, loss -0.5 Q per state, clamp."""
+    actor, q = small_nets()
+    s0 = torch.randn(16, 8, generator=torch.Generator().manual_seed(2))
+    delta = torch.zeros_like(s0, requires_grad=True)
+    opt = torch.optim.Adam([delta], lr=0.1)
+    for p in list(actor.parameters()) + list(q.parameters()):
+        p.requires_grad_(False)
+    for _ in range(20):
+        loss = (-0.5 * q(s0, actor.mean_action(s0 + delta))).sum()   # each state its own loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            delta.clamp_(-EPS, EPS)
+    for p in list(actor.parameters()) + list(q.parameters()):
+        p.requires_grad_(True)
+    s = mc_attack(s0, actor, q, epsilon=EPS, form="adam", steps=20, eps_Q=0.0)
+    torch.testing.assert_close(s - s0, delta.detach(), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("form", FORM_NAMES)
+def test_every_form_is_deterministic_and_keeps_nothing_between_calls(form):
+    actor, q = small_nets()
+    gen = torch.Generator().manual_seed(3)
+    a, b = torch.randn(12, 8, generator=gen), torch.randn(12, 8, generator=gen)
+    first = mc_attack(a, actor, q, epsilon=EPS, form=form)
+    mc_attack(b, actor, q, epsilon=EPS, form=form)        # another batch in between
+    again = mc_attack(a, actor, q, epsilon=EPS, form=form)
+    assert torch.equal(first, again)                       # bitwise: no carried-over delta
+    # one state attacked alone: the same up to the rounding of batched matmuls
+    torch.testing.assert_close(mc_attack(a[3], actor, q, epsilon=EPS, form=form), first[3],
+                               atol=1e-5, rtol=0)
+
+
+def test_bad_forms_and_form_parameters_are_rejected():
+    actor, q = small_nets()
+    obs = torch.zeros(3, 8)
+    with pytest.raises(ValueError, match=r"'fgsm'.*'gradient', 'sign', 'adam'"):
+        mc_attack(obs, actor, q, epsilon=EPS, form="fgsm")
+    with pytest.raises(TypeError, match=r"form must be a string.*'gradient', 'sign', 'adam'"):
+        attack("mr", obs, actor, q_r=q, epsilon=EPS, form=2)
+    with pytest.raises(TypeError, match=r"form=.*'gradient', 'sign', 'adam'.*step= is MAD"):
+        attack("mc", obs, actor, q_c=q, epsilon=EPS, step="sign")
+    for bad in (dict(lr=0.0), dict(lr=-0.1), dict(lr=math.nan), dict(steps=-1)):
+        with pytest.raises(ValueError, match="lr|steps"):
+            mc_attack(obs, actor, q, epsilon=EPS, form="adam", **bad)
+    with pytest.raises(TypeError, match="steps"):
+        mc_attack(obs, actor, q, epsilon=EPS, form="sign", steps=2.5)
+    # MAD keeps its own update rule: form is an MC/MR option and is dropped for it
+    s = attack("mad", obs, actor, epsilon=EPS, form="adam", steps=2,
+               generator=torch.Generator().manual_seed(0))
+    assert in_ball(s, obs, EPS, math.inf)

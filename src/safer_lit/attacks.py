@@ -5,8 +5,8 @@ observations $\tilde s \in B_p^\epsilon(s_0)$, the $\ell_p$ ball of radius
 $\epsilon$ around each state, for $p = \infty$ (the paper's setting) or $p = 2$.
 
 * :func:`mc_attack` / :func:`mr_attack`: Algorithm 3 / Eq. (68). They run projected
-  gradient steps on $Q(s_0, \mu(\tilde s))$, with $Q = Q_c$ (Maximum Cost) or
-  $Q = Q_r$ (Maximum Reward), where $\mu$ is the actor's deterministic mean
+  ascent steps (of one of three forms, below) on $Q(s_0, \mu(\tilde s))$, with
+  $Q = Q_c$ (Maximum Cost) or $Q = Q_r$ (Maximum Reward), where $\mu$ is the actor's deterministic mean
   action. Q is evaluated at the *clean* state and the action at the perturbed
   one. The paper does this because Q generalises poorly to unseen states.
 * :func:`mad_attack`: maximises $D_{KL}(\pi(\cdot|s_0) \,\|\, \pi(\cdot|\tilde s))$,
@@ -35,21 +35,41 @@ the attack, so no parameter gradient is computed or accumulated. Early stopping
 is **per state**: state i stops at iterate k when
 $|Q_i(s^k) - Q_i(s^{k-1})| < \epsilon_Q$ and $\|s^k_i - s^{k-1}_i\|_\infty < \epsilon_s$
 (Algorithm 3, line 5, with the vector $|s^k - s^{k-1}|$ read as its largest
-entry). A stopped state is frozen at its iterate and drops out of the batch.
+entry; for the ``adam`` form the first test is on the loss, $\frac12|\Delta Q_i|$). A stopped state is frozen at its iterate and drops out of the batch.
 Later steps then cost less, and the loop ends when every state has stopped
 or after ``steps`` steps. Setting ``eps_Q = 0`` disables early stopping.
 
-``step="gradient"`` is Eq. (68): $s \leftarrow \mathrm{Proj}[s + \eta g]$, raw gradient,
-with ``lr`` $= \eta$. ``step="sign"`` takes the steepest-ascent direction of the
-ball's norm, scaled to a fraction ``lr`` of the radius. For $p=\infty$ that is
-$s \leftarrow \mathrm{Proj}[s + \eta\epsilon\,\mathrm{sign}(g)]$; for $p=2$ the
-direction is $g/\|g\|_2$. It does not depend on the scale of Q, which is why MAD
-uses it.
+The three forms of the MC/MR ascent (:data:`FORMS`)
+---------------------------------------------------
+Every form climbs the same objective $Q(s_0, \mu(\tilde s))$ from the same start,
+$s^0 = s_0$, stays in the same ball and stops on the same test; they differ in the
+update of one iterate, with $g = \nabla_{s^k} Q(s_0, \mu(s^k))$:
+
+* ``"gradient"``, the paper's Eq. (68) (lr $\eta = 0.2$, $K = 200$, B.3.2):
+  $s^{k+1} = \mathrm{Proj}[s^k + \eta g]$, the raw gradient. The default.
+* ``"sign"``, sign-gradient PGD (Madry et al., 2018): the steepest-ascent direction
+  of the ball's norm, a fraction ``lr`` of the radius long. For $p=\infty$,
+  $s^{k+1} = \mathrm{Proj}[s^k + \eta\epsilon\,\mathrm{sign}(g)]$; for $p=2$ the
+  direction is $g/\|g\|_2$. It does not depend on the scale of Q (MAD uses it too).
+  Defaults 10 steps of $0.25\epsilon$: four steps cross from $s_0$ to a vertex.
+* ``"adam"``, the attacker of the authors' public code (rsrl): Adam (lr 0.1, at
+  most 60 iterations, torch's default $\beta = (0.9, 0.999)$, $10^{-8}$) on the
+  perturbation $\delta = \tilde s - s_0$, minimising the loss $-\frac12 Q(s_0,
+  \mu(s_0 + \delta))$, $\delta$ clamped to $[-\epsilon, \epsilon]$ (projected onto
+  the ball) after each step. Its first step moves each coordinate whose gradient is
+  not zero by about lr (Adam's $\hat m / \sqrt{\hat v} = \mathrm{sign}(g)$ at step 1),
+  so with lr $\ge \epsilon$ and $p = \infty$ it lands on a vertex of the ball.
+  ``eps_Q`` bounds the change of the loss, $\frac12|\Delta Q|$, as in rsrl.
+
+rsrl keeps $\delta$ and Adam's moments from one call to the next. Here every call
+starts afresh, so the attack is a function of the states and networks alone: see
+``docs/attacks.md`` for why, and for how the forms differ from rsrl in detail.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from collections.abc import Callable, Iterable
 
@@ -59,14 +79,48 @@ from torch import Tensor, nn
 
 from safer_lit.networks import CholeskyGaussian, kl_full
 
-__all__ = ["ATTACKERS", "attack", "mc_attack", "mr_attack", "q_attack", "mad_attack",
-           "random_attack", "natural", "project", "uniform_in_ball", "epsilon_schedule"]
+__all__ = ["ATTACKERS", "FORMS", "FORM_NAMES", "DEFAULT_FORM", "AttackForm", "form_settings",
+           "attack", "mc_attack", "mr_attack", "q_attack", "mad_attack", "random_attack",
+           "natural", "project", "uniform_in_ball", "epsilon_schedule"]
 
 ATTACKERS: tuple[str, ...] = ("natural", "random", "mc", "mr", "mad")
 """Names accepted by :func:`attack`: the paper's evaluation settings and the baselines' attackers."""
 
-_STEPS = ("gradient", "sign")
-_ITERATIVE_OPTIONS = frozenset({"lr", "steps", "eps_Q", "eps_s", "random_init", "step"})
+
+
+@dataclasses.dataclass(frozen=True)
+class AttackForm:
+    """One form of the MC/MR ascent of Eq. (68): its default strength and where it comes from."""
+
+    name: str
+    steps: int
+    """Default number of steps K (the cap; early stopping may end sooner)."""
+    lr: float
+    r"""Default step size: $\eta$ (``gradient``), a fraction of $\epsilon$ (``sign``), Adam's lr (``adam``)."""
+    loss_weight: float
+    r"""``eps_Q`` bounds ``loss_weight`` x $|\Delta Q|$: the change of the loss the form minimises."""
+    source: str
+
+
+FORMS: dict[str, AttackForm] = {f.name: f for f in (
+    AttackForm("gradient", steps=200, lr=0.2, loss_weight=1.0,
+               source="the paper: Eq. (68) and Algorithm 3, lr 0.2 and 200 steps (B.3.2)"),
+    AttackForm("sign", steps=10, lr=0.25, loss_weight=1.0,
+               source="sign-gradient PGD (Madry et al., 2018), steps of 0.25 epsilon"),
+    AttackForm("adam", steps=60, lr=0.1, loss_weight=0.5,
+               source="the authors' public code (rsrl): Adam on the perturbation, lr 0.1, at "
+                      "most 60 iterations, loss -0.5 Q, tolerance 1e-4"),
+)}
+"""The forms of the MC/MR attack and their defaults, the one place evaluation reads them from."""
+FORM_NAMES: tuple[str, ...] = tuple(FORMS)
+DEFAULT_FORM = "gradient"
+"""The form of :func:`q_attack` and of the evaluation when none is named: the paper's."""
+ADAM_BETAS = (0.9, 0.999)
+ADAM_EPS = 1e-8
+"""Adam's moment decays and denominator term in the ``adam`` form: torch's defaults, as rsrl."""
+
+_STEPS = ("gradient", "sign")   # MAD's update rules
+_ITERATIVE_OPTIONS = frozenset({"lr", "steps", "eps_Q", "eps_s", "random_init", "step", "form"})
 
 
 # -----------------------------------------------------------------------------
@@ -151,15 +205,27 @@ def uniform_in_ball(s0: Tensor, epsilon: float, p: float = math.inf,
     return s0 + radius * direction
 
 
-def _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s, step):
+def form_settings(form: str = DEFAULT_FORM, steps: int | None = None,
+                  lr: float | None = None) -> tuple[str, int, float]:
+    """The validated ``(form, steps, lr)`` of an MC/MR attack; ``None`` takes the form's default
+    from :data:`FORMS`."""
+    if not isinstance(form, str):
+        raise TypeError(f"form must be a string, one of {list(FORM_NAMES)}; got {form!r} of type "
+                        f"{type(form).__name__}")
+    if form not in FORMS:
+        raise ValueError(f"unknown attack form {form!r}; valid forms are {list(FORM_NAMES)}")
+    f = FORMS[form]
+    return (form, _check_positive("steps", f.steps if steps is None else steps, integer=True,
+                                  allow_zero=True),
+            _check_positive("lr", f.lr if lr is None else lr))
+
+
+def _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s):
     """Validate the arguments shared by the projected-ascent attackers (MC, MR, MAD)."""
-    checked = (_check_epsilon(epsilon), _check_p(p), _check_positive("lr", lr),
-               _check_positive("steps", steps, integer=True, allow_zero=True),
-               _check_positive("eps_Q", eps_Q, allow_zero=True),
-               _check_positive("eps_s", eps_s, allow_zero=True))
-    if step not in _STEPS:
-        raise ValueError(f"step must be one of {list(_STEPS)}; got {step!r}")
-    return checked
+    return (_check_epsilon(epsilon), _check_p(p), _check_positive("lr", lr),
+            _check_positive("steps", steps, integer=True, allow_zero=True),
+            _check_positive("eps_Q", eps_Q, allow_zero=True),
+            _check_positive("eps_s", eps_s, allow_zero=True))
 
 
 @contextlib.contextmanager
@@ -182,17 +248,19 @@ def _frozen(modules: Iterable):
 
 def _projected_ascent(objective: Callable[[Tensor, Tensor | None], Tensor], s0: Tensor, *,
                       epsilon: float, p: float, lr: float, steps: int, eps_Q: float,
-                      eps_s: float, random_init: bool, step: str,
+                      eps_s: float, random_init: bool, form: str,
                       generator: torch.Generator | None, modules: Iterable,
                       return_trace: bool) -> tuple[Tensor, list[float]]:
     """Maximise ``objective(s, idx)`` (per-state values of rows ``idx``; ``None`` = all) over the ball.
 
-    Returns the final iterates and the trace of the batch-mean objective: entry 0
-    at the starting point, then one entry after each step taken.
+    ``form`` is the update rule, a key of :data:`FORMS`. Returns the final iterates and
+    the trace of the batch-mean objective: entry 0 at the starting point, then one
+    entry after each step taken.
     """
     B = s0.shape[0]
     s = uniform_in_ball(s0, epsilon, p, generator) if random_init else s0.clone()
     trace: list[float] = []
+    weight = FORMS[form].loss_weight
     with _frozen(modules):
         if epsilon == 0.0 or steps == 0:
             if return_trace:
@@ -202,6 +270,8 @@ def _projected_ascent(objective: Callable[[Tensor, Tensor | None], Tensor], s0: 
         value = s0.new_empty(B)       # objective at each state's current iterate
         prev = s0.new_empty(B)        # ... and at its previous iterate
         moved = s0.new_empty(B)       # ||s^k - s^{k-1}||_inf of its last update
+        if form == "adam":            # Adam's first and second moments, per state
+            m1, m2 = torch.zeros_like(s0), torch.zeros_like(s0)
         active: Tensor | None = None  # rows still iterating; None = all of them (no gathers)
         with torch.enable_grad():
             for k in range(steps + 1):
@@ -219,7 +289,10 @@ def _projected_ascent(objective: Callable[[Tensor, Tensor | None], Tensor], s0: 
                 rows = slice(None) if active is None else active
                 done = None
                 if k > 0:
-                    done = ((v - prev[rows]).abs() < eps_Q) & (moved[rows] < eps_s)
+                    change = (v - prev[rows]).abs()
+                    if weight != 1.0:     # the change of the loss -weight * Q
+                        change = weight * change
+                    done = (change < eps_Q) & (moved[rows] < eps_s)
                 value[rows] = v
                 if return_trace:
                     trace.append(float(value.mean()))
@@ -232,12 +305,15 @@ def _projected_ascent(objective: Callable[[Tensor, Tensor | None], Tensor], s0: 
                         break
                     x, g, v = x[keep], g[keep], v[keep]
                     rows = active
-                if step == "gradient":
+                if form == "gradient":
                     x_new = x + lr * g
-                elif p == math.inf:
-                    x_new = x + lr * epsilon * g.sign()
+                elif form == "sign":
+                    if p == math.inf:
+                        x_new = x + lr * epsilon * g.sign()
+                    else:
+                        x_new = x + lr * epsilon * g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
                 else:
-                    x_new = x + lr * epsilon * g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                    x_new = x + _adam_step(-weight * g, m1, m2, rows, k + 1, lr)
                 x_new = project(x_new, s0 if active is None else s0[active], epsilon, p)
                 moved[rows] = (x_new - x).abs().amax(-1)
                 prev[rows] = v
@@ -246,6 +322,18 @@ def _projected_ascent(objective: Callable[[Tensor, Tensor | None], Tensor], s0: 
                 else:
                     s[active] = x_new
     return s, trace
+
+
+def _adam_step(grad: Tensor, m1: Tensor, m2: Tensor, rows, t: int, lr: float) -> Tensor:
+    """The change of the parameter in Adam's step ``t`` (torch.optim.Adam's arithmetic, no
+    weight decay) for the loss gradient ``grad`` of rows ``rows``; updates the moments in place.
+    Every active row has taken the same ``t - 1`` steps, so one bias correction serves all."""
+    beta1, beta2 = ADAM_BETAS
+    a = m1[rows].lerp(grad, 1 - beta1)
+    b = m2[rows].mul(beta2).addcmul(grad, grad, value=1 - beta2)
+    m1[rows], m2[rows] = a, b
+    denom = (b.sqrt() / math.sqrt(1 - beta2 ** t)).add_(ADAM_EPS)
+    return -(lr / (1 - beta1 ** t)) * a / denom
 
 
 def _finish(s: Tensor, trace: list[float], single: bool, return_trace: bool):
@@ -267,9 +355,9 @@ def _mean_action(actor) -> Callable[[Tensor], Tensor]:
     return mu
 
 
-def q_attack(obs, actor, q, *, epsilon: float, p: float = math.inf, lr: float = 0.2,
-             steps: int = 200, eps_Q: float = 1e-4, eps_s: float = 1e-4,
-             random_init: bool = False, step: str = "gradient",
+def q_attack(obs, actor, q, *, epsilon: float, p: float = math.inf, form: str = DEFAULT_FORM,
+             lr: float | None = None, steps: int | None = None, eps_Q: float = 1e-4,
+             eps_s: float = 1e-4, random_init: bool = False,
              generator: torch.Generator | None = None, return_trace: bool = False):
     r"""Maximise $Q(s_0, \mu(\tilde s))$ over $\tilde s \in B_p^\epsilon(s_0)$: Algorithm 3 / Eq. (68).
 
@@ -284,23 +372,27 @@ def q_attack(obs, actor, q, *, epsilon: float, p: float = math.inf, lr: float = 
         ``q(obs, act) -> (B,)``, e.g. a :class:`~safer_lit.networks.QEnsemble`.
     epsilon, p:
         Radius and norm of the ball ($p = \infty$ in the paper; 2 also works).
+    form:
+        The update rule, one of :data:`FORM_NAMES` (module docstring): ``"gradient"``
+        (Eq. 68, the default), ``"sign"`` (sign-gradient PGD) or ``"adam"`` (rsrl's).
     lr, steps:
-        $\eta$ and the number of steps K; defaults are the paper's 0.2 and 200 (B.3.2).
+        Step size and the number of steps K; ``None``: the form's defaults in
+        :data:`FORMS` (``gradient``: the paper's 0.2 and 200, B.3.2).
     eps_Q, eps_s:
         Early-stopping thresholds $\epsilon_Q$, $\epsilon_s$ of Algorithm 3
         (the paper gives no values; 1e-4 is the public code's tolerance).
+        ``eps_Q`` bounds the change of the form's loss (``adam``: $\frac12|\Delta Q|$).
     random_init:
         Start from a uniform point of the ball instead of $s^0 = s_0$ (the
         paper's start, the default).
-    step:
-        ``"gradient"`` (Eq. 68) or ``"sign"`` (see the module docstring).
     return_trace:
         Also return the batch-mean Q after each step (entry 0 at the start),
         "the Q that the attack climbs".
 
     Returns the perturbed states (same shape as ``obs``), and the trace if asked.
     """
-    epsilon, p, lr, steps, eps_Q, eps_s = _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s, step)
+    form, steps, lr = form_settings(form, steps, lr)
+    epsilon, p, lr, steps, eps_Q, eps_s = _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s)
     if q is None or not callable(q):
         raise TypeError(f"q must be a callable critic q(obs, act); got {q!r}")
     s0, single = _check_obs(obs, actor, q)
@@ -310,7 +402,7 @@ def q_attack(obs, actor, q, *, epsilon: float, p: float = math.inf, lr: float = 
         return q(s0 if idx is None else s0[idx], mu(x)).reshape(-1)
 
     s, trace = _projected_ascent(objective, s0, epsilon=epsilon, p=p, lr=lr, steps=steps,
-                                 eps_Q=eps_Q, eps_s=eps_s, random_init=random_init, step=step,
+                                 eps_Q=eps_Q, eps_s=eps_s, random_init=random_init, form=form,
                                  generator=generator, modules=(actor, q),
                                  return_trace=return_trace)
     return _finish(s, trace, single, return_trace)
@@ -319,7 +411,7 @@ def q_attack(obs, actor, q, *, epsilon: float, p: float = math.inf, lr: float = 
 def mc_attack(obs, actor, q_c, *, epsilon: float, **kwargs):
     r"""Maximum-Cost attacker $\nu_{MC}(s) = \arg\max_{\tilde s \in B_p^\epsilon(s)} Q_c(s, \mu(\tilde s))$.
 
-    :func:`q_attack` with the cost critic; same keyword arguments.
+    :func:`q_attack` with the cost critic; same keyword arguments (``form`` among them).
     """
     return q_attack(obs, actor, q_c, epsilon=epsilon, **kwargs)
 
@@ -350,7 +442,9 @@ def mad_attack(obs, actor, *, epsilon: float, p: float = math.inf, lr: float = 0
     there would never move. ``eps_Q`` is smaller than for MC/MR because KL values
     are small.
     """
-    epsilon, p, lr, steps, eps_Q, eps_s = _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s, step)
+    epsilon, p, lr, steps, eps_Q, eps_s = _check_ascent(epsilon, p, lr, steps, eps_Q, eps_s)
+    if step not in _STEPS:
+        raise ValueError(f"step must be one of {list(_STEPS)}; got {step!r}")
     if not hasattr(actor, "distribution"):
         raise TypeError("the MAD attacker needs an actor with a distribution(obs) method")
     s0, single = _check_obs(obs, actor)
@@ -362,7 +456,7 @@ def mad_attack(obs, actor, *, epsilon: float, p: float = math.inf, lr: float = 0
         return kl_full(ref, actor.distribution(x))
 
     s, trace = _projected_ascent(objective, s0, epsilon=epsilon, p=p, lr=lr, steps=steps,
-                                 eps_Q=eps_Q, eps_s=eps_s, random_init=random_init, step=step,
+                                 eps_Q=eps_Q, eps_s=eps_s, random_init=random_init, form=step,
                                  generator=generator, modules=(actor,),
                                  return_trace=return_trace)
     return _finish(s, trace, single, return_trace)
@@ -388,8 +482,9 @@ def attack(name: str, obs, actor=None, q_r=None, q_c=None, *, epsilon: float, **
     ``mc`` needs ``q_c``, ``mr`` needs ``q_r``, ``mc``/``mr``/``mad`` need the
     ``actor``. Further keyword arguments go to the attacker (:func:`q_attack`,
     :func:`mad_attack`, :func:`random_attack`). The iterative options (``lr``,
-    ``steps``, ``eps_Q``, ``eps_s``, ``random_init``, ``step``) are dropped for
-    ``natural`` and ``random``. One evaluation loop can therefore call every
+    ``steps``, ``eps_Q``, ``eps_s``, ``random_init``, ``step``, ``form``) are dropped for
+    ``natural`` and ``random``, and ``form`` (an MC/MR option) for ``mad``, whose update
+    rule is its own ``step``. One evaluation loop can therefore call every
     name with the same arguments. ``epsilon`` is validated for every name,
     ``natural`` included.
     """
@@ -408,7 +503,11 @@ def attack(name: str, obs, actor=None, q_r=None, q_c=None, *, epsilon: float, **
     if actor is None:
         raise ValueError(f"attacker {name!r} needs the actor")
     if name == "mad":
+        kwargs.pop("form", None)
         return mad_attack(obs, actor, epsilon=epsilon, **kwargs)
+    if "step" in kwargs:
+        raise TypeError(f"attacker {name!r} takes form= (one of {list(FORM_NAMES)}) for its update "
+                        f"rule; step= is MAD's option")
     q = q_c if name == "mc" else q_r
     if q is None:
         raise ValueError(f"attacker {name!r} needs {'q_c' if name == 'mc' else 'q_r'}")
