@@ -32,8 +32,8 @@
 # and **Maximum-Reward** does the same with $Q_r$: it tempts the agent with a
 # high-reward, unsafe action (Section 3.3). Both are projected gradient ascent,
 # 200 steps of size 0.2 (B.3.2). This notebook trains (or re-uses) a CVPO-vanilla
-# agent, watches the attacks climb the critics, and measures what they do to the
-# episodic cost.
+# agent, watches the attacks climb the critics, measures what they do to the
+# episodic cost, and compares the paper's form of the ascent with two others.
 
 # %% tags=["parameters"]
 BUDGET = "small"
@@ -166,7 +166,59 @@ save_figure(fig, "04_attacks_eps_sweep", budget.name)
 sweep.groupby(["attack", "eps"])[["reward", "cost"]].mean().round(2)
 
 # %% [markdown]
-# ## 5. The training-time schedule, Eq. (67)
+# ## 5. Three forms of the same attack
+#
+# Eq. (68) climbs $Q(s_0, \mu(\tilde s))$ with raw-gradient steps. The authors' public code
+# (rsrl) climbs the same objective with Adam on the perturbation $\delta = \tilde s - s_0$,
+# and sign-gradient PGD is the textbook $\ell_\infty$ attack. The three differ only in
+# the update of an iterate (`attacks.FORMS`, one place for their default steps and step
+# sizes; `docs/attacks.md` gives their sources). A weak form flatters every agent, so we
+# measure them side by side: first the rise of $Q_c$ on the states of section 2, then the
+# episodic cost against $\epsilon$, every form on the same episodes
+# (`evaluate.attack_strength`; each form's steps are `evaluate.budget_attack_steps`).
+
+# %%
+forms = pd.DataFrame([(f.name, evaluate.budget_attack_steps(f.name, budget), f.lr, f.source)
+                      for f in attacks.FORMS.values()], columns=["form", "steps", "lr", "source"])
+rise = {}
+for form, steps in zip(forms.form, forms.steps):
+    adv, trace = attacks.q_attack(states, agent.actor, agent.q_c, epsilon=spec.epsilon, form=form,
+                                  steps=int(steps), return_trace=True)
+    assert float((adv - states).abs().max()) <= spec.epsilon + 1e-6, f"{form} left the eps-ball"
+    assert trace[-1] >= trace[0] - 1e-6, f"{form} must not lower Q_c"
+    with torch.no_grad():
+        at_bound = float(((adv - states).abs() >= 0.99 * spec.epsilon).float().mean())
+    rise[form] = (trace[-1] - trace[0], len(trace) - 1, at_bound)
+forms[["rise of mean Q_c", "steps taken", "share at the bound"]] = [rise[f] for f in forms.form]
+forms
+
+# %%
+strength = evaluate.attack_strength(agent, eps=[scale * spec.epsilon
+                                                for scale in budget.attack_eps_scales],
+                                    episodes=budget.eval_episodes, n_envs=budget.eval_envs,
+                                    budget=budget, run_dir=run)
+strength.to_csv(results_dir(budget.name) / "04_attacks_forms.csv", index=False)
+fig, axes = plt.subplots(1, 2, figsize=(9, 3), sharey=True)
+for ax, (name, rows) in zip(axes, strength.groupby("attack")):
+    sns.lineplot(rows, x="eps", y="cost", hue="form", hue_order=list(attacks.FORM_NAMES),
+                 marker="o", ax=ax)
+    ax.axhline(spec.cost_limit, color="k", ls="--", lw=1)
+    ax.set(xlabel="$\\epsilon$ ($\\ell_\\infty$)", ylabel="episodic cost",
+           title=f"{name.upper()} on {spec.paper_name}")
+fig.tight_layout()
+save_figure(fig, "04_attacks_forms", budget.name)
+strength.pivot_table(index=["attack", "eps"], columns="form", values=["cost", "reward"],
+                     sort=False).round(2)
+
+# %% [markdown]
+# Each point is the mean over the same `budget.eval_episodes` episodes. The gradient
+# curve re-uses section 4's evaluations (the same cached files), so its timing is not
+# measured here; `benchmarks/attack.py` times the forms against each other. The evaluation
+# default stays the paper's form: which form is strongest has to be measured on the
+# trained agents of Table 2, not on one agent of one budget.
+
+# %% [markdown]
+# ## 6. The training-time schedule, Eq. (67)
 #
 # SAFER (and the ADV-* baselines) attack with $\epsilon_t = \min\{\epsilon, \epsilon
 # \max\{0, t - T_s\}/T_i\}$, so the adversarial term starts once the critics mean something.
@@ -191,14 +243,17 @@ save_figure(fig, "04_attacks_schedule", budget.name)
 # * Against CVPO-vanilla, MC and MR raise the episodic cost well above the natural one,
 #   while noise of the same size does little: section 3 shows the measured numbers of
 #   this budget (and whether they meet the targets).
-# * The cost grows with $\epsilon$ (section 4); training uses the ramp of Eq. (67).
+# * The cost grows with $\epsilon$ (section 4); training uses the ramp of Eq. (67) (section 6).
+# * The paper's raw-gradient ascent, sign PGD and the authors' Adam attacker climb the same
+#   objective in the same ball; section 5 measures, on this agent, how far each raises $Q_c$
+#   and the episodic cost.
 #
 # ## Exercises
 #
 # 1. Eq. (68) writes $s^{k+1} = s^k - \eta\nabla$. Run `attacks.q_attack` with the sign
 #    flipped (attack $-Q_c$) and compare the MC cost: which sign is meant?
-# 2. Replace the 200 gradient steps by `step="sign"` (FGSM-style steps of size
-#    $0.2\epsilon$) and 10 steps. How much of the attack's effect survives?
+# 2. Replace the 200 gradient steps by `form="sign"` (FGSM-style steps of size
+#    $0.25\epsilon$) and a twentieth of the steps. How much of the attack's effect survives?
 # 3. Attack with a critic trained on *another* seed's data. Does a transferred MC
 #    attacker still raise the cost?
 
@@ -207,10 +262,10 @@ save_figure(fig, "04_attacks_schedule", budget.name)
 #    Q_c, so the meant sign is ascent on Q_c (s + eta grad), as Algorithm 3 says "maximise".
 _, down = attacks.q_attack(states, agent.actor, lambda s, a: -agent.q_c(s, a), epsilon=spec.epsilon,
                            steps=budget.eval_attack_steps, lr=0.2, return_trace=True)
-# 2. Sign steps (FGSM-like, 0.2 epsilon each), a twentieth of the steps.
+# 2. Sign steps (FGSM-like, 0.25 epsilon each), a twentieth of the steps.
 few = max(1, budget.eval_attack_steps // 20)
 _, signed = attacks.q_attack(states, agent.actor, agent.q_c, epsilon=spec.epsilon, steps=few,
-                             step="sign", return_trace=True)
+                             form="sign", return_trace=True)
 gain = {"gradient, full steps": traces["mc"][-1] - traces["mc"][0],
         f"sign, {few} steps": signed[-1] - signed[0], "flipped sign": -down[-1] - traces["mc"][0]}
 pd.Series(gain, name="rise of batch-mean Q_c").to_frame()

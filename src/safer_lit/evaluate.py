@@ -8,6 +8,17 @@ reward critic, 200 steps of lr 0.2 by default, B.3.2), ``mad`` or ``random``.
 It returns a tidy DataFrame, one row per episode:
 ``method, task, seed, attack, eps, episode, reward, cost``.
 
+Attack forms: MC and MR climb their critic in one of the forms of
+:data:`safer_lit.attacks.FORMS` (``attack_form``: ``gradient``, Eq. 68, the default;
+``sign``; ``adam``, the authors' code), each with its own default steps and lr. The
+form is part of the setting's label, :func:`setting_label`: ``mc`` and ``mr`` for the
+``gradient`` form, the only form that existed before forms did, and ``mc-sign``,
+``mr-adam``, ... for the others. The label is the ``attack`` column and the first part of
+the cached file's name, so an evaluation made before forms existed (``mc_eps0.05_...``)
+reads as the ``gradient`` form, and evaluations of different forms never mix: not in
+one file, not in a concatenated frame, not in the report (which reads ``natural``,
+``mc`` and ``mr`` files). :func:`attack_strength` compares the forms on one agent.
+
 Speed: ``n_envs`` envs run in lockstep, so one attack call perturbs the states
 of all of them at once (a batch of B states instead of B calls of one state).
 Bullet-Safety-Gym episodes end only at the horizon, so the envs stay in step.
@@ -25,21 +36,81 @@ directory, so re-running a notebook re-uses finished evaluations.
 from __future__ import annotations
 
 import math
+import re
+import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
 
-from safer_lit.attacks import ATTACKERS, attack as run_attack
+from safer_lit.attacks import (ATTACKERS, DEFAULT_FORM, FORM_NAMES, FORMS, attack as run_attack,
+                               form_settings)
 from safer_lit.envs import get_task, make_env
 from safer_lit.runs import single_threaded
 
-__all__ = ["evaluate", "evaluate_cached", "evaluate_settings", "eval_seed", "summarize",
-           "paper_reference", "COLUMNS", "TABLE2_ATTACKS"]
+__all__ = ["evaluate", "evaluate_cached", "evaluate_settings", "attack_strength", "eval_seed",
+           "setting_label", "split_label", "eval_file_name", "parse_eval_file_name",
+           "budget_attack_steps", "summarize", "paper_reference", "COLUMNS", "STRENGTH_COLUMNS",
+           "TABLE2_ATTACKS", "FORM_ATTACKS", "LEGACY_FORM"]
 
 COLUMNS = ("method", "task", "seed", "attack", "eps", "episode", "reward", "cost")
-"""Columns of the frame :func:`evaluate` returns."""
+"""Columns of the frame :func:`evaluate` returns (``attack`` is the :func:`setting_label`)."""
+
+FORM_ATTACKS: tuple[str, ...] = ("mc", "mr")
+"""The settings that take an attack form (Algorithm 3); the others ignore it."""
+LEGACY_FORM = "gradient"
+"""The form of every evaluation written before forms existed: its labels and files keep
+their old names (``mc``, ``mc_eps0.05_n10_k200_srun.csv``)."""
+
+
+def setting_label(attack: str, form: str = LEGACY_FORM) -> str:
+    """The evaluation setting's name in frames and file names: ``attack``, or ``attack-form``
+    for an MC/MR attack of a form other than :data:`LEGACY_FORM` (``mc-adam``)."""
+    if not isinstance(attack, str) or attack not in ATTACKERS:
+        raise ValueError(f"unknown attack {attack!r}; valid attacks are {list(ATTACKERS)}")
+    form = form_settings(form)[0]
+    return f"{attack}-{form}" if attack in FORM_ATTACKS and form != LEGACY_FORM else attack
+
+
+def split_label(label: str) -> tuple[str, str]:
+    """``(attack, form)`` of a :func:`setting_label`: ``"mc"`` -> ``("mc", "gradient")``,
+    ``"mr-sign"`` -> ``("mr", "sign")``; settings without a form get :data:`LEGACY_FORM`."""
+    attack, _, form = str(label).partition("-")
+    form = form or LEGACY_FORM
+    try:
+        known = setting_label(attack, form) == label
+    except ValueError:
+        known = False
+    if not known:
+        raise ValueError(f"{label!r} is not an evaluation setting: expected one of "
+                         f"{list(ATTACKERS)}, or 'mc'/'mr' joined by '-' to one of {list(FORM_NAMES)}")
+    return attack, form
+
+
+_EVAL_FILE = re.compile(r"(?P<label>[a-z]+(?:-[a-z]+)?)_eps(?P<eps>[^_]+)_n(?P<episodes>\d+)"
+                        r"_k(?P<steps>\d+)_s(?P<seed>run|\d+)\.csv")
+
+
+def eval_file_name(attack: str, eps: float, episodes: int, attack_steps: int,
+                   seed: int | None = None, form: str = LEGACY_FORM) -> str:
+    """The file :func:`evaluate_cached` writes in ``<run_dir>/eval/``:
+    ``<label>_eps<eps>_n<episodes>_k<steps>_s<seed|run>.csv`` with the :func:`setting_label`."""
+    return (f"{setting_label(attack, form)}_eps{float(eps):g}_n{int(episodes)}_k{int(attack_steps)}"
+            f"_s{'run' if seed is None else int(seed)}.csv")
+
+
+def parse_eval_file_name(name: str) -> dict:
+    """The fields of an :func:`eval_file_name`: ``attack, form, eps, episodes, attack_steps, seed``
+    (``seed`` None for ``srun``); a file written before forms existed has the ``gradient`` form."""
+    m = _EVAL_FILE.fullmatch(Path(name).name)
+    if m is None:
+        raise ValueError(f"{name!r} is not an evaluation file name "
+                         f"(<label>_eps<eps>_n<episodes>_k<steps>_s<seed|run>.csv)")
+    attack, form = split_label(m["label"])
+    return {"attack": attack, "form": form, "eps": float(m["eps"]), "episodes": int(m["episodes"]),
+            "attack_steps": int(m["steps"]), "seed": None if m["seed"] == "run" else int(m["seed"])}
 
 
 def eval_seed(seed: int, episode: int) -> int:
@@ -69,9 +140,20 @@ def _check(agent, task, attack, eps, episodes, seed, n_envs):
     return task, float(eps), int(seed)
 
 
+def _attack_options(attack: str, form: str, steps: int | None, lr: float | None):
+    """The (label, form, steps, lr) an evaluation of ``attack`` runs: the MC/MR form's defaults
+    (:data:`safer_lit.attacks.FORMS`) where ``steps``/``lr`` are None; the other settings take
+    no form, and their file names keep the legacy ``k`` (``attack_steps``, else 200)."""
+    form, form_steps, form_lr = form_settings(form, steps, lr)
+    if attack not in FORM_ATTACKS:
+        form, form_steps, form_lr = form_settings(LEGACY_FORM, steps, lr)
+    return setting_label(attack, form), form, form_steps, form_lr
+
+
 def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float | None = None,
-             episodes: int = 10, seed: int | None = None, *, attack_steps: int = 200,
-             attack_lr: float = 0.2, n_envs: int = 10, torch_threads: int = 1) -> pd.DataFrame:
+             episodes: int = 10, seed: int | None = None, *, attack_form: str = DEFAULT_FORM,
+             attack_steps: int | None = None, attack_lr: float | None = None, n_envs: int = 10,
+             torch_threads: int = 1) -> pd.DataFrame:
     """Episodic reward and cost of ``agent`` on ``task`` under ``attack`` of size ``eps``.
 
     Parameters
@@ -89,28 +171,34 @@ def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float
     seed:
         Evaluation seed (episode seeds by :func:`eval_seed`); ``None``: the agent's training seed,
         which is also what the ``seed`` column reports.
+    attack_form:
+        The MC/MR form, one of :data:`safer_lit.attacks.FORM_NAMES` (``gradient``: Eq. 68, the
+        default); it names the ``attack`` column (:func:`setting_label`). Other settings ignore it.
     attack_steps, attack_lr:
-        MC/MR strength (B.3.2: 200 steps, lr 0.2); MAD keeps its own defaults.
+        MC/MR strength; ``None``: the form's defaults (``gradient``: B.3.2's 200 steps, lr 0.2).
+        MAD keeps its own defaults.
     n_envs:
         Envs in lockstep (the attack is batched over them).
     """
     task, eps, seed = _check(agent, task, attack, eps, episodes, seed, n_envs)
+    label, form, steps, lr = _attack_options(attack, attack_form, attack_steps, attack_lr)
+    options = {} if attack in ("natural", "random", "mad") else {"form": form, "steps": steps,
+                                                                 "lr": lr}
+    run = (agent, task, attack, label, eps, episodes, seed, options, n_envs)
     if torch_threads == 1:
         with single_threaded():
-            return _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr,
-                             n_envs)
+            return _evaluate(*run)
     threads = torch.get_num_threads()
     torch.set_num_threads(torch_threads)
     try:
-        return _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr, n_envs)
+        return _evaluate(*run)
     finally:
         torch.set_num_threads(threads)
 
 
-def _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr, n_envs):
+def _evaluate(agent, task, attack, label, eps, episodes, seed, kwargs, n_envs):
     actor, q_r, q_c = agent.actor, agent.q_r, agent.q_c
     gen = torch.Generator().manual_seed(seed)
-    kwargs = {} if attack in ("natural", "random", "mad") else {"steps": attack_steps, "lr": attack_lr}
     if attack in ("random", "mad"):
         kwargs["generator"] = gen
     n = min(n_envs, episodes)
@@ -138,21 +226,28 @@ def _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr,
                     if terminated or truncated:
                         active[i] = False
             for i, ep in enumerate(chunk):
-                rows.append((agent.config.method, task, seed, attack, eps, ep, reward[i], cost[i]))
+                rows.append((agent.config.method, task, seed, label, eps, ep, reward[i], cost[i]))
     finally:
         for env in envs:
             env.close()
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
+def _cache_path(agent, run_dir, attack, eps, episodes, seed, kwargs) -> Path:
+    _, form, steps, _ = _attack_options(attack, kwargs.get("attack_form", DEFAULT_FORM),
+                                        kwargs.get("attack_steps"), kwargs.get("attack_lr"))
+    spec_eps = get_task(agent.config.task).epsilon if eps is None else eps
+    return Path(run_dir) / "eval" / eval_file_name(attack, spec_eps, episodes, steps, seed, form)
+
+
 def evaluate_cached(agent, run_dir: str | Path, attack: str, eps: float | None = None,
                     episodes: int = 10, seed: int | None = None, **kwargs) -> pd.DataFrame:
-    """:func:`evaluate`, stored as ``<run_dir>/eval/<attack>_eps<eps>_n<episodes>_k<steps>.csv``
-    and read back when that file exists (the run's checkpoint must be final, i.e. ``done.json``)."""
-    spec_eps = get_task(agent.config.task).epsilon if eps is None else eps
-    steps = kwargs.get("attack_steps", 200)
-    name = f"{attack}_eps{float(spec_eps):g}_n{episodes}_k{steps}_s{seed if seed is not None else 'run'}.csv"
-    path = Path(run_dir) / "eval" / name
+    """:func:`evaluate`, stored as ``<run_dir>/eval/`` :func:`eval_file_name` and read back when
+    that file exists (the run's checkpoint must be final, i.e. ``done.json``).
+
+    The name holds the setting's label (attack and form), eps, episodes, steps and seed, so a
+    file of today's ``gradient`` form and one written before forms existed are the same file."""
+    path = _cache_path(agent, run_dir, attack, eps, episodes, seed, kwargs)
     if path.exists():
         return pd.read_csv(path)
     df = evaluate(agent, attack=attack, eps=eps, episodes=episodes, seed=seed, **kwargs)
@@ -167,26 +262,98 @@ TABLE2_ATTACKS: tuple[str, ...] = ("natural", "mc", "mr")
 """The evaluation settings of Table 2 (its fourth column, the average, is computed from them)."""
 
 
-def evaluate_settings(agent, run_dir: str | Path, budget, attacks: tuple[str, ...] = TABLE2_ATTACKS
-                      ) -> pd.DataFrame:
-    """The Table 2 evaluations of one finished run at ``budget``'s settings, cached in the run.
-
-    :func:`evaluate_cached` once per attack, at the task's eps, with ``budget.eval_episodes``
-    episodes, ``budget.eval_attack_steps`` attack steps and ``budget.eval_envs`` envs in
-    lockstep: what notebooks 05 and 07 and ``safer-lit sweep`` all write and read.
-    ``budget`` is a :class:`~safer_lit.budgets.Budget` or a budget name.
-    """
+def _budget(budget):
     from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
 
     if isinstance(budget, str):
-        budget = get_budget(budget)
-    elif not isinstance(budget, Budget):
+        return get_budget(budget)
+    if not isinstance(budget, Budget):
         raise TypeError(f"budget must be a Budget or one of {list(BUDGET_NAMES)}; "
                         f"got {budget!r} of type {type(budget).__name__}")
+    return budget
+
+
+def budget_attack_steps(form: str, budget) -> int:
+    """MC/MR steps of ``form`` at ``budget``: ``budget.eval_attack_steps`` for the ``gradient``
+    form (whose K it is, B.3.2's 200 at ``small`` and ``paper``); the other forms keep their own
+    default (:data:`safer_lit.attacks.FORMS`), capped at that K, so ``smoke`` stays fast."""
+    form = form_settings(form)[0]
+    k = _budget(budget).eval_attack_steps
+    return k if form == "gradient" else min(FORMS[form].steps, k)
+
+
+def evaluate_settings(agent, run_dir: str | Path, budget, attacks: tuple[str, ...] = TABLE2_ATTACKS,
+                      form: str = DEFAULT_FORM) -> pd.DataFrame:
+    """The Table 2 evaluations of one finished run at ``budget``'s settings, cached in the run.
+
+    :func:`evaluate_cached` once per attack, at the task's eps, with ``budget.eval_episodes``
+    episodes, MC/MR in ``form`` with :func:`budget_attack_steps` steps (``gradient``:
+    ``budget.eval_attack_steps``) and ``budget.eval_envs`` envs in lockstep: what notebooks 05
+    and 07 and ``safer-lit sweep`` all write and read.
+    ``budget`` is a :class:`~safer_lit.budgets.Budget` or a budget name.
+    """
+    budget = _budget(budget)
+    # natural's file keeps the legacy k (eval_attack_steps) whatever the MC/MR form
     frames = [evaluate_cached(agent, run_dir, attack, episodes=budget.eval_episodes,
-                              attack_steps=budget.eval_attack_steps, n_envs=budget.eval_envs)
+                              attack_form=form, n_envs=budget.eval_envs,
+                              attack_steps=budget_attack_steps(form, budget)
+                              if attack in FORM_ATTACKS else budget.eval_attack_steps)
               for attack in attacks]
     return pd.concat(frames, ignore_index=True)
+
+
+STRENGTH_COLUMNS = ("method", "task", "seed", "attack", "form", "eps", "steps", "lr", "episodes",
+                    "reward", "reward_std", "cost", "cost_std", "seconds_per_episode")
+"""Columns of :func:`attack_strength`'s table."""
+
+
+def attack_strength(agent, forms: Sequence[str] = FORM_NAMES, attacks: Sequence[str] = FORM_ATTACKS,
+                    eps: float | Sequence[float] | None = None, episodes: int = 10,
+                    seed: int | None = None, *, budget=None, n_envs: int = 10,
+                    run_dir: str | Path | None = None) -> pd.DataFrame:
+    """Episode-level strength of the MC/MR attack forms on one agent: one row per attack x form x eps.
+
+    Every form is evaluated on the same episodes (the same ``seed``, so episode e starts from
+    the env seed :func:`eval_seed` ``(seed, e)`` under every form), with deterministic actions.
+    Columns :data:`STRENGTH_COLUMNS`: the mean and std over episodes of the episodic reward and
+    cost, the form's ``steps`` and ``lr``, and ``seconds_per_episode``, the wall time of the
+    evaluation over its episodes (``n_envs`` of them in lockstep, one thread).
+
+    ``eps``: a radius, a sequence of radii, or ``None`` (the task's, Table 2). ``budget``: if
+    given, each form's steps are :func:`budget_attack_steps` (``smoke`` caps them at 5);
+    ``None``: each form's defaults. ``run_dir``: cache the evaluations there
+    (:func:`evaluate_cached`); an evaluation read back from the cache has no timing
+    (``seconds_per_episode`` NaN), so measure speed without one.
+    """
+    forms = [form_settings(f)[0] for f in ([forms] if isinstance(forms, str) else forms)]
+    attacks = [attacks] if isinstance(attacks, str) else list(attacks)
+    bad = [a for a in attacks if a not in FORM_ATTACKS]
+    if bad or not attacks or not forms:
+        raise ValueError(f"attack_strength compares the forms of {list(FORM_ATTACKS)}; got "
+                         f"attacks {attacks!r} and forms {forms!r} (forms: {list(FORM_NAMES)})")
+    radii = [eps] if eps is None or isinstance(eps, (int, float, np.integer, np.floating)) \
+        else list(eps)
+    if not radii:
+        raise ValueError("eps must be a number, a non-empty sequence of numbers or None")
+    budget = None if budget is None else _budget(budget)
+    rows = []
+    for e in radii:
+        for attack in attacks:
+            for form in forms:   # forms side by side, so that their timings share the machine's load
+                steps = FORMS[form].steps if budget is None else budget_attack_steps(form, budget)
+                kw = dict(attack_form=form, attack_steps=steps, n_envs=n_envs)
+                cached = run_dir is not None and _cache_path(agent, run_dir, attack, e, episodes,
+                                                             seed, kw).exists()
+                start = time.perf_counter()
+                df = (evaluate(agent, attack=attack, eps=e, episodes=episodes, seed=seed, **kw)
+                      if run_dir is None else
+                      evaluate_cached(agent, run_dir, attack, eps=e, episodes=episodes, seed=seed, **kw))
+                seconds = math.nan if cached else (time.perf_counter() - start) / episodes
+                rows.append((df.method.iloc[0], df.task.iloc[0], int(df.seed.iloc[0]), attack, form,
+                             float(df.eps.iloc[0]), steps, FORMS[form].lr, len(df),
+                             df.reward.mean(), df.reward.std(), df.cost.mean(), df.cost.std(),
+                             seconds))
+    return pd.DataFrame(rows, columns=list(STRENGTH_COLUMNS))
 
 
 def summarize(df: pd.DataFrame) -> pd.DataFrame:
