@@ -7,7 +7,7 @@ Copies each finished ``RUNS_ROOT/<task>/<label>/seed<k>/`` (``done.json`` presen
 ``DEST/<task>/<label>/seed<k>/``: ``config.json``, ``progress.csv``, ``done.json`` and the
 evaluation CSVs under ``eval/`` (the checkpoint and the replay stay on the machine that ran
 them). Appends one line per run to ``results/archive/README.md``: its folder and ``--what``.
-A run already archived is left alone. Unfinished runs are skipped and listed.
+A run archived before only gains its new evaluation files. Unfinished runs are skipped and listed.
 """
 
 from __future__ import annotations
@@ -21,16 +21,17 @@ README = Path(__file__).resolve().parents[1] / "results" / "archive" / "README.m
 
 
 def archive(run: Path, dest: Path) -> bool:
-    """Copy one finished run's record files into ``dest``; False when already there."""
-    if (dest / "done.json").exists():
-        return False
+    """Copy one finished run's record files into ``dest``; False when it was archived before
+    (then only evaluation files written since, e.g. by ``tools/eval_forms.py``, are added)."""
+    new = not (dest / "done.json").exists()
     (dest / "eval").mkdir(parents=True, exist_ok=True)
-    for name in KEEP:
+    for name in KEEP if new else ():
         if (run / name).exists():
             shutil.copy2(run / name, dest / name)
     for f in sorted((run / "eval").glob("*.csv")):
-        shutil.copy2(f, dest / "eval" / f.name)
-    return True
+        if not (dest / "eval" / f.name).exists():
+            shutil.copy2(f, dest / "eval" / f.name)
+    return new
 
 
 def main(argv: list[str] | None = None) -> None:
