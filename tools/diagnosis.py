@@ -91,12 +91,33 @@ def table(root: Path, task: str, seeds: list[int]) -> pd.DataFrame:
     return res
 
 
+SHARED = ("+eps_ramp=100+eps_start=0", "safer+")
+
+
+def markdown(res: pd.DataFrame) -> str:
+    """``res`` as a markdown table, numbers to one decimal, the shared label parts dropped."""
+    res = res.copy()
+    for part in SHARED:
+        res["label"] = res["label"].str.replace(part, "", regex=False)
+    cols = [c for c in ("rank", "label", "reward", "cost", "mc", "mr", "ctl_reward", "ctl_mc",
+                        "ctl_mr", "screen", "failing", "met", "failed") if c in res]
+    fmt = lambda v: f"{v:.1f}" if isinstance(v, float) else f"`{v}`" if isinstance(v, str) and "=" in v else str(v)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for _, r in res.iterrows()]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path)
     ap.add_argument("--task", default="ball-circle")
     ap.add_argument("--seeds", type=int, nargs="+", default=[2])
+    ap.add_argument("--markdown", action="store_true",
+                    help="a markdown table for docs/ (labels without the settings every run shares)")
     args = ap.parse_args()
+    if args.markdown:
+        print(markdown(table(args.root, args.task, args.seeds)))
+        return
     with pd.option_context("display.width", 250, "display.max_colwidth", 90,
                            "display.float_format", "{:.1f}".format):
         print(table(args.root, args.task, args.seeds).to_string(index=False))
