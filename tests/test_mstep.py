@@ -500,3 +500,100 @@ def test_without_the_adversarial_terms_the_robust_m_step_is_the_vanilla_one_bitw
     with pytest.raises(ValueError, match="without an adversarial term"):
         robust.update(actor, old, torch.optim.Adam(actor.parameters()), states, actions, weights,
                       perturbed_states=perturbed, adversarial=False)
+
+
+# -- the terms of Eq. (62) without a step (MStep.terms) ------------------------------
+
+STARTING_MULTIPLIERS = {"beta": torch.tensor(2.0), "beta_mean": torch.tensor(0.7),
+                        "beta_cov": torch.tensor(5.0), "beta_tilde": torch.tensor(3.0),
+                        "beta_tilde_cov": torch.tensor(4.0)}
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_terms_loss_is_the_loss_update_minimises(name):
+    """terms() reports, bit for bit, the loss and multiplier step of update's first iteration,
+    and changes neither the policy nor the multipliers."""
+    cfg = MStepConfig(**{**CONFIGS[name].to_dict(), "iterations": 1})
+    actor, old, states, actions, weights, perturbed = problem(shift_old=0.05)
+    nu = perturbed if cfg.robust else None
+    m = MStep(cfg)
+    m.load_state_dict(STARTING_MULTIPLIERS)
+    before = [p.detach().clone() for p in actor.parameters()]
+    terms = m.terms(actor, old, states, actions, weights, nu)
+    assert all(torch.equal(p, q) for p, q in zip(before, actor.parameters()))
+    assert m.state_dict() == {k: v.double() for k, v in STARTING_MULTIPLIERS.items()}
+    for key, value in STARTING_MULTIPLIERS.items():
+        assert terms[key] == float(value)
+    out = m.update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-3), states, actions,
+                   weights, nu)
+    assert terms["loss"] == out["loss"]
+    for key in MStep.MULTIPLIERS:
+        assert terms[f"{key}_next"] == out[key], key
+
+
+@pytest.mark.parametrize("name", ["cvpo-decoupled", "cvpo-full", "safer",
+                                  "safer-separate-adversarial-kl", "safer-stop-gradient",
+                                  "without_vm"])
+def test_terms_are_the_terms_of_eq_62(name):
+    """Each term against torch.distributions, and L = -loss + the multipliers times their bounds."""
+    cfg = CONFIGS[name]
+    actor, old, states, actions, weights, perturbed = problem(dtype=torch.float64, shift_old=0.05)
+    m = MStep(cfg)
+    m.load_state_dict(STARTING_MULTIPLIERS)
+    t = m.terms(actor, old, states, actions, weights, perturbed if cfg.robust else None)
+    stepped = MStep(cfg)
+    stepped.load_state_dict({k: torch.tensor(t[f"{k}_next"], dtype=torch.float64)
+                            for k in MStep.MULTIPLIERS})
+    with torch.no_grad():
+        ref = reference_loss(cfg, stepped, actor, old, states, actions, weights,
+                             perturbed if cfg.robust else None)
+        o, n = old.distribution(states), actor.distribution(states)
+        a = actor.distribution(perturbed)
+        r = n if cfg.stop_gradient else o
+    assert t["loss"] == pytest.approx(float(ref), rel=1e-10)
+    assert t["mle"] == pytest.approx(float(expected_log_lik(mvn(n.mean, n.scale_tril), actions,
+                                                            weights)), rel=1e-10)
+    assert t["mle_mean"] == pytest.approx(float(expected_log_lik(mvn(n.mean, o.scale_tril),
+                                                                 actions, weights)), rel=1e-10)
+    assert t["kl"] == pytest.approx(float(kl_divergence(mvn(o.mean, o.scale_tril),
+                                                        mvn(n.mean, n.scale_tril)).mean()), rel=1e-10)
+    assert t["kl_mean"] == pytest.approx(float(kl_divergence(mvn(o.mean, o.scale_tril),
+                                                             mvn(n.mean, o.scale_tril)).mean()), rel=1e-10)
+    if cfg.robust:
+        assert t["kl_adv_full"] == pytest.approx(float(kl_divergence(
+            mvn(r.mean, r.scale_tril), mvn(a.mean, a.scale_tril)).mean()), rel=1e-10)
+        assert t["kl_adv_cov"] == pytest.approx(float(kl_divergence(
+            mvn(r.mean, r.scale_tril), mvn(r.mean, a.scale_tril)).mean()), rel=1e-10)
+    else:
+        assert math.isnan(t["kl_adv"]) and math.isnan(t["mle_adv"])
+    bounds = {"beta": cfg.xi, "beta_mean": cfg.xi, "beta_cov": cfg.xi_cov,
+              "beta_tilde": cfg.xi_adv, "beta_tilde_cov": cfg.xi_cov}
+    active = {"cvpo-decoupled": ["beta_mean", "beta_cov"], "cvpo-full": ["beta"],
+              "safer": ["beta_mean", "beta_cov", "beta_tilde"],
+              "safer-separate-adversarial-kl": ["beta_mean", "beta_cov", "beta_tilde",
+                                                "beta_tilde_cov"],
+              "safer-stop-gradient": ["beta_mean", "beta_cov", "beta_tilde"],
+              "without_vm": ["beta_tilde"]}[name]
+    assert t["lagrangian"] == pytest.approx(
+        -t["loss"] + sum(t[f"{k}_next"] * bounds[k] for k in active), rel=1e-12)
+
+
+def test_terms_at_the_anchor_have_zero_vanilla_kl_and_rejects_what_update_rejects():
+    actor, old, states, actions, weights, perturbed = problem()   # pi_theta = pi_theta_i
+    m = MStep(MStepConfig.safer())
+    t = m.terms(actor, old, states, actions, weights, perturbed)
+    assert t["kl"] == t["kl_mean"] == t["kl_cov"] == 0.0
+    assert t["mle"] == t["mle_mean"] == t["mle_cov"]
+    assert t["kl_adv"] > 0
+    # Eq. (64) from KL = 0: beta_mean <- clip(0 - lr (xi - 0), 0) = 0; Eq. (65) from kl_adv
+    assert t["beta_mean_next"] == 0.0
+    assert t["beta_tilde_next"] == pytest.approx(
+        min(m.config.beta_tilde_max, max(0.0, m.config.lr_beta_tilde * (t["kl_adv"] - m.config.xi_adv))))
+    with pytest.raises(ValueError, match="needs perturbed_states"):
+        m.terms(actor, old, states, actions, weights)
+    with pytest.raises(ValueError, match="separate snapshot"):
+        m.terms(actor, actor, states, actions, weights, perturbed)
+    with pytest.raises(TypeError, match="adversarial must be a bool"):
+        m.terms(actor, old, states, actions, weights, perturbed, adversarial=1)
+    vanilla = m.terms(actor, old, states, actions, weights, adversarial=False)
+    assert math.isnan(vanilla["kl_adv"]) and vanilla["beta_tilde_next"] == 0.0

@@ -26,7 +26,8 @@ the order of Algorithm 2, lines 19-20. First the multipliers take a step from th
 current KLs, $\beta \leftarrow \mathrm{clip}(\beta - \alpha_\beta(\xi - D_{KL}), 0, \beta_{max})$
 (Eqs. 64-65). The multipliers are clipped to $[0, \beta_{max}]$, as in the public
 CVPO code. Then the policy takes one optimizer step on $-L$ (Eq. 66). The
-multipliers persist across calls, like the public code's.
+multipliers persist across calls, like the public code's. :meth:`MStep.terms` evaluates
+every term of Eq. (62) by the same code, without a step (notebook ``08_robust_mstep``).
 
 Which KL each M-step uses, and why
 ----------------------------------
@@ -336,10 +337,10 @@ class MStep:
         if self.config.beta_tilde_schedule != "dual":
             self.beta_tilde = torch.tensor(self.beta_tilde_at(epochs_of_attack), dtype=torch.float64)
 
-    def _ascend(self, name: str, kl: Tensor, bound: float, lr: float, cap: float) -> None:
+    @staticmethod
+    def _ascended(value: Tensor, kl: Tensor, bound: float, lr: float, cap: float) -> Tensor:
         r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
-        value = getattr(self, name) - lr * (bound - float(kl.detach()))
-        setattr(self, name, value.clamp(0.0, cap))
+        return (value - lr * (bound - float(kl.detach()))).clamp(0.0, cap)
 
     def _adversarial_kl(self, ref: CholeskyGaussian, new_adv: CholeskyGaussian) -> Tensor:
         r"""The KL of the $\tilde\xi$ constraint of Eq. (8), full or decoupled, mean over states."""
@@ -360,43 +361,12 @@ class MStep:
         return mean_part + weighted_log_likelihood(CholeskyGaussian(old.mean, new_adv.scale_tril),
                                                    actions, weights)
 
-    def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
-               states: Tensor, actions: Tensor, weights: Tensor,
-               perturbed_states: Tensor | None = None, adversarial: bool = True
-               ) -> dict[str, float]:
-        r"""Run ``config.iterations`` steps of the configured M-step; return diagnostics.
+    def _batch(self, actor: nn.Module, actor_old: nn.Module, states, actions, weights,
+               perturbed_states, adversarial: bool):
+        """Check an M-step's inputs; return ``(config, states, actions, weights, old, forward)``.
 
-        Parameters
-        ----------
-        actor:
-            $\pi_\theta$ (a :class:`~safer_lit.networks.GaussianActor`), updated in place.
-        actor_old:
-            $\pi_{\theta_i}$, a separate frozen snapshot: the policy the E-step
-            sampled from. It is the reference of every trust region.
-        optimizer:
-            Optimizer over ``actor``'s parameters (Table 4 "actor learning rate").
-        states, actions, weights:
-            The E-step's batch: ``(N, d_s)``, ``(N, K, d_a)`` sampled from
-            ``actor_old``, and $q^*$ ``(N, K)`` with rows summing to 1
-            (tensors, or numpy arrays such as ``estep.optimal_weights``'s).
-        perturbed_states:
-            $\nu(s)$, ``(N, d_s)``. It is required exactly when the adversarial
-            step is on, and it is held fixed over the iterations (Algorithm 2,
-            line 17, computes it once before the loop). For Algorithm 1, which
-            attacks at every iteration, call with ``iterations=1`` repeatedly.
-        adversarial:
-            ``False`` runs the vanilla M-step of Eq. (7) alone, whatever the config's
-            adversarial and ablation switches, and takes no ``perturbed_states``: the
-            update before the attack starts (epochs up to $T_s$ of Eq. 67), when the
-            public precursor makes no adversarial data at all.
-
-        Returns
-        -------
-        Floats. From the last iteration: ``loss`` ($-L$), ``mle``
-        ($\mathbb{E}_{q^*}\log\pi_\theta(a|s)$) and ``mle_adv``. Measured *after*
-        the update: ``kl``, ``kl_mean``, ``kl_cov`` (old vs new at s) and ``kl_adv``
-        (the adversarial KL in the configured form, ``nan`` without perturbed
-        states). Also every multiplier's value after the update.
+        ``old`` is $\\pi_{\\theta_i}(\\cdot|s)$; ``forward()`` evaluates $\\pi_\\theta$ at s and at
+        $\\nu(s)$ in one batch, ``(new, new_adv)`` (``new_adv`` is ``None`` without Eq. 8).
         """
         cfg = self.config
         if not isinstance(adversarial, bool):
@@ -442,52 +412,130 @@ class MStep:
             return (CholeskyGaussian(both.mean[:N], both.scale_tril[:N]),
                     CholeskyGaussian(both.mean[N:], both.scale_tril[N:]))
 
+        return cfg, states, actions, weights, old, forward
+
+    def _loss(self, cfg: MStepConfig, old: CholeskyGaussian, new: CholeskyGaussian,
+              new_adv: CholeskyGaussian | None, actions: Tensor, weights: Tensor
+              ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        r"""One iteration's objective: ``(loss, terms, multipliers)``.
+
+        First each active multiplier takes its step of Eqs. (64)-(65) from the KL at the
+        current $\theta$ (Algorithm 2, line 19); ``multipliers`` holds every multiplier after
+        that step (the object's own are not changed here). Then ``loss`` is $-L$ of Eq. (62)
+        at those multipliers, without the constants $\beta\xi$, $\tilde\beta\tilde\xi$ (they
+        do not depend on $\theta$): the function the policy step of Eq. (66) descends.
+        ``terms`` are the tensors it is built of, each a mean over states: ``mle_mean`` and
+        ``mle_cov`` (the decoupled vanilla likelihood) or ``mle`` (full), ``kl_mean`` and
+        ``kl_cov`` or ``kl``, ``kl_adv`` (or ``kl_adv_mean`` and ``kl_adv_cov`` under
+        ``"separate"``) and ``mle_adv``, as the configuration includes them.
+        """
+        beta = {name: getattr(self, name) for name in self.MULTIPLIERS}
+        terms: dict[str, Tensor] = {}
+        loss = new.mean.new_zeros(())
+        # -- vanilla M-step, Eq. (7) -------------------------------------------
+        if cfg.vanilla_step:
+            if cfg.vanilla_kl == "decoupled":
+                k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
+                beta["beta_mean"] = self._ascended(beta["beta_mean"], k_mean, cfg.xi,
+                                                   cfg.lr_beta_mean, cfg.beta_mean_max)
+                beta["beta_cov"] = self._ascended(beta["beta_cov"], k_cov, cfg.xi_cov,
+                                                  cfg.lr_beta_cov, cfg.beta_cov_max)
+                mle_mean = weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
+                                                   actions, weights)
+                mle_cov = weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
+                                                  actions, weights)
+                loss = loss - (mle_mean + mle_cov) + float(beta["beta_mean"]) * k_mean \
+                    + float(beta["beta_cov"]) * k_cov
+                terms.update(mle_mean=mle_mean, mle_cov=mle_cov, kl_mean=k_mean, kl_cov=k_cov)
+            else:
+                k_full = kl_full(old, new).mean()
+                beta["beta"] = self._ascended(beta["beta"], k_full, cfg.xi, cfg.lr_beta,
+                                              cfg.beta_max)
+                mle = weighted_log_likelihood(new, actions, weights)
+                loss = loss - mle + float(beta["beta"]) * k_full
+                terms.update(mle=mle, kl=k_full)
+        # -- adversarial step, Eq. (8) -----------------------------------------
+        if cfg.adversarial_kl:
+            ref = new.detach() if cfg.stop_gradient else old
+            dual = cfg.beta_tilde_schedule == "dual"   # otherwise beta_tilde is scheduled
+            if cfg.adversarial_kl_form == "separate":
+                k_adv_mean = kl_mean(ref, new_adv).mean()
+                k_adv_cov = kl_cov(ref, new_adv).mean()
+                if dual:
+                    beta["beta_tilde"] = self._ascended(beta["beta_tilde"], k_adv_mean,
+                                                        cfg.xi_adv, cfg.lr_beta_tilde,
+                                                        cfg.beta_tilde_max)
+                beta["beta_tilde_cov"] = self._ascended(beta["beta_tilde_cov"], k_adv_cov,
+                                                        cfg.xi_cov, cfg.lr_beta_cov,
+                                                        cfg.beta_cov_max)
+                loss = loss + float(beta["beta_tilde"]) * k_adv_mean \
+                    + float(beta["beta_tilde_cov"]) * k_adv_cov
+                terms.update(kl_adv_mean=k_adv_mean, kl_adv_cov=k_adv_cov)
+            else:
+                k_adv = self._adversarial_kl(ref, new_adv)
+                if dual:
+                    beta["beta_tilde"] = self._ascended(beta["beta_tilde"], k_adv, cfg.xi_adv,
+                                                        cfg.lr_beta_tilde, cfg.beta_tilde_max)
+                loss = loss + float(beta["beta_tilde"]) * k_adv
+                terms["kl_adv"] = k_adv
+        if cfg.adversarial_mle:
+            mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
+            loss = loss - mle_adv
+            terms["mle_adv"] = mle_adv
+        return loss, terms, beta
+
+    def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
+               states: Tensor, actions: Tensor, weights: Tensor,
+               perturbed_states: Tensor | None = None, adversarial: bool = True
+               ) -> dict[str, float]:
+        r"""Run ``config.iterations`` steps of the configured M-step; return diagnostics.
+
+        Each iteration is Algorithm 2, lines 19-20: the multipliers' step of Eqs. (64)-(65),
+        then one optimizer step on $-L$ of Eq. (62) (Eq. 66). :meth:`terms` evaluates the
+        same objective without stepping.
+
+        Parameters
+        ----------
+        actor:
+            $\pi_\theta$ (a :class:`~safer_lit.networks.GaussianActor`), updated in place.
+        actor_old:
+            $\pi_{\theta_i}$, a separate frozen snapshot: the policy the E-step
+            sampled from. It is the reference of every trust region.
+        optimizer:
+            Optimizer over ``actor``'s parameters (Table 4 "actor learning rate").
+        states, actions, weights:
+            The E-step's batch: ``(N, d_s)``, ``(N, K, d_a)`` sampled from
+            ``actor_old``, and $q^*$ ``(N, K)`` with rows summing to 1
+            (tensors, or numpy arrays such as ``estep.optimal_weights``'s).
+        perturbed_states:
+            $\nu(s)$, ``(N, d_s)``. It is required exactly when the adversarial
+            step is on, and it is held fixed over the iterations (Algorithm 2,
+            line 17, computes it once before the loop). For Algorithm 1, which
+            attacks at every iteration, call with ``iterations=1`` repeatedly.
+        adversarial:
+            ``False`` runs the vanilla M-step of Eq. (7) alone, whatever the config's
+            adversarial and ablation switches, and takes no ``perturbed_states``: the
+            update before the attack starts (epochs up to $T_s$ of Eq. 67), when the
+            public precursor makes no adversarial data at all.
+
+        Returns
+        -------
+        Floats. From the last iteration: ``loss`` ($-L$), ``mle``
+        ($\mathbb{E}_{q^*}\log\pi_\theta(a|s)$) and ``mle_adv``. Measured *after*
+        the update: ``kl``, ``kl_mean``, ``kl_cov`` (old vs new at s) and ``kl_adv``
+        (the adversarial KL in the configured form, ``nan`` without perturbed
+        states). Also every multiplier's value after the update.
+        """
+        cfg, states, actions, weights, old, forward = self._batch(
+            actor, actor_old, states, actions, weights, perturbed_states, adversarial)
         params = [p for p in actor.parameters() if p.requires_grad]
         nan = float("nan")
         loss_value = mle_value = mle_adv_value = nan
         for it in range(cfg.iterations):
             new, new_adv = forward()
-            loss = new.mean.new_zeros(())
-            # -- vanilla M-step, Eq. (7) -------------------------------------
-            if cfg.vanilla_step:
-                if cfg.vanilla_kl == "decoupled":
-                    k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
-                    self._ascend("beta_mean", k_mean, cfg.xi, cfg.lr_beta_mean,
-                                 cfg.beta_mean_max)
-                    self._ascend("beta_cov", k_cov, cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
-                    mle_fit = (weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
-                                                       actions, weights)
-                               + weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
-                                                         actions, weights))
-                    loss = loss - mle_fit + float(self.beta_mean) * k_mean \
-                        + float(self.beta_cov) * k_cov
-                else:
-                    k_full = kl_full(old, new).mean()
-                    self._ascend("beta", k_full, cfg.xi, cfg.lr_beta, cfg.beta_max)
-                    loss = loss - weighted_log_likelihood(new, actions, weights) \
-                        + float(self.beta) * k_full
-            # -- adversarial step, Eq. (8) -----------------------------------
-            if cfg.adversarial_kl:
-                ref = new.detach() if cfg.stop_gradient else old
-                if cfg.adversarial_kl_form == "separate":
-                    k_adv_mean = kl_mean(ref, new_adv).mean()
-                    k_adv_cov = kl_cov(ref, new_adv).mean()
-                    if cfg.beta_tilde_schedule == "dual":
-                        self._ascend("beta_tilde", k_adv_mean, cfg.xi_adv, cfg.lr_beta_tilde,
-                                     cfg.beta_tilde_max)
-                    self._ascend("beta_tilde_cov", k_adv_cov, cfg.xi_cov, cfg.lr_beta_cov,
-                                 cfg.beta_cov_max)
-                    loss = loss + float(self.beta_tilde) * k_adv_mean \
-                        + float(self.beta_tilde_cov) * k_adv_cov
-                else:
-                    k_adv = self._adversarial_kl(ref, new_adv)
-                    if cfg.beta_tilde_schedule == "dual":
-                        self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
-                                     cfg.beta_tilde_max)
-                    loss = loss + float(self.beta_tilde) * k_adv
-            if cfg.adversarial_mle:
-                mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
-                loss = loss - mle_adv
+            loss, terms, beta = self._loss(cfg, old, new, new_adv, actions, weights)
+            for name, value in beta.items():
+                setattr(self, name, value)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:
@@ -496,7 +544,7 @@ class MStep:
             if it == cfg.iterations - 1:   # diagnostics of the last iteration only
                 loss_value = float(loss.detach())
                 if cfg.adversarial_mle:
-                    mle_adv_value = float(mle_adv.detach())
+                    mle_adv_value = float(terms["mle_adv"].detach())
                 with torch.no_grad():
                     mle_value = float(weighted_log_likelihood(new, actions, weights))
 
@@ -510,4 +558,68 @@ class MStep:
                 ref = new if cfg.stop_gradient else old
                 out["kl_adv"] = float(self._adversarial_kl(ref, new_adv))
         out.update({name: float(getattr(self, name)) for name in self.MULTIPLIERS})
+        return out
+
+    def terms(self, actor: nn.Module, actor_old: nn.Module, states: Tensor, actions: Tensor,
+              weights: Tensor, perturbed_states: Tensor | None = None, adversarial: bool = True
+              ) -> dict[str, float]:
+        r"""Every term of Eq. (62) at the current $\theta$, by the code path of :meth:`update`;
+        no policy step, and the multipliers are left as they are.
+
+        The inputs are those of :meth:`update`. Returns floats, each a mean over the N states:
+
+        * ``mle``: $\mathbb{E}_{q^*}\log\pi_\theta(a|s)$; ``mle_mean`` and ``mle_cov``: its
+          decoupled parts $\log\mathcal N(a;\mu_\theta,\Sigma_i)$ and
+          $\log\mathcal N(a;\mu_i,\Sigma_\theta)$, which the loss uses under
+          ``vanilla_kl="decoupled"``;
+        * ``kl``, ``kl_mean``, ``kl_cov``: $D_{KL}(\pi_{\theta_i}(\cdot|s)\|\pi_\theta(\cdot|s))$,
+          full and its two parts (bounds ``xi`` / ``xi_cov``);
+        * ``mle_adv``: the adversarial likelihood of Eq. (8) in the configured form;
+          ``kl_adv``: the adversarial KL in the configured form, and ``kl_adv_full``,
+          ``kl_adv_mean``, ``kl_adv_cov`` (its full KL and parts, against the configured
+          reference); all ``nan`` without an adversarial term;
+        * every multiplier now (``beta``, ``beta_mean``, ...) and after the step of
+          Eqs. (64)-(65) that the next :meth:`update` takes first (``beta_mean_next``, ...);
+        * ``loss``: $-L$ without its constants, at the stepped multipliers: exactly the
+          ``loss`` that ``update`` with ``iterations=1`` reports (and minimises) on the same
+          inputs; ``lagrangian``: $L(\theta, \beta, \tilde\beta)$ of Eq. (62) itself, the
+          constants $\beta\xi$ included, at the same multipliers.
+        """
+        cfg, states, actions, weights, old, forward = self._batch(
+            actor, actor_old, states, actions, weights, perturbed_states, adversarial)
+        nan = float("nan")
+        with torch.no_grad():
+            new, new_adv = forward()
+            loss, _, beta = self._loss(cfg, old, new, new_adv, actions, weights)
+            out = {"loss": float(loss),
+                   "mle": float(weighted_log_likelihood(new, actions, weights)),
+                   "mle_mean": float(weighted_log_likelihood(
+                       CholeskyGaussian(new.mean, old.scale_tril), actions, weights)),
+                   "mle_cov": float(weighted_log_likelihood(
+                       CholeskyGaussian(old.mean, new.scale_tril), actions, weights)),
+                   "kl": float(kl_full(old, new).mean()),
+                   "kl_mean": float(kl_mean(old, new).mean()),
+                   "kl_cov": float(kl_cov(old, new).mean()),
+                   "mle_adv": nan, "kl_adv": nan, "kl_adv_full": nan, "kl_adv_mean": nan,
+                   "kl_adv_cov": nan}
+            if new_adv is not None:
+                ref = new if cfg.stop_gradient else old
+                out.update(mle_adv=float(self._adversarial_mle(old, new_adv, actions, weights)),
+                           kl_adv=float(self._adversarial_kl(ref, new_adv)),
+                           kl_adv_full=float(kl_full(ref, new_adv).mean()),
+                           kl_adv_mean=float(kl_mean(ref, new_adv).mean()),
+                           kl_adv_cov=float(kl_cov(ref, new_adv).mean()))
+        # the constants of Eq. (62): each active multiplier times its bound
+        bounds = {"beta": cfg.xi, "beta_mean": cfg.xi, "beta_cov": cfg.xi_cov,
+                  "beta_tilde": cfg.xi_adv, "beta_tilde_cov": cfg.xi_cov}
+        active = []
+        if cfg.vanilla_step:
+            active += ["beta_mean", "beta_cov"] if cfg.vanilla_kl == "decoupled" else ["beta"]
+        if cfg.adversarial_kl:
+            active += ["beta_tilde"] + (["beta_tilde_cov"]
+                                        if cfg.adversarial_kl_form == "separate" else [])
+        out["lagrangian"] = -out["loss"] + sum(float(beta[n]) * bounds[n] for n in active)
+        for name in self.MULTIPLIERS:
+            out[name] = float(getattr(self, name))
+            out[f"{name}_next"] = float(beta[name])
         return out
