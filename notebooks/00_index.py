@@ -42,12 +42,15 @@ pd.set_option("display.max_colwidth", 120)
 # %% [markdown]
 # ## 1. Reading order
 #
-# Read the notebooks in order: each builds on the previous ones. The table is read
-# from the notebooks' own title cells (`notebooks.index`), so it cannot drift from them.
+# Read the notebooks in this order: each builds on the previous ones. The order is by
+# number, except that 08 (the robust M-step) comes right after 04 (`notebooks.READING_ORDER`).
+# The table is read from the notebooks' own title cells (`notebooks.index`), so it cannot
+# drift from them.
 
 # %%
 order = pd.DataFrame(notebooks.index()).set_index("notebook")
 assert order.index[0] == "00_index", "the index must come first"
+assert list(order.index) == list(notebooks.READING_ORDER), "the table is the reading order"
 order
 
 # %% [markdown]
@@ -112,8 +115,10 @@ table.loc[fields]
 #
 # * Notebooks 01-03 are the method and its theory: the CMDP, the E-step and its dual,
 #   and the bounds of Section 4.4 checked exactly.
-# * Notebooks 04-07 are the experiments: attacks, the main table, the training cost,
-#   and the ablations, each at the chosen budget.
+# * Notebook 04 attacks a trained agent; notebook 08, read next, takes one SAFER update
+#   apart (every term of the robust M-step, Eq. 62, with its number) on that agent.
+# * Notebooks 05-07 are the experiments: the main table, the ablations and the training
+#   cost, each at the chosen budget.
 # * `paper_repro.md` collects the verdicts, each from a rule in `safer_lit.report`.
 #
 # ## Exercises

@@ -2,12 +2,27 @@
 
 import pytest
 
-from safer_lit.notebooks import discover, index
+from safer_lit.notebooks import READING_ORDER, discover, index
+
+
+def test_the_reading_order_names_every_notebook_once():
+    """A new notebook must be placed in the reading order; 08 sits between 04 and 05."""
+    assert sorted(READING_ORDER) == sorted(discover()) and len(set(READING_ORDER)) == len(READING_ORDER)
+    assert list(discover()) == list(READING_ORDER)
+    order = list(READING_ORDER)
+    assert order.index("04_attacks") + 1 == order.index("08_robust_mstep") \
+        == order.index("05_main_results") - 1
+
+
+def test_other_folders_are_read_by_number_after_the_known_notebooks(tmp_path):
+    for name in ("09_b", "01_cmdp", "03_a", "00_index"):
+        (tmp_path / f"{name}.py").write_text("")
+    assert list(discover(tmp_path)) == ["00_index", "01_cmdp", "03_a", "09_b"]
 
 
 def test_every_notebook_says_what_it_reproduces():
     rows = index()
-    assert [r["notebook"] for r in rows] == sorted(discover())
+    assert [r["notebook"] for r in rows] == list(discover())
     assert rows[0]["notebook"] == "00_index"
     for r in rows:
         assert r["title"] and r["reproduces"], r

@@ -25,10 +25,19 @@ from unittest import mock
 from .budgets import get_budget
 from .paths import build_dir, notebooks_dir
 
-__all__ = ["NotebookResult", "discover", "index", "parameters_of", "run_notebooks"]
+__all__ = ["NotebookResult", "READING_ORDER", "discover", "index", "parameters_of",
+           "run_notebooks"]
 
 #: the matplotlib backend the kernels run with: figures shown as cell outputs
 INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
+
+
+#: The order a reader takes the package's notebooks in, which is also the order
+#: :func:`run_notebooks` runs them in: by number, except that ``08_robust_mstep`` (one SAFER
+#: update taken apart) comes after the attacks it uses (04) and before the experiments (05-07).
+READING_ORDER: tuple[str, ...] = (
+    "00_index", "01_cmdp", "02_estep_dual", "03_theory_bounds", "04_attacks", "08_robust_mstep",
+    "05_main_results", "06_ablations", "07_training_cost")
 
 
 @dataclass
@@ -44,17 +53,20 @@ class NotebookResult:
 
 
 def discover(directory: Path | None = None) -> dict[str, Path]:
-    """Map notebook name (file stem, e.g. ``01_cmdp``) to its ``py:percent`` source.
+    """Map notebook name (file stem, e.g. ``01_cmdp``) to its ``py:percent`` source, in the
+    reading order: the notebooks of :data:`READING_ORDER` in its order, then any other by name.
 
     Only files named ``NN_*.py`` count, so helper scripts can sit beside them.
     """
     directory = Path(directory) if directory is not None else notebooks_dir()
-    found = sorted(p for p in directory.glob("[0-9][0-9]_*.py"))
+    rank = {name: i for i, name in enumerate(READING_ORDER)}
+    found = sorted(directory.glob("[0-9][0-9]_*.py"),
+                   key=lambda p: (rank.get(p.stem, len(rank)), p.stem))
     return {p.stem: p for p in found}
 
 
 def index(directory: Path | None = None) -> list[dict[str, str]]:
-    """The reading order: each notebook's name, title and what it reproduces.
+    """The reading order (:func:`discover`): each notebook's name, title and what it reproduces.
 
     Read from the notebook's title cell (``# NN · Title``) and its ``*Reproduces: ...*``
     line, so the index cannot drift from the notebooks themselves. A notebook without
