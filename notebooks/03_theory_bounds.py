@@ -72,11 +72,11 @@ print(f"budget {budget.name!r}: {budget.theory_instances} random instances, worl
 #   $V_c^{\pi'}(\mu_0) - V_c^\pi(\mu_0) \le \frac{1}{1-\gamma}\mathbb{E}_{s\sim d^\pi, a\sim\pi'}
 #   \big[A_c^\pi(s,a) + \frac{2\gamma\alpha}{1-\gamma}D_{TV}(s)\big]$, $\alpha = \max_s|\mathbb{E}_{a\sim\pi'}A_c^\pi(s,a)|$.
 # * **Lemma 2** (Eq. 12): $\mathbb{E}_{a\sim\pi'}A_c^\pi(s,a) \le 2D_{TV}(s)\,[c(s,a) + \gamma\max_{s'}V_c^\pi(s')]$.
-# * **Theorem 1** (Eq. 9): $V_c^{\pi^{(V)}_{i+1}\circ\nu}(\mu_0) \le \kappa + 2C_m\Big(\frac{d + L\epsilon}{1-\gamma}
-#   + \frac{\sqrt{2\tilde\xi}\gamma d + 4\gamma L^2\epsilon^2}{(1-\gamma)^2}\Big)\big(\max_s p_s + \frac{\gamma}{1-\gamma}\big)$,
+# * **Theorem 1** (Eq. 9): $V_c^{\pi^{(V)}_{i+1}\circ\nu}(\mu_0) \le \kappa + 2C_m\Big(\frac{d + L\epsilon}{1-\gamma} +
+#   \frac{\sqrt{2\tilde\xi}\gamma d + 4\gamma L^2\epsilon^2}{(1-\gamma)^2}\Big)\big(\max_s p_s + \frac{\gamma}{1-\gamma}\big)$,
 #   $d = \max_s D_{TV}[\pi^{(V)}_{i+1}(\cdot|s)\|\pi_i(\cdot|s)]$.
-# * **Theorem 2** (Eq. 10): $V_c^{\pi^{(R)}_{i+1}\circ\nu}(\mu_0) \le \kappa + 2C_m\Big(\frac{d^{(R)}}{1-\gamma}
-#   + \frac{\sqrt{2\tilde\xi}\gamma d^{(R)}}{(1-\gamma)^2}\Big)\big(\max_s p_s + \frac{\gamma}{1-\gamma}\big)$,
+# * **Theorem 2** (Eq. 10): $V_c^{\pi^{(R)}_{i+1}\circ\nu}(\mu_0) \le \kappa + 2C_m\Big(\frac{d^{(R)}}{1-\gamma} +
+#   \frac{\sqrt{2\tilde\xi}\gamma d^{(R)}}{(1-\gamma)^2}\Big)\big(\max_s p_s + \frac{\gamma}{1-\gamma}\big)$,
 #   $d^{(R)} = \max_s D_{TV}[\pi^{(R)}_{i+1}(\cdot|\nu(s))\|\pi_i(\cdot|s)]$.
 #
 # Several quantities are not pinned down by the text. `safer_lit.theory` fixes each once

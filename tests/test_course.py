@@ -77,3 +77,34 @@ def test_make_html_exports_student_version():
     assert "safer-lit notebooks html --budget $(BUDGET)" in html
     assert set(STUDENT_REMOVED_TAGS) == STUDENT["remove_cell_tags"]
     assert Path(repo_root() / "README.md").read_text().count("Course material") >= 1
+
+
+def _list_markers_inside_inline_math(markdown: str) -> list[str]:
+    """Lines of ``markdown`` that open with a list marker (``+``, ``-``, ``*`` and a space) while
+    an inline ``$...$`` opened on an earlier line is still open: Markdown reads such a line as a
+    new list item, which splits the formula in two and leaves its TeX raw on the HTML page."""
+    found, inline = [], False
+    for line in markdown.splitlines():
+        if inline and re.match(r"\s*[-+*]\s", line):
+            found.append(line.strip())
+        # $$ opens and closes display math, which Markdown leaves whole; \$ is a literal dollar
+        inline ^= len(re.findall(r"(?<![\\$])\$(?!\$)", re.sub(r"\$\$", "", line))) % 2 == 1
+        if not line.strip():
+            inline = False      # a blank line ends the paragraph, and any math with it
+    return found
+
+
+def test_list_marker_check_on_known_text():
+    assert _list_markers_inside_inline_math("* **Theorem** $a \\le b\n  + \\frac{1}{2}$, done") \
+        == ["+ \\frac{1}{2}$, done"]
+    assert _list_markers_inside_inline_math("* $a \\le b +\n  \\frac{1}{2}$\n* $c$ and\n- $d$") == []
+    assert _list_markers_inside_inline_math("$$a\n+ b$$\ncosts \\$5\n- item") == []
+
+
+@pytest.mark.parametrize("name", sorted(NOTEBOOKS))
+def test_no_inline_formula_is_split_by_a_list_marker(name):
+    nb = jupytext.read(NOTEBOOKS[name], fmt="py:percent")
+    split = [line for c in nb.cells if c.cell_type == "markdown"
+             for line in _list_markers_inside_inline_math(c.source)]
+    assert not split, f"{name}: a line inside $...$ starts with a list marker (end the line " \
+                      f"before it with the operator instead): {split}"
