@@ -244,6 +244,11 @@ pd.DataFrame({
 # %%
 assert not config.mle_on_executed      # the M-step fits the raw particles (offpolicy.m_step)
 before = learner.mstep.terms(learner.actor, learner.actor_old, obs, particles, q_star, nu)
+assert max(abs(before["kl_mean"]), abs(before["kl_cov"]), abs(before["kl"])) < 1e-6, \
+    "at theta = theta_i the vanilla KLs are 0 to rounding"
+assert np.isclose(before["mle_mean"], before["mle"], rtol=1e-6, atol=1e-6) \
+    and np.isclose(before["mle_cov"], before["mle"], rtol=1e-6, atol=1e-6), \
+    "at theta = theta_i each decoupled likelihood is the vanilla one"
 eq62 = pd.DataFrame([
     ("vanilla MLE", "E_q* log pi(a|s)", before["mle"], None, None),
     ("  its mean part", "E_q* log N(a; mu_theta(s), Sigma_i(s))", before["mle_mean"], None, None),
@@ -370,9 +375,12 @@ curves = []
 for anchor in ("update", "epoch"):
     twin = offpolicy.OffPolicyLearner(dataclasses.replace(config, anchor=anchor))
     twin.load_state_dict(copy.deepcopy(fresh))
+    # the epoch starts at pi_theta_i = pi_theta, as run_epoch leaves it under "epoch" (under
+    # "update" every e_step copies it anyway); fresh holds the snapshot of its last update
+    twin.actor_old.load_state_dict(twin.actor.state_dict())
     start_policy = copy.deepcopy(twin.actor)       # pi_theta_i of the whole epoch under "epoch"
     with torch.no_grad():
-        std0 = float(twin.actor.distribution(obs).scale_tril.norm(dim=-1).median())
+        std0 = float(twin.actor.distribution(obs).stddev.median())
     curves.append({"anchor": anchor, "update": 0, "std": std0, "kl from epoch start": 0.0})
     for u in progress(range(1, updates_per_epoch + 1), desc=f"anchor={anchor}"):
         out = twin.update(eps_t)
@@ -380,7 +388,7 @@ for anchor in ("update", "epoch"):
             dist = twin.actor.distribution(obs)
             drift = float(kl_full(start_policy.distribution(obs), dist).mean())
         curves.append({"anchor": anchor, "update": u,
-                       "std": float(dist.scale_tril.norm(dim=-1).median()),
+                       "std": float(dist.stddev.median()),
                        "kl from epoch start": drift, "vanilla kl of the update": out["mstep_kl"],
                        "adversarial kl of the update": out["mstep_kl_adv"],
                        "beta-tilde": out["beta_tilde"]})
@@ -462,7 +470,7 @@ nu_task = attacks.mc_attack(obs, agent.actor, agent.q_c, epsilon=spec.epsilon,
                             steps=config.attack.steps, lr=config.attack.lr)
 with torch.no_grad():
     at_nu = agent.actor.distribution(nu_task)
-    sigma = float(clean.scale_tril.norm(dim=-1).median())
+    sigma = float(clean.stddev.median())
     sigmas = sigma * np.geomspace(0.25, 8.0, 11)
     scaled = [(CholeskyGaussian(clean.mean, clean.scale_tril * (s / sigma)),
                CholeskyGaussian(at_nu.mean, at_nu.scale_tril * (s / sigma))) for s in sigmas]
@@ -496,7 +504,9 @@ sensitivity.pivot(index="eps", columns="attack", values="kl").round(4)
 # %% [markdown]
 # ## What this run measured
 #
-# The numbers the summary below speaks of, for this budget and agent.
+# The numbers the summary below speaks of, for this budget and agent. Its last three rows
+# are the summary's claims about a trained policy, as measurements, not assertions: the
+# `smoke` agent is trained for seconds and its attack takes 3 steps, so it need not show them.
 
 # %%
 pd.Series({
@@ -512,6 +522,12 @@ pd.Series({
     "std over one epoch, anchor=epoch": f"{anchors.loc['epoch', 'std_start']:.3f} -> "
                                          f"{anchors.loc['epoch', 'std_end']:.3f}",
     "MC adversarial KL at the task's eps / xi-tilde": kl_task / mcfg.xi_adv,
+    "holds: MC adversarial KL at the task's eps > xi-tilde": kl_task > mcfg.xi_adv,
+    "holds: MC adversarial KL > random's at every eps": bool(
+        (sensitivity.pivot(index="eps", columns="attack", values="kl")
+         .pipe(lambda t: t["MC"] > t["random"])).all()),
+    "holds: KL from the epoch's first policy larger under anchor=update": bool(
+        anchors.loc["update", "kl_from_epoch_start"] > anchors.loc["epoch", "kl_from_epoch_start"]),
 }, name="measured").to_frame()
 
 # %% [markdown]
@@ -529,14 +545,15 @@ pd.Series({
 #   while its multiplier is rising or capped. Section 7 says which, with the ratios, for the
 #   attack switched on at full size against a CVPO policy; exercise 4 does the same for the
 #   first epoch of the ramp, the gentle start a real run takes.
-# * A CVPO-vanilla policy is far outside the adversarial trust region at the task's
-#   $\epsilon$, and an MC attack is far stronger than noise of the same size (section 9):
-#   that is why SAFER is needed. The mean part of the adversarial KL grows like
+# * A trained CVPO-vanilla policy is far outside the adversarial trust region at the task's
+#   $\epsilon$, and an MC attack is far stronger than noise of the same size (section 9; the
+#   "holds" rows above say whether this run's agent shows it): that is why SAFER is needed. The mean part of the adversarial KL grows like
 #   $1/\sigma^2$, so the cheapest way to meet $\tilde\xi$ is a wider policy: that is why it
 #   is hard, and it is the widening `docs/offpolicy_findings.md` measured in training.
 # * The anchor $\pi_{\theta_i}$ decides how far one epoch may move the policy (section 8):
 #   per update, every bound is reset after each update, so the epoch's moves add up (the KL
-#   from the epoch's first policy); per epoch, the whole epoch is held to one set of bounds.
+#   from the epoch's first policy, the last "holds" row); per epoch, the whole epoch is held
+#   to one set of bounds.
 #
 # ## Exercises
 #

@@ -34,6 +34,14 @@ def test_log_prob_matches_torch_for_one_and_k_particles(d):
     torch.testing.assert_close(p.log_prob(a_k), ref.log_prob(a_k.transpose(0, 1)).T)
 
 
+@pytest.mark.parametrize("d", [1, 2, 4])
+def test_stddev_is_the_marginal_std_of_the_full_covariance(d):
+    p = random_gaussians(5, d, seed=10 + d)
+    assert p.stddev.shape == (5, d)
+    torch.testing.assert_close(p.stddev, p.to_torch().stddev)
+    torch.testing.assert_close(p.stddev, p.covariance.diagonal(dim1=-2, dim2=-1).sqrt())
+
+
 @pytest.mark.parametrize("d", [1, 3, 8])
 def test_kl_full_matches_torch(d):
     p, q = random_gaussians(6, d, seed=1), random_gaussians(6, d, seed=2)

@@ -28,7 +28,7 @@ def main(run: Path, eps_list: list[float]) -> None:
     actor = learner.actor
     with torch.no_grad():
         clean = actor.distribution(obs)
-    std = clean.scale_tril.norm(dim=-1)
+    std = clean.stddev
     print(f"{run}: epoch {learner.epoch}; policy std median {float(std.median()):.3f}; "
           f"xi_tilde {cfg.mstep.xi_adv}")
     print("| eps | KL under MC, mean | median | KL under uniform noise, mean | mean abs mean shift |")

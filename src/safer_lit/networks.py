@@ -110,6 +110,12 @@ class CholeskyGaussian:
         """$\\Sigma = L L^\\top$, shape ``(B, d_a, d_a)``."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
+    @property
+    def stddev(self) -> Tensor:
+        r"""The marginal stds $\sqrt{\mathrm{diag}(L L^\top)}$, shape ``(B, d_a)``: the row norms
+        of $L$, without forming $\Sigma$."""
+        return self.scale_tril.norm(dim=-1)
+
     def detach(self) -> CholeskyGaussian:
         """The same distributions with gradients stopped (the ``sg[.]`` of Appendix B.1)."""
         return CholeskyGaussian(self.mean.detach(), self.scale_tril.detach())

@@ -384,7 +384,7 @@ class OffPolicyLearner:
             particles = old.sample(c.particles, self.gen)                    # (N, K, d_a)
         executed = particles.clamp(-1.0, 1.0)                                # what the env does
         # marginal std sqrt(diag(L L^T)): the widening that broke SAFER is seen here
-        std = float(old.scale_tril.norm(dim=-1).median())
+        std = float(old.stddev.median())
         with torch.inference_mode():
             q_r = self.q_r_target(obs, executed).double().numpy()
             q_c = self.q_c_target(obs, executed).double().numpy()
