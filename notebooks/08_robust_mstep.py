@@ -406,6 +406,7 @@ axes[0].set(xlabel="update within the epoch", ylabel="median std of $\\pi_\\thet
             title=f"policy std over one epoch ({updates_per_epoch} updates)")
 axes[1].axhline(mcfg.xi, color="k", ls="--", lw=1, label="$\\xi$")
 axes[1].set_yscale("symlog", linthresh=1e-3)     # linear below 1e-3: update 0 has KL 0
+axes[1].set_ylim(bottom=0.0)                     # a KL is never negative
 axes[1].set(xlabel="update within the epoch", ylabel="KL",
             title="$D_{KL}$(epoch's first policy $\\|\\ \\pi_\\theta$)")
 axes[2].axhline(mcfg.xi_adv, color="k", ls="--", lw=1, label="$\\tilde\\xi$")
