@@ -34,11 +34,19 @@ from .budgets import get_budget
 from .paths import build_dir, notebooks_dir
 from .progress import StatusLines, quiet
 
-__all__ = ["CellProgress", "NotebookResult", "build_html", "discover", "index", "mathjax_dir",
-           "parameters_of", "run_notebooks"]
+__all__ = ["CellProgress", "NotebookResult", "READING_ORDER", "build_html", "discover", "index",
+           "mathjax_dir", "parameters_of", "run_notebooks"]
 
 #: the matplotlib backend the kernels run with: figures shown as cell outputs
 INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
+
+
+#: The order a reader takes the package's notebooks in, which is also the order
+#: :func:`run_notebooks` runs them in: by number, except that ``08_robust_mstep`` (one SAFER
+#: update taken apart) comes after the attacks it uses (04) and before the experiments (05-07).
+READING_ORDER: tuple[str, ...] = (
+    "00_index", "01_cmdp", "02_estep_dual", "03_theory_bounds", "04_attacks", "08_robust_mstep",
+    "05_main_results", "06_ablations", "07_training_cost")
 
 
 @dataclass
@@ -54,17 +62,23 @@ class NotebookResult:
 
 
 def discover(directory: Path | None = None) -> dict[str, Path]:
-    """Map notebook name (file stem, e.g. ``01_cmdp``) to its ``py:percent`` source.
+    """Map notebook name (file stem, e.g. ``01_cmdp``) to its ``py:percent`` source, in the
+    reading order: the notebooks of :data:`READING_ORDER` in its order, then any other by name.
 
     Only files named ``NN_*.py`` count, so helper scripts can sit beside them.
     """
     directory = Path(directory) if directory is not None else notebooks_dir()
-    found = sorted(p for p in directory.glob("[0-9][0-9]_*.py"))
-    return {p.stem: p for p in found}
+    return {p.stem: p for p in _in_reading_order(directory.glob("[0-9][0-9]_*.py"))}
+
+
+def _in_reading_order(paths: Iterable[Path]) -> list[Path]:
+    """``paths`` sorted by :data:`READING_ORDER` of their stems, others after it by name."""
+    rank = {name: i for i, name in enumerate(READING_ORDER)}
+    return sorted(paths, key=lambda p: (rank.get(p.stem, len(rank)), p.stem))
 
 
 def index(directory: Path | None = None) -> list[dict[str, str]]:
-    """The reading order: each notebook's name, title and what it reproduces.
+    """The reading order (:func:`discover`): each notebook's name, title and what it reproduces.
 
     Read from the notebook's title cell (``# NN · Title``) and its ``*Reproduces: ...*``
     line, so the index cannot drift from the notebooks themselves. A notebook without
@@ -387,7 +401,7 @@ def build_html(budget: str = "small", source: Path | str | None = None,
     get_budget(budget)
     source = Path(source) if source is not None else build_dir(budget)
     out = Path(out) if out is not None else source
-    executed = {p.stem: p for p in sorted(source.glob("[0-9][0-9]_*.ipynb"))}
+    executed = {p.stem: p for p in _in_reading_order(source.glob("[0-9][0-9]_*.ipynb"))}
     if not executed:
         raise ValueError(f"no executed notebooks in {source}: run `safer-lit notebooks run "
                          f"--budget {budget}` (or make repro) first")
