@@ -154,6 +154,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from safer_lit.blas import one_blas_thread
+
 __all__ = [
     "ETA_FLOOR", "STATUSES", "DualEval", "DualSolution", "MinCost", "EStepInstance",
     "dual", "solve_dual", "optimal_weights", "weights_summary", "lagrangian",
@@ -1108,6 +1110,7 @@ def _solve(prob: _Problem, init: tuple[float, float] | None, tol: float, max_ite
 # Public functions
 # ---------------------------------------------------------------------------
 
+@one_blas_thread   # small arrays: one BLAS thread, whatever the caller set (safer_lit.blas)
 def solve_dual(q_r: Any, q_c: Any, kappa: float, delta: float, weights: Any = None, *,
                init: tuple[float, float] | None = None, tol: float = 1e-8,
                max_iter: int = 50) -> DualSolution:
