@@ -1,7 +1,7 @@
 # safer-lit: every target builds .venv from environment.lock first, if needed.
 #   make repro   run every notebook at the default budget (small)
 #   make test    run the test suite (notebooks included, at the smoke budget)
-# Others: make notebooks | html | lock | bench | clean.  BUDGET=smoke|small|paper
+# Others: make notebooks | html | lock | bench | bench-all | clean.  BUDGET=smoke|small|paper
 
 SHELL  := /bin/bash
 PYTHON ?= python3
@@ -17,7 +17,7 @@ export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: venv peer-venv repro test notebooks html lock bench clean
+.PHONY: venv peer-venv repro test notebooks html lock bench bench-all clean
 
 $(STAMP): environment.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -66,9 +66,14 @@ $(PEER_STAMP): benchmarks/peer-requirements.lock
 
 peer-venv: $(PEER_STAMP)
 
+# One table: the update's phases against their FLOP floor and issue 24's targets, PASS/FAIL
+# (the FSRL rows need .venv-peer: make peer-venv). bench-all runs every suite in benchmarks/.
 bench: venv
+	$(BIN)/python benchmarks/bench.py
+
+bench-all: venv
 	@# peer_*.py run inside .venv-peer; the suites call them themselves when it exists.
-	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*|*/bitwise.py) continue;; esac; \
+	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*|*/bitwise.py|*/smoke_diff.py|*/bench.py) continue;; esac; \
 	    echo "== $$script"; $(BIN)/python $$script || exit 1; done
 
 clean:

@@ -1,22 +1,29 @@
-"""Two levers on the M-step's per-op overhead, measured and not adopted: fused Adam, torch.compile.
+"""The M-step's levers, measured in one interleaved run: fused loss, fused Adam, torch.compile.
 
-    .venv/bin/python benchmarks/mstep_levers.py              # both
-    .venv/bin/python benchmarks/mstep_levers.py --no-compile # skip torch.compile (needs a C++ compiler)
+    .venv/bin/python benchmarks/mstep_levers.py                  # all variants, 40 rounds
+    .venv/bin/python benchmarks/mstep_levers.py --no-compile     # skip torch.compile
+    .venv/bin/python benchmarks/mstep_levers.py --compile-cost   # also the compile's cost per process
 
-The M-step (M = 6 iterations on N = 256 states, K = 32) is bound by per-op overhead, not
-arithmetic (``BENCHMARKS.md``, "Where the training time goes"). This script times the
-two levers that attack that overhead, on a CVPO-vanilla learner warmed at the peer's
-matched settings (``_common.warm_learner``):
+CVPO-vanilla and SAFER learners at the peer's matched settings (``_common.warm_learner``:
+(128, 128) networks, N = 256, K = 32, M = 6, SAFER's 10-step training attack) are updated
+round after round; in each round every variant runs one whole ``OffPolicyLearner.update``
+(phases timed by ``update.timed_update``) on each learner, with its own M-step object and
+its own optimizers, so that machine noise hits all variants alike. Variants:
 
-* **Adam**: ``torch.optim.Adam(foreach=True)`` (what ``networks.adam`` uses) against
-  ``fused=True``, on the actor's parameters with random gradients: ms per step, and
-  whether 50 steps give bitwise the same parameters;
-* **torch.compile**: one forward + backward of the decoupled vanilla M-step loss of
-  Eq. (7) (the actor at N states, both KL parts, both likelihoods), eager against
-  ``torch.compile`` (inductor): ms per call, the compile time, and the loss difference.
+* ``default``: ``mstep.loss_impl="terms"``, ``foreach`` Adam: the code of every committed run;
+* ``fused loss``: ``mstep.loss_impl="fused"`` (``mstep._Moments``: one triangular solve per
+  iteration, the old policy's solves once per M-step);
+* ``fused Adam``: ``fused_adam=True`` (the actor's and the critics' Adam);
+* ``fused loss + Adam``: both;
+* ``compiled + fused Adam``: ``mstep.loss_impl="compiled"`` (the fused terms under
+  ``torch.compile``) with fused Adam.
 
-Both change the numbers (or may), which issue 8 allows only when explained and within
-seed noise; the gains are printed so that the decision can be re-checked.
+Printed: median ms per update and per M-step, and each over the default. Times are this
+thread's CPU time (``time.thread_time``: every phase runs on the one torch thread), so that a
+loaded machine's preemption does not inflate them; the compile costs are wall time. The numbers each
+lever changes are measured by ``benchmarks/smoke_diff.py``. ``--compile-cost`` runs two fresh
+subprocesses that compile the SAFER terms with one new inductor cache directory: the first
+compiles (cold), the second finds the first's graph in the cache (warm).
 """
 
 from __future__ import annotations
@@ -24,106 +31,138 @@ from __future__ import annotations
 import _common  # noqa: F401  (threads, quiet progress bars)
 
 import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-import torch  # noqa: E402
+from update import PHASES, timed_update  # noqa: E402
 
-from safer_lit.mstep import weighted_log_likelihood  # noqa: E402
-from safer_lit.networks import CholeskyGaussian, kl_cov, kl_mean  # noqa: E402
+from safer_lit.mstep import MStep  # noqa: E402
+from safer_lit.networks import adam  # noqa: E402
 from safer_lit.runs import single_threaded  # noqa: E402
 from safer_lit.training import keep_heap  # noqa: E402
 
-
-def adam_steps(params, kind: str, steps: int, timed: int) -> tuple[list[torch.Tensor], float]:
-    """``steps`` Adam steps of ``kind`` ("foreach"/"fused") on copies of ``params`` with
-    seeded random gradients, then ``timed`` more, timed; returns the parameters after the
-    first ``steps`` and the ms per timed step."""
-    ps = [torch.nn.Parameter(p.detach().clone()) for p in params]
-    opt = torch.optim.Adam(ps, lr=2e-3, **{kind: True})
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(steps):
-        for p in ps:
-            p.grad = torch.randn(p.shape, generator=gen)
-        opt.step()
-    after = [p.detach().clone() for p in ps]
-    t = time.perf_counter()
-    for _ in range(timed):
-        opt.step()
-    return after, 1e3 * (time.perf_counter() - t) / timed
+VARIANTS = {"default": ("terms", False), "fused loss": ("fused", False),
+            "fused Adam": ("terms", True), "fused loss + Adam": ("fused", True),
+            "compiled + fused Adam": ("compiled", True)}
+"""Variant -> (``mstep.loss_impl``, ``fused_adam``)."""
 
 
-def mstep_loss_fn(actor):
-    def loss_fn(states, actions, weights, old_mean, old_tril, beta_mean: float, beta_cov: float):
-        new = actor.distribution(states)
-        old = CholeskyGaussian(old_mean, old_tril)
-        k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
-        fit = (weighted_log_likelihood(CholeskyGaussian(new.mean, old_tril), actions, weights)
-               + weighted_log_likelihood(CholeskyGaussian(old_mean, new.scale_tril), actions, weights))
-        return -fit + beta_mean * k_mean + beta_cov * k_cov
-    return loss_fn
+class Variant:
+    """One lever setting on a shared learner: its own M-step (multipliers copied from the
+    learner's) and its own three optimizers (fresh Adam moments on the same parameters)."""
+
+    def __init__(self, learner, loss_impl: str, fused_adam: bool):
+        import dataclasses
+
+        c = learner.config
+        self.mstep = MStep(dataclasses.replace(learner.mstep.config, loss_impl=loss_impl))
+        self.mstep.load_state_dict(learner.mstep.state_dict())
+        self.opts = (adam(learner.actor.parameters(), c.actor_lr, fused=fused_adam),
+                     adam(learner.q_r.parameters(), c.critic_lr, fused=fused_adam),
+                     adam(learner.q_c.parameters(), c.critic_lr, fused=fused_adam))
+
+    def install(self, learner) -> None:
+        learner.mstep = self.mstep
+        learner.opt_actor, learner.opt_q_r, learner.opt_q_c = self.opts
 
 
-def time_fwd_bwd(fn, args, repeats: int) -> float:
-    for _ in range(10):
-        fn(*args).backward()
-    t = time.perf_counter()
-    for _ in range(repeats):
-        fn(*args).backward()
-    return 1e3 * (time.perf_counter() - t) / repeats
+def interleaved(methods, variants, rounds: int, warm: int = 3):
+    """Per method and variant, the phase times of ``rounds`` updates, variants alternating."""
+    learners = {m: _common.warm_learner(m) for m in methods}
+    setups = {(m, v): Variant(learners[m], *VARIANTS[v]) for m in methods for v in variants}
+    first_call = {}
+    times = {key: {k: [] for k in (*PHASES, "total")} for key in setups}
+    for r in range(warm + rounds):
+        for (m, v), setup in setups.items():
+            setup.install(learners[m])
+            sink = {k: [] for k in (*PHASES, "total")}
+            timed_update(learners[m], learners[m].config.attack.epsilon, sink, clock=time.thread_time)
+            if r == 0:
+                first_call[(m, v)] = sink["m-step"][0]
+            if r >= warm:
+                for k, xs in sink.items():
+                    times[(m, v)][k] += xs
+    return times, first_call
+
+
+_COMPILE_CHILD = """
+import json, time, torch
+torch.set_num_threads(1)
+from safer_lit.mstep import MStep, MStepConfig
+from safer_lit.networks import GaussianActor, make_target
+torch.manual_seed(0)
+actor = GaussianActor(8, 2, (128, 128)); old = make_target(actor)
+s = torch.randn(256, 8); nu = s + 0.05 * torch.randn(256, 8)
+a = old.sample(s, 32); w = torch.softmax(3 * a[..., 0], -1)
+m = MStep(MStepConfig.safer(iterations=6, loss_impl="compiled"))
+opt = torch.optim.Adam(actor.parameters(), lr=2e-3, fused=True)
+t = time.perf_counter(); m.update(actor, old, opt, s, a, w, nu); first = time.perf_counter() - t
+t = time.perf_counter(); m.update(actor, old, opt, s, a, w, nu); second = time.perf_counter() - t
+print(json.dumps({"first_s": first, "second_s": second}))
+"""
+
+
+def compile_cost() -> tuple[dict, dict]:
+    """The first and second M-step of a fresh process, cold then warm inductor cache."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": cache}
+        out = []
+        for _ in range(2):
+            res = subprocess.run([sys.executable, "-c", _COMPILE_CHILD], capture_output=True,
+                                 text=True, env=env, check=True)
+            out.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    return out[0], out[1]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile lever")
-    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=40)
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant")
+    parser.add_argument("--compile-cost", action="store_true",
+                        help="also time compiling in fresh processes (cold and warm cache)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     keep_heap()
+    variants = [v for v in VARIANTS if not (args.no_compile and VARIANTS[v][0] == "compiled")]
+    methods = ("cvpo-vanilla", "safer")
     with single_threaded():
-        learner = _common.warm_learner("cvpo-vanilla")
-        actor = learner.actor
-        params = [p for p in actor.parameters() if p.requires_grad]
-        a_foreach, ms_foreach = adam_steps(params, "foreach", 50, args.repeats)
-        a_fused, ms_fused = adam_steps(params, "fused", 50, args.repeats)
-        same = all(torch.equal(x, y) for x, y in zip(a_foreach, a_fused))
-        worst = max(float((x - y).abs().max()) for x, y in zip(a_foreach, a_fused))
-
-        b = learner.sample_batch(0.0)
-        particles, _, sol, _ = learner.e_step(b["obs"])
-        with torch.no_grad():
-            old = learner.actor_old.distribution(b["obs"])
-        call = (b["obs"], particles, torch.as_tensor(sol.q, dtype=particles.dtype), old.mean,
-                old.scale_tril, 0.5, 0.7)
-        eager = mstep_loss_fn(actor)
-        ms_eager = time_fwd_bwd(eager, call, args.repeats)
-        compiled = None
-        if not args.no_compile:
-            try:
-                fn = torch.compile(eager, dynamic=False)
-                t = time.perf_counter()
-                fn(*call).backward()
-                compile_s = time.perf_counter() - t
-                ms_compiled = time_fwd_bwd(fn, call, args.repeats)
-                diff = abs(float(fn(*call).detach()) - float(eager(*call).detach()))
-                compiled = (compile_s, ms_compiled, diff)
-            except Exception as exc:   # no C++ compiler, or an inductor limitation
-                compiled = repr(exc)[:200]
-    print(_common.machine_line("M-step levers, CVPO-vanilla at the matched settings", t0))
+        times, first = interleaved(methods, variants, args.rounds)
+    cost = compile_cost() if args.compile_cost and not args.no_compile else None
+    print(_common.machine_line(f"M-step levers, {args.rounds} interleaved rounds, K=32, N=256, "
+                               f"(128, 128), M=6", t0))
     print()
-    print("| lever | before | after | after / before | numbers |")
-    print("|---|---:|---:|---:|---|")
-    n = sum(p.numel() for p in params)
-    print(f"| Adam step, {len(params)} actor tensors ({n} values): foreach -> fused | "
-          f"{ms_foreach:.3f} ms | {ms_fused:.3f} ms | {ms_fused / ms_foreach:.2f}x | "
-          f"{'bitwise same' if same else f'differ after 50 steps, max abs diff {worst:.1e}'} |")
-    if isinstance(compiled, tuple):
-        compile_s, ms_compiled, diff = compiled
-        print(f"| M-step loss forward + backward: eager -> torch.compile | {ms_eager:.3f} ms | "
-              f"{ms_compiled:.3f} ms | {ms_compiled / ms_eager:.2f}x | loss abs diff {diff:.1e}; "
-              f"compile {compile_s:.0f} s per process |")
-    elif compiled is not None:
-        print(f"| M-step loss forward + backward: eager -> torch.compile | {ms_eager:.3f} ms | - | - | "
-              f"failed: {compiled} |")
+    print("| variant | " + " | ".join(f"{m} update ms | {m} M-step ms | {m} update / default"
+                                        for m in methods) + " |")
+    print("|---|" + "---:|---:|---:|" * len(methods))
+    med = {key: {k: statistics.median(xs) for k, xs in ts.items()} for key, ts in times.items()}
+    for v in variants:
+        cells = []
+        for m in methods:
+            upd, ms = med[(m, v)]["total"], med[(m, v)]["m-step"]
+            cells += [f"{1e3 * upd:.2f}", f"{1e3 * ms:.2f}",
+                      f"{upd / med[(m, 'default')]['total']:.2f}x"]
+        print(f"| {v} | " + " | ".join(cells) + " |")
+    print()
+    for v in variants:
+        ratio = med[("safer", v)]["total"] / med[("cvpo-vanilla", v)]["total"]
+        print(f"{v}: safer update / cvpo-vanilla update = {ratio:.2f}x; attack "
+              f"{1e3 * med[('safer', v)]['attack']:.2f} ms = "
+              f"{100 * med[('safer', v)]['attack'] / med[('safer', v)]['total']:.0f}% of SAFER's update")
+    compiled = [v for v in variants if VARIANTS[v][0] == "compiled"]
+    for v in compiled:
+        print(f"{v}: first M-step of the process (compiles, or loads the inductor cache) "
+              + ", ".join(f"{m} {first[(m, v)]:.1f} s" for m in methods))
+    if cost is not None:
+        cold, warm = cost
+        print(f"compile per process (SAFER's terms, fresh subprocess, new cache dir): first M-step "
+              f"{cold['first_s']:.1f} s cold, {warm['first_s']:.1f} s with the cache the first "
+              f"left; the second M-step {1e3 * cold['second_s']:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,8 @@ What is timed:
   Adam step on (eta, lambda), ours an exact Newton solve). Not our method's setting: it
   shows what the matched settings leave unmatched.
 * ``fsrl-cvpo``: the peer's ``learn()`` wall time (it writes no checkpoint).
+* ``NAME+levers`` (with ``--only``): a contestant with issue 24's candidate levers
+  (:data:`LEVERS`).
 """
 
 from __future__ import annotations
@@ -55,9 +57,12 @@ PEER_PYTHON = ROOT / ".venv-peer" / "bin" / "python"
 TASK = _common.TASK
 MATCHED = _common.MATCHED
 OURS = ("cvpo-vanilla", "safer", "ppol", "cvpo-vanilla-m1")
-PEER_WORK = dict(mstep_iterations=1)
+PEER_WORK = {"mstep.iterations": 1}
 """What ``cvpo-vanilla-m1`` changes: the peer's M-step iterations (FSRL's ``mstep_iter_num``
 default is 1; Table 4's M, our default, is 6)."""
+LEVERS = {"mstep.loss_impl": "fused", "fused_adam": True}
+"""What a ``+levers`` suffix adds to a contestant (``cvpo-vanilla+levers``): issue 24's candidate
+levers, off by default (``benchmarks/mstep_levers.py``)."""
 
 
 def env_only(steps: int, seed: int = 0) -> float:
@@ -91,9 +96,10 @@ def ours(method: str, steps: int, seed: int = 0) -> float:
     else:
         module = offpolicy
         epochs = max(2, steps // (envs.get_task(TASK).horizon * 5))
-        extra = PEER_WORK if method == "cvpo-vanilla-m1" else {}
-        config = offpolicy.make_config(method.removesuffix("-m1"), TASK, seed, budget,
-                                       epochs=epochs, **MATCHED, **extra)
+        base, levers = method.removesuffix("+levers"), method.endswith("+levers")
+        extra = {**(PEER_WORK if base.endswith("-m1") else {}), **(LEVERS if levers else {})}
+        config = offpolicy.make_config(base.removesuffix("-m1"), TASK, seed, budget,
+                                       overrides=extra, epochs=epochs, **MATCHED)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         agent = module.train(config, Path(tmp) / "run")

@@ -41,9 +41,11 @@ from safer_lit.runs import RunDir, single_threaded  # noqa: E402
 PHASES = ("sample", "critic", "e-step", "attack", "m-step")
 
 
-def timed_update(learner, eps: float, times: dict[str, list[float]]) -> None:
-    """``learner.update(eps)``, its phases timed one by one (the same calls, in the same order)."""
-    clock = time.perf_counter
+def timed_update(learner, eps: float, times: dict[str, list[float]], clock=time.perf_counter) -> None:
+    """``learner.update(eps)``, its phases timed one by one (the same calls, in the same order).
+
+    ``clock``: wall time by default; ``time.thread_time`` gives this thread's CPU time, which
+    a loaded machine's preemption does not inflate (every phase runs on this one thread)."""
     t = clock()
     b = learner.sample_batch(eps)
     t1 = clock()

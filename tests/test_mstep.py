@@ -97,11 +97,15 @@ CONFIGS = {
 }
 
 
+@pytest.mark.parametrize("impl", ["terms", "fused"])
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_policy_step_is_the_gradient_of_eq_62(name):
-    """One SGD step moves theta by exactly -lr * grad of the hand-written Lagrangian."""
+def test_policy_step_is_the_gradient_of_eq_62(name, impl):
+    """One SGD step moves theta by exactly -lr * grad of the hand-written Lagrangian, whichever
+    way the terms are computed (term by term, or from the particles' moments)."""
     base = CONFIGS[name]
-    cfg = MStepConfig(**{**base.to_dict(), "iterations": 1, "lr_beta": 1e-12,
+    if impl == "fused" and base.stop_gradient:
+        pytest.skip("loss_impl='fused' rejects stop_gradient (test_fused_loss_is_validated)")
+    cfg = MStepConfig(**{**base.to_dict(), "loss_impl": impl, "iterations": 1, "lr_beta": 1e-12,
                          "lr_beta_mean": 1e-12, "lr_beta_cov": 1e-12, "lr_beta_tilde": 1e-12})
     actor, old, states, actions, weights, perturbed = problem(dtype=torch.float64, shift_old=0.05)
     m = MStep(cfg)
@@ -500,3 +504,49 @@ def test_without_the_adversarial_terms_the_robust_m_step_is_the_vanilla_one_bitw
     with pytest.raises(ValueError, match="without an adversarial term"):
         robust.update(actor, old, torch.optim.Adam(actor.parameters()), states, actions, weights,
                       perturbed_states=perturbed, adversarial=False)
+
+
+def test_fused_loss_is_validated():
+    with pytest.raises(ValueError, match="loss_impl must be one of"):
+        MStepConfig(loss_impl="fast")
+    with pytest.raises(ValueError, match="does not implement stop_gradient"):
+        MStepConfig.safer(loss_impl="fused", stop_gradient=True)
+
+
+def _run(cfg, iterations=6, updates=3, dtype=torch.float64):
+    actor, old, states, actions, weights, perturbed = problem(dtype=dtype, shift_old=0.05)
+    m = MStep(cfg)
+    opt = torch.optim.Adam(actor.parameters(), lr=2e-3)
+    outs = [m.update(actor, old, opt, states, actions, weights,
+                     perturbed if cfg.robust else None) for _ in range(updates)]
+    return actor, m, outs
+
+
+@pytest.mark.parametrize("name", [n for n, c in CONFIGS.items() if not c.stop_gradient])
+def test_fused_m_step_follows_the_term_by_term_one(name):
+    """Several M-steps (Adam, multipliers moving) of loss_impl='fused' follow the default's
+    path in float64: parameters, multipliers and diagnostics agree to rounding."""
+    base = CONFIGS[name].to_dict()
+    a_terms, m_terms, o_terms = _run(MStepConfig(**{**base, "iterations": 6}))
+    a_fused, m_fused, o_fused = _run(MStepConfig(**{**base, "iterations": 6, "loss_impl": "fused"}))
+    for p, q in zip(a_terms.parameters(), a_fused.parameters()):
+        torch.testing.assert_close(q, p, rtol=1e-9, atol=1e-11)
+    for name_ in MStep.MULTIPLIERS:
+        assert float(getattr(m_fused, name_)) == pytest.approx(float(getattr(m_terms, name_)),
+                                                              rel=1e-9, abs=1e-12)
+    for key in ("loss", "mle", "mle_adv", "kl", "kl_adv"):
+        x, y = o_terms[-1][key], o_fused[-1][key]
+        assert (math.isnan(x) and math.isnan(y)) or y == pytest.approx(x, rel=1e-8, abs=1e-12)
+
+
+def test_fused_m_step_runs_before_the_attack_as_the_vanilla_one():
+    """adversarial=False under loss_impl='fused' is the vanilla M-step of the same config."""
+    actor, old, states, actions, weights, _ = problem(dtype=torch.float64, shift_old=0.05)
+    twin = copy.deepcopy(actor)
+    robust = MStep(MStepConfig.safer(loss_impl="fused"))
+    vanilla = MStep(MStepConfig.cvpo(loss_impl="fused"))
+    robust.update(actor, old, torch.optim.SGD(actor.parameters(), lr=1e-2), states, actions,
+                  weights, adversarial=False)
+    vanilla.update(twin, old, torch.optim.SGD(twin.parameters(), lr=1e-2), states, actions, weights)
+    for p, q in zip(actor.parameters(), twin.parameters()):
+        assert torch.equal(p, q)

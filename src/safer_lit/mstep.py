@@ -88,6 +88,7 @@ They are fields of :class:`MStepConfig`, see :meth:`MStepConfig.ablation`:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -98,7 +99,7 @@ from torch import Tensor, nn
 
 from safer_lit.networks import CholeskyGaussian, kl_cov, kl_full, kl_mean
 
-__all__ = ["MStepConfig", "MStep", "ABLATIONS", "VANILLA_KL", "BETA_TILDE_SCHEDULES",
+__all__ = ["MStepConfig", "MStep", "ABLATIONS", "VANILLA_KL", "BETA_TILDE_SCHEDULES", "LOSS_IMPLS",
            "weighted_log_likelihood"]
 
 ABLATIONS: tuple[str, ...] = ("full", "without_vm", "without_kl", "without_mle")
@@ -117,6 +118,9 @@ r"""Choices of :attr:`MStepConfig.adversarial_kl_form`: ``full`` (Eq. 8 as writt
 $\tilde\beta$, the covariance part by ``xi_cov`` with its own multiplier
 ``beta_tilde_cov`` at the vanilla covariance multiplier's rate and cap)."""
 
+
+LOSS_IMPLS: tuple[str, ...] = ("terms", "fused", "compiled")
+"""Choices of :attr:`MStepConfig.loss_impl`."""
 
 BETA_TILDE_SCHEDULES: tuple[str, ...] = ("dual", "fixed", "step")
 r"""How $\tilde\beta$ is set (:attr:`MStepConfig.beta_tilde_schedule`): by the dual ascent of
@@ -193,6 +197,14 @@ class MStepConfig:
     0.02 per mean-over-K loss, times K = 32)."""
     beta_tilde_every: int = 25
     """Epochs of the attack between two increments of the ``step`` schedule."""
+    loss_impl: str = "terms"
+    """:data:`LOSS_IMPLS`, how an iteration's KLs and likelihoods are computed. ``"terms"``
+    (default): each by its own triangular solves (``safer_lit.networks``), the code every
+    committed run used. ``"fused"``: the same quantities from the particles' weighted moments
+    (:class:`_Moments`), one triangular solve per iteration, fewer tensor ops; equal up to
+    rounding, so the numbers change. ``"compiled"``: ``"fused"`` under ``torch.compile``
+    (inductor, a C++ compiler; compiled once per process and shape). Not with
+    ``stop_gradient``."""
 
     def __post_init__(self):
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) \
@@ -228,6 +240,11 @@ class MStepConfig:
         if isinstance(self.beta_tilde_every, bool) or not isinstance(self.beta_tilde_every, int) \
                 or self.beta_tilde_every <= 0:
             raise ValueError(f"beta_tilde_every must be a positive int; got {self.beta_tilde_every!r}")
+        if self.loss_impl not in LOSS_IMPLS:
+            raise ValueError(f"loss_impl must be one of {list(LOSS_IMPLS)}; got {self.loss_impl!r}")
+        if self.loss_impl != "terms" and self.stop_gradient:
+            raise ValueError(f"loss_impl={self.loss_impl!r} does not implement stop_gradient=True "
+                             "(its moments are taken about the old policy); use loss_impl='terms'")
         if not (self.vanilla_step or self.adversarial_mle or self.adversarial_kl):
             raise ValueError("an M-step needs at least one of vanilla_step, adversarial_mle, "
                              "adversarial_kl")
@@ -281,6 +298,103 @@ def _as_float_tensor(name: str, x, dtype: torch.dtype, ndim: int) -> Tensor:
     return x.detach().to(dtype)
 
 
+class _Moments:
+    r"""What the likelihoods and KLs of Eqs. (7)-(8) need of one M-step's fixed data, made once.
+
+    Every Gaussian the M-step scores, $\mathcal N(\mu, LL^\top)$ (the new policy at s or at
+    $\nu(s)$, or a mix of its mean and the old covariance), is scored against the same weighted
+    particles and the same old policy $\mathcal N(\mu_o, L_oL_o^\top)$. With $D_k = a_k - \mu_o$,
+    $s = \sum_k q_k$, $\bar d = \sum_k q_k D_k$, $S = \sum_k q_k D_k D_k^\top$ and $e = \mu - \mu_o$,
+    $$\textstyle\sum_k q_k \log\mathcal N(a_k; \mu, \Sigma) = -\tfrac12\big[\mathrm{tr}(\Sigma^{-1}S)
+      - 2e^\top\Sigma^{-1}\bar d + s\, e^\top\Sigma^{-1}e\big] - s\big(\log|L| + \tfrac d2\log 2\pi\big),$$
+    $$D_{KL}(\pi_{\theta_i}\|\mathcal N(\mu,\Sigma)) = \tfrac12\big[\mathrm{tr}(\Sigma^{-1}\Sigma_o) - d
+      + 2(\log|L| - \log|L_o|) + e^\top\Sigma^{-1}e\big],\qquad
+      D_{KL}^{mean} = \tfrac12 e^\top\Sigma_o^{-1}e,$$
+    so an iteration needs $L^{-1}$ (one triangular solve against the identity), two traces and
+    two quadratic forms per state; the old covariance's solves are made here, once per M-step
+    instead of once per iteration. The moments are taken about $\mu_o$, near which the
+    particles lie, so no large terms cancel. ``halves`` = 2 stacks every per-state tensor
+    twice, for the clean and the perturbed half of the actor's one forward pass.
+    """
+
+    def __init__(self, old: CholeskyGaussian, actions: Tensor, weights: Tensor, halves: int):
+        n, k, d = actions.shape
+        D = actions - old.mean.unsqueeze(1)                                # (N, K, d)
+        dbar = torch.einsum("nk,nki->ni", weights, D)
+        S = torch.einsum("nk,nki,nkj->nij", weights, D, D)
+        eye = torch.eye(d, dtype=actions.dtype).expand(n, d, d)
+        Lo_inv = torch.linalg.solve_triangular(old.scale_tril, eye, upper=False)
+        zbar = (Lo_inv @ dbar.unsqueeze(-1)).squeeze(-1)                   # L_o^-1 dbar
+        s = weights.sum(-1)
+        h_o = old.scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)     # log |L_o|
+        tr_so = ((Lo_inv @ S) * Lo_inv).sum((-1, -2))                    # tr(Sigma_o^-1 S)
+        per_state = dict(mu_o=old.mean, A=torch.stack([old.covariance, S], 1), dbar=dbar,
+                         Lo_inv=Lo_inv, zbar=zbar, s=s, h_o=h_o, tr_so=tr_so, eye=eye)
+        self.d = d
+        self.tensors = {name: torch.cat([x] * halves) if halves > 1 else x.contiguous()
+                        for name, x in per_state.items()}
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def _fused_terms(cfg: MStepConfig, actor: nn.Module, n: int, inputs: Tensor, mu_o: Tensor,
+                 A: Tensor, dbar: Tensor, Lo_inv: Tensor, zbar: Tensor, s: Tensor, h_o: Tensor,
+                 tr_so: Tensor, eye: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+    r"""One iteration's KLs and likelihoods from the moments of :class:`_Moments` (mean over
+    states), the terms of Eqs. (7)-(8) that ``cfg`` switches on; and the actor's
+    ``(mean, scale_tril)`` at ``inputs``. The same quantities as :func:`kl_mean`,
+    :func:`kl_cov`, :func:`kl_full` and :func:`weighted_log_likelihood`, up to rounding."""
+    mean, L = actor._heads(inputs)
+    d = mean.shape[-1]
+    c = d * _HALF_LOG_2PI                     # log-density constant, d/2 log(2 pi)
+    full = ((cfg.vanilla_step and cfg.vanilla_kl == "full")
+            or (cfg.adversarial_kl and cfg.adversarial_kl_form == "full")
+            or (cfg.adversarial_mle and cfg.adversarial_mle_form == "full"))
+    parts = ((cfg.vanilla_step and cfg.vanilla_kl == "decoupled")
+             or (cfg.adversarial_kl and cfg.adversarial_kl_form != "full")
+             or (cfg.adversarial_mle and cfg.adversarial_mle_form != "full"))
+    L_inv = torch.linalg.solve_triangular(L, eye, upper=False)
+    tr = ((L_inv.unsqueeze(1) @ A) * L_inv.unsqueeze(1)).sum((-1, -2))  # tr(S^-1 S_o), tr(S^-1 S)
+    h = L.diagonal(dim1=-2, dim2=-1).log().sum(-1)                      # log |L|
+    e = mean - mu_o
+    kl_cov_s = 0.5 * (tr[:, 0] - d + 2.0 * (h - h_o))
+    wll_cov_s = -0.5 * tr[:, 1] - s * (h + c)               # mean mu_o, cov of L
+    if parts:                   # the mean parts: the old covariance, e^T S_o^-1 e and e^T S_o^-1 dbar
+        y = (Lo_inv @ e.unsqueeze(-1)).squeeze(-1)
+        o_ee = y.square().sum(-1)
+        wll_mean_s = -0.5 * (tr_so - 2.0 * (y * zbar).sum(-1) + s * o_ee) \
+            - s * (h_o + c)
+    if full:                    # the full forms: e^T S^-1 e and e^T S^-1 dbar
+        w = L_inv @ torch.stack([e, dbar], -1)
+        q_ee = w[..., 0].square().sum(-1)
+        wll_full_s = -0.5 * (tr[:, 1] - 2.0 * (w[..., 0] * w[..., 1]).sum(-1) + s * q_ee) \
+            - s * (h + c)
+
+    def at(x: Tensor, half: int) -> Tensor:     # mean over the states of one half
+        return x[half * n:(half + 1) * n].mean()
+
+    out: dict[str, Tensor] = {}
+    if cfg.vanilla_step:
+        if cfg.vanilla_kl == "decoupled":
+            out["k_mean"], out["k_cov"] = at(0.5 * o_ee, 0), at(kl_cov_s, 0)
+            out["mle"] = at(wll_mean_s + wll_cov_s, 0)
+        else:
+            out["k_full"], out["mle"] = at(kl_cov_s + 0.5 * q_ee, 0), at(wll_full_s, 0)
+    if cfg.adversarial_kl:
+        if cfg.adversarial_kl_form == "full":
+            out["k_adv"] = at(kl_cov_s + 0.5 * q_ee, 1)
+        elif cfg.adversarial_kl_form == "decoupled":
+            out["k_adv"] = at(0.5 * o_ee + kl_cov_s, 1)
+        else:
+            out["k_adv_mean"], out["k_adv_cov"] = at(0.5 * o_ee, 1), at(kl_cov_s, 1)
+    if cfg.adversarial_mle:
+        form = cfg.adversarial_mle_form
+        out["mle_adv"] = at(wll_full_s if form == "full" else
+                            wll_mean_s if form == "mean" else wll_mean_s + wll_cov_s, 1)
+    return out, mean, L
+
+
 class MStep:
     """Runs M-steps with persistent Lagrange multipliers (``beta*``), Eqs. (62)-(66).
 
@@ -301,6 +415,7 @@ class MStep:
         if not isinstance(config, MStepConfig):
             raise TypeError(f"config must be an MStepConfig; got {type(config).__name__}")
         self.config = config
+        self._compiled = None   # (key, compiled _fused_terms) under loss_impl="compiled"
         self.reset()
 
     def reset(self) -> None:
@@ -359,6 +474,65 @@ class MStep:
             return mean_part
         return mean_part + weighted_log_likelihood(CholeskyGaussian(old.mean, new_adv.scale_tril),
                                                    actions, weights)
+
+    def _terms_fn(self, cfg: MStepConfig, actor: nn.Module):
+        """:func:`_fused_terms` for ``cfg`` and ``actor``: eager, or compiled once per process
+        (``torch.compile`` recompiles by itself for a new input shape)."""
+        fn = functools.partial(_fused_terms, cfg, actor)
+        if cfg.loss_impl != "compiled":
+            return fn
+        key = (cfg, id(actor))
+        if self._compiled is None or self._compiled[0] != key:
+            self._compiled = (key, torch.compile(fn, dynamic=False))
+        return self._compiled[1]
+
+    def _fused_iterations(self, cfg: MStepConfig, actor: nn.Module,
+                          optimizer: torch.optim.Optimizer, params: list[Tensor],
+                          old: CholeskyGaussian, inputs: Tensor, actions: Tensor,
+                          weights: Tensor) -> tuple[float, float, float]:
+        """The iterations of :meth:`update` under ``loss_impl`` "fused" or "compiled": the same
+        ascent of Eqs. (64)-(65) and step of Eq. (66), with the terms of :func:`_fused_terms`.
+        Returns the last iteration's ``(loss, mle, mle_adv)``."""
+        n = actions.shape[0]
+        moments = _Moments(old, actions, weights, 2 if cfg.robust else 1).tensors
+        terms = self._terms_fn(cfg, actor)
+        loss_value = mle_value = mle_adv_value = float("nan")
+        for it in range(cfg.iterations):
+            t, mean, L = terms(n, inputs, **moments)
+            loss = -t["mle"] if cfg.vanilla_step else mean.new_zeros(())
+            if cfg.vanilla_step and cfg.vanilla_kl == "decoupled":
+                self._ascend("beta_mean", t["k_mean"], cfg.xi, cfg.lr_beta_mean, cfg.beta_mean_max)
+                self._ascend("beta_cov", t["k_cov"], cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
+                loss = loss + float(self.beta_mean) * t["k_mean"] + float(self.beta_cov) * t["k_cov"]
+            elif cfg.vanilla_step:
+                self._ascend("beta", t["k_full"], cfg.xi, cfg.lr_beta, cfg.beta_max)
+                loss = loss + float(self.beta) * t["k_full"]
+            if cfg.adversarial_kl:
+                separate = cfg.adversarial_kl_form == "separate"
+                k_adv = t["k_adv_mean"] if separate else t["k_adv"]
+                if cfg.beta_tilde_schedule == "dual":
+                    self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
+                                 cfg.beta_tilde_max)
+                loss = loss + float(self.beta_tilde) * k_adv
+                if separate:
+                    self._ascend("beta_tilde_cov", t["k_adv_cov"], cfg.xi_cov, cfg.lr_beta_cov,
+                                 cfg.beta_cov_max)
+                    loss = loss + float(self.beta_tilde_cov) * t["k_adv_cov"]
+            if cfg.adversarial_mle:
+                loss = loss - t["mle_adv"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            if it == cfg.iterations - 1:
+                loss_value = float(loss.detach())
+                if cfg.adversarial_mle:
+                    mle_adv_value = float(t["mle_adv"].detach())
+                with torch.no_grad():
+                    new = CholeskyGaussian(mean[:n].detach(), L[:n].detach())
+                    mle_value = float(weighted_log_likelihood(new, actions, weights))
+        return loss_value, mle_value, mle_adv_value
 
     def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
                states: Tensor, actions: Tensor, weights: Tensor,
@@ -445,60 +619,64 @@ class MStep:
         params = [p for p in actor.parameters() if p.requires_grad]
         nan = float("nan")
         loss_value = mle_value = mle_adv_value = nan
-        for it in range(cfg.iterations):
-            new, new_adv = forward()
-            loss = new.mean.new_zeros(())
-            # -- vanilla M-step, Eq. (7) -------------------------------------
-            if cfg.vanilla_step:
-                if cfg.vanilla_kl == "decoupled":
-                    k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
-                    self._ascend("beta_mean", k_mean, cfg.xi, cfg.lr_beta_mean,
-                                 cfg.beta_mean_max)
-                    self._ascend("beta_cov", k_cov, cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
-                    mle_fit = (weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
-                                                       actions, weights)
-                               + weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
-                                                         actions, weights))
-                    loss = loss - mle_fit + float(self.beta_mean) * k_mean \
-                        + float(self.beta_cov) * k_cov
-                else:
-                    k_full = kl_full(old, new).mean()
-                    self._ascend("beta", k_full, cfg.xi, cfg.lr_beta, cfg.beta_max)
-                    loss = loss - weighted_log_likelihood(new, actions, weights) \
-                        + float(self.beta) * k_full
-            # -- adversarial step, Eq. (8) -----------------------------------
-            if cfg.adversarial_kl:
-                ref = new.detach() if cfg.stop_gradient else old
-                if cfg.adversarial_kl_form == "separate":
-                    k_adv_mean = kl_mean(ref, new_adv).mean()
-                    k_adv_cov = kl_cov(ref, new_adv).mean()
-                    if cfg.beta_tilde_schedule == "dual":
-                        self._ascend("beta_tilde", k_adv_mean, cfg.xi_adv, cfg.lr_beta_tilde,
-                                     cfg.beta_tilde_max)
-                    self._ascend("beta_tilde_cov", k_adv_cov, cfg.xi_cov, cfg.lr_beta_cov,
-                                 cfg.beta_cov_max)
-                    loss = loss + float(self.beta_tilde) * k_adv_mean \
-                        + float(self.beta_tilde_cov) * k_adv_cov
-                else:
-                    k_adv = self._adversarial_kl(ref, new_adv)
-                    if cfg.beta_tilde_schedule == "dual":
-                        self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
-                                     cfg.beta_tilde_max)
-                    loss = loss + float(self.beta_tilde) * k_adv
-            if cfg.adversarial_mle:
-                mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
-                loss = loss - mle_adv
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-            optimizer.step()
-            if it == cfg.iterations - 1:   # diagnostics of the last iteration only
-                loss_value = float(loss.detach())
+        if cfg.loss_impl != "terms":
+            loss_value, mle_value, mle_adv_value = self._fused_iterations(
+                cfg, actor, optimizer, params, old, inputs, actions, weights)
+        else:   # term by term (networks.kl_* and weighted_log_likelihood), the default
+            for it in range(cfg.iterations):
+                new, new_adv = forward()
+                loss = new.mean.new_zeros(())
+                # -- vanilla M-step, Eq. (7) -------------------------------------
+                if cfg.vanilla_step:
+                    if cfg.vanilla_kl == "decoupled":
+                        k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
+                        self._ascend("beta_mean", k_mean, cfg.xi, cfg.lr_beta_mean,
+                                     cfg.beta_mean_max)
+                        self._ascend("beta_cov", k_cov, cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
+                        mle_fit = (weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
+                                                           actions, weights)
+                                   + weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
+                                                             actions, weights))
+                        loss = loss - mle_fit + float(self.beta_mean) * k_mean \
+                            + float(self.beta_cov) * k_cov
+                    else:
+                        k_full = kl_full(old, new).mean()
+                        self._ascend("beta", k_full, cfg.xi, cfg.lr_beta, cfg.beta_max)
+                        loss = loss - weighted_log_likelihood(new, actions, weights) \
+                            + float(self.beta) * k_full
+                # -- adversarial step, Eq. (8) -----------------------------------
+                if cfg.adversarial_kl:
+                    ref = new.detach() if cfg.stop_gradient else old
+                    if cfg.adversarial_kl_form == "separate":
+                        k_adv_mean = kl_mean(ref, new_adv).mean()
+                        k_adv_cov = kl_cov(ref, new_adv).mean()
+                        if cfg.beta_tilde_schedule == "dual":
+                            self._ascend("beta_tilde", k_adv_mean, cfg.xi_adv, cfg.lr_beta_tilde,
+                                         cfg.beta_tilde_max)
+                        self._ascend("beta_tilde_cov", k_adv_cov, cfg.xi_cov, cfg.lr_beta_cov,
+                                     cfg.beta_cov_max)
+                        loss = loss + float(self.beta_tilde) * k_adv_mean \
+                            + float(self.beta_tilde_cov) * k_adv_cov
+                    else:
+                        k_adv = self._adversarial_kl(ref, new_adv)
+                        if cfg.beta_tilde_schedule == "dual":
+                            self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
+                                         cfg.beta_tilde_max)
+                        loss = loss + float(self.beta_tilde) * k_adv
                 if cfg.adversarial_mle:
-                    mle_adv_value = float(mle_adv.detach())
-                with torch.no_grad():
-                    mle_value = float(weighted_log_likelihood(new, actions, weights))
+                    mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
+                    loss = loss - mle_adv
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                optimizer.step()
+                if it == cfg.iterations - 1:   # diagnostics of the last iteration only
+                    loss_value = float(loss.detach())
+                    if cfg.adversarial_mle:
+                        mle_adv_value = float(mle_adv.detach())
+                    with torch.no_grad():
+                        mle_value = float(weighted_log_likelihood(new, actions, weights))
 
         with torch.no_grad():
             new, new_adv = forward()

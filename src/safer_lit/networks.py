@@ -495,13 +495,20 @@ def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             torch._foreach_lerp_(tgt, src, float(tau))
 
 
-def adam(params, lr: float) -> torch.optim.Adam:
-    """``torch.optim.Adam(params, lr)`` with the multi-tensor (``foreach``) step.
+def adam(params, lr: float, fused: bool = False) -> torch.optim.Adam:
+    """``torch.optim.Adam(params, lr)`` with the multi-tensor (``foreach``) step, or the
+    ``fused`` one.
 
     On CPU torch defaults to a Python loop over the tensors; the ``foreach`` step
     does the same arithmetic per element, so the updates are bitwise the same
-    (``tests/test_networks.py``), with fewer dispatches per step.
+    (``tests/test_networks.py``), with fewer dispatches per step. ``fused=True`` runs the
+    whole step in one kernel per tensor: faster again, but it rounds differently (about
+    1e-8 apart after 50 steps), so it changes a run's numbers.
     """
+    if not isinstance(fused, bool):
+        raise TypeError(f"fused must be a bool; got {fused!r}")
+    if fused:
+        return torch.optim.Adam(params, lr=lr, fused=True)
     return torch.optim.Adam(params, lr=lr, foreach=True)
 
 

@@ -199,6 +199,9 @@ class OffPolicyConfig:
     # -- engineering ----------------------------------------------------------------
     torch_threads: int = 1
     """torch threads during training (fixed, for determinism and a fair share of the cores)."""
+    fused_adam: bool = False
+    """The actor's and critics' Adam as ``fused`` kernels (``networks.adam``) instead of the
+    ``foreach`` step: faster, rounds differently, so off by default (``BENCHMARKS.md``)."""
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -214,7 +217,8 @@ class OffPolicyConfig:
             choices={"collect_noise": COLLECT_NOISE, "replay_attack": REPLAY_ATTACK,
                      "actor_optimizer": ACTOR_OPTIMIZERS, "actor_trunk": ACTOR_TRUNKS,
                      "anchor": ANCHORS},
-            flags=("mle_on_executed", "adversarial_before_attack"), layers=("hidden_sizes",))
+            flags=("mle_on_executed", "adversarial_before_attack", "fused_adam"),
+            layers=("hidden_sizes",))
         check_max_std(self.max_policy_std, name="max_policy_std")
 
     @property
@@ -303,9 +307,9 @@ class OffPolicyLearner:
         self.q_r = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=2)
         self.q_c = QEnsemble(spec.obs_dim, spec.act_dim, c.hidden_sizes, n_members=1)
         self.q_r_target, self.q_c_target = make_target(self.q_r), make_target(self.q_c)
-        self.opt_actor = adam(self.actor.parameters(), c.actor_lr)
-        self.opt_q_r = adam(self.q_r.parameters(), c.critic_lr)
-        self.opt_q_c = adam(self.q_c.parameters(), c.critic_lr)
+        self.opt_actor = adam(self.actor.parameters(), c.actor_lr, fused=c.fused_adam)
+        self.opt_q_r = adam(self.q_r.parameters(), c.critic_lr, fused=c.fused_adam)
+        self.opt_q_c = adam(self.q_c.parameters(), c.critic_lr, fused=c.fused_adam)
         self.mstep = MStep(c.mstep)
         self.buffer = ReplayBuffer(spec.obs_dim, spec.act_dim, c.buffer_size, seed=c.seed)
         self.kappa = c.kappa
@@ -411,7 +415,7 @@ class OffPolicyLearner:
         """Eq. (7) or Eqs. (8), (62)-(66), then Polyak averaging of the target critics, Eq. (61)."""
         c = self.config
         if c.actor_optimizer == "per_update":
-            self.opt_actor = adam(self.actor.parameters(), c.actor_lr)
+            self.opt_actor = adam(self.actor.parameters(), c.actor_lr, fused=c.fused_adam)
         fit = executed if c.mle_on_executed else particles
         m = self.mstep.update(self.actor, self.actor_old, self.opt_actor, obs, fit,
                               sol.q, perturbed_states=nu, adversarial=nu is not None)
