@@ -383,3 +383,27 @@ def test_max_std_bounds_every_cholesky_entry_and_keeps_the_initial_covariance(ma
 def test_max_std_rejects_values_at_or_below_the_initial_std(bad):
     with pytest.raises(ValueError, match="max_std"):
         GaussianActor(5, 2, (8, 8), max_std=bad)
+
+
+def test_fused_adam_is_adam_to_rounding_and_validated():
+    """adam(fused=True) takes Adam's steps (equal to float32 rounding over 25 steps), and the
+    default stays the foreach step."""
+    torch.manual_seed(0)
+    a = GaussianActor(8, 2, (32, 32))
+    b = make_target(a)
+    for p in b.parameters():
+        p.requires_grad_(True)
+    opt_a, opt_b = adam(a.parameters(), 0.002), adam(b.parameters(), 0.002, fused=True)
+    assert opt_a.param_groups[0]["foreach"] and not opt_a.param_groups[0]["fused"]
+    assert opt_b.param_groups[0]["fused"]
+    g = torch.Generator().manual_seed(1)
+    for _ in range(25):
+        for p, q in zip(a.parameters(), b.parameters()):
+            grad = torch.randn(p.shape, generator=g)
+            p.grad, q.grad = grad.clone(), grad.clone()
+        opt_a.step()
+        opt_b.step()
+    for p, q in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(q, p, rtol=0, atol=1e-6)
+    with pytest.raises(TypeError, match="fused must be a bool"):
+        adam(a.parameters(), 0.002, fused=1)

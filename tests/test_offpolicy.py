@@ -389,3 +389,22 @@ def test_records_without_the_new_fields_load_at_their_old_values(tmp_path):
 def test_new_fields_reject_bad_values(kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
         tiny("safer", **kwargs)
+
+
+def test_levers_are_config_fields_off_by_default():
+    """Issue 24's levers that change numbers are config data, off unless set."""
+    from safer_lit.budgets import get_budget
+
+    c = offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"))
+    assert c.fused_adam is False and c.mstep.loss_impl == "terms"
+    fast = offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"),
+                                 overrides={"fused_adam": True, "mstep.loss_impl": "fused"})
+    learner = offpolicy.OffPolicyLearner(fast)
+    try:
+        assert all(opt.param_groups[0]["fused"]
+                   for opt in (learner.opt_actor, learner.opt_q_r, learner.opt_q_c))
+        assert learner.mstep.config.loss_impl == "fused"
+    finally:
+        learner.close()
+    with pytest.raises(ValueError, match="fused_adam"):
+        offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"), fused_adam="yes")

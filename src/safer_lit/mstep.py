@@ -83,6 +83,18 @@ They are fields of :class:`MStepConfig`, see :meth:`MStepConfig.ablation`:
   remains is the vanilla M-step plus the adversarial MLE.
 * ``without_mle``: drop the adversarial MLE term $\log\pi_\theta(a|\nu(s))$. What
   remains is the vanilla M-step plus the $\tilde\xi$ KL constraint.
+
+Two ways to compute the terms
+-----------------------------
+``loss_impl="terms"`` (the default) computes each KL and likelihood above on its own, with
+the closed forms of ``safer_lit.networks``: two or three triangular solves per term and
+iteration. ``loss_impl="fused"`` computes the same quantities from the weighted moments of
+the particles about the old mean (:class:`_Moments`): a Gaussian's weighted log-likelihood
+depends on the particles only through $\sum_k q_k$, $\sum_k q_k (a_k - \mu_o)$ and
+$\sum_k q_k (a_k-\mu_o)(a_k-\mu_o)^\top$, so an iteration needs one solve of the new
+Cholesky factors against the identity, and the old policy's solves are made once per M-step.
+The two agree to rounding (``tests/test_mstep.py``); they are different sums, so a run's
+numbers change with the choice.
 """
 
 from __future__ import annotations
