@@ -16,8 +16,9 @@ Three measurements, each within this one run:
    a few multiply-adds per particle per Newton step). Its floor is FLOPs / the GFLOP/s that
    one ``F.linear`` at the E-step's hidden-layer shape reaches here (CPU time too).
 2. **End to end** (only with ``.venv-peer``, ``make peer-venv``): ``benchmarks/training.py``'s
-   subprocess runs of CVPO-vanilla at M = 6 and M = 1 and the FSRL peer, ``--rounds`` rounds of
-   ``--steps`` env steps, medians of env steps/s (wall time, as a user sees it).
+   subprocess runs of CVPO-vanilla at M = 6 and M = 1 (default, and with the levers) and the
+   FSRL peer, ``--rounds`` rounds of ``--steps`` env steps, medians of env steps per CPU second
+   of each process (``--clock cpu``: one thread each, so on a quiet machine this is wall time).
 3. **Threads**: ``benchmarks/blas_threads.py``, ``solve_dual`` at N = 1024, K = 32 in fresh
    subprocesses with the thread variables unset and set to 1 (wall time).
 """
@@ -64,15 +65,32 @@ def phase_flops(learner) -> dict[str, float]:
     with FlopCounterMode(display=False) as f:
         particles, executed, sol, _ = learner.e_step(b["obs"])
     out["e-step"] = f.get_total_flops()
-    with FlopCounterMode(display=False) as f:
-        nu = learner.attack(b["obs"], eps)
-    out["attack"] = f.get_total_flops()
+    nu = learner.attack(b["obs"], eps)
+    out["attack"] = attack_flops(learner, b["obs"]) if nu is not None else 0
     with FlopCounterMode(display=False) as f:
         learner.m_step(b["obs"], particles, executed, sol, nu)
     out["m-step"] = f.get_total_flops()
     learner.updates += 1
     out["total"] = sum(out[k] for k in PHASES)
     return out
+
+
+def attack_flops(learner, obs) -> int:
+    """FLOPs of the training attack without early stopping: ``attack.steps`` times one step's
+    forward and input gradient of Q_c(s, mu(s~)). (The flop counter cannot watch the attack
+    itself: its hooks refuse ``torch.autograd.grad``.)"""
+    params = [p for m in (learner.actor, learner.q_c) for p in m.parameters()]
+    flags = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        x = obs.clone().requires_grad_(True)
+        with FlopCounterMode(display=False) as f:
+            learner.q_c(obs, learner.actor.mean_action(x)).sum().backward()
+    finally:
+        for p, flag in zip(params, flags):
+            p.requires_grad_(flag)
+    return learner.config.attack.steps * f.get_total_flops()
 
 
 def gemm_gflops(learner, repeats: int = 50) -> float:
@@ -124,7 +142,7 @@ def end_to_end(rounds: int, steps: int) -> dict[str, float] | None:
     rates: dict[str, list[float]] = {k: [] for k in names}
     for _ in range(rounds):
         for key, name in names.items():
-            rates[key].append(training.run_subprocess(name, steps, 0))
+            rates[key].append(training.run_subprocess(name, steps, 0, clock="cpu"))
     return {k: statistics.median(v) for k, v in rates.items()}
 
 

@@ -25,6 +25,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--update-per-step", type=float, default=0.2)
     parser.add_argument("--particles", type=int, default=32)
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="time learn() by wall time or by the process's CPU time")
     args = parser.parse_args()
 
     import bullet_safety_gym  # noqa: F401
@@ -39,16 +41,17 @@ def main() -> None:
                       sample_act_num=args.particles, hidden_sizes=(128, 128))
     step_per_epoch = 1000
     epochs = max(1, args.steps // step_per_epoch)
-    start = time.perf_counter()
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    start = clock()
     agent.learn(gym.make("SafetyBallCircle-v0"), None, epoch=epochs, episode_per_collect=1,
                 step_per_epoch=step_per_epoch, update_per_step=args.update_per_step,
                 batch_size=256, testing_num=0, save_ckpt=False, verbose=False,
                 show_progress=False)
-    seconds = time.perf_counter() - start
+    seconds = clock() - start
     steps = epochs * step_per_epoch
     print(json.dumps({"peer": "fsrl-cvpo", "env_steps": steps, "seconds": seconds,
                       "env_steps_per_s": steps / seconds, "particles": args.particles,
-                      "update_per_step": args.update_per_step, "threads": 1}))
+                      "update_per_step": args.update_per_step, "threads": 1, "clock": args.clock}))
 
 
 if __name__ == "__main__":

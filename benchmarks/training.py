@@ -65,6 +65,13 @@ LEVERS = {"mstep.loss_impl": "fused", "fused_adam": True}
 levers, off by default (``benchmarks/mstep_levers.py``)."""
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""How a contestant's run is timed: wall time (what a user waits), or the process's CPU time
+(``--clock cpu``: what preemption on a loaded machine does not inflate; every contestant
+runs on one thread)."""
+_clock = CLOCKS["wall"]
+
+
 def env_only(steps: int, seed: int = 0) -> float:
     import numpy as np
 
@@ -74,12 +81,12 @@ def env_only(steps: int, seed: int = 0) -> float:
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     low, high = env.action_space.low, env.action_space.high
-    start = time.perf_counter()
+    start = _clock()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(rng.uniform(low, high))
         if terminated or truncated:
             env.reset()
-    seconds = time.perf_counter() - start
+    seconds = _clock() - start
     env.close()
     return steps / seconds
 
@@ -101,9 +108,9 @@ def ours(method: str, steps: int, seed: int = 0) -> float:
         config = offpolicy.make_config(base.removesuffix("-m1"), TASK, seed, budget,
                                        overrides=extra, epochs=epochs, **MATCHED)
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start = _clock()
         agent = module.train(config, Path(tmp) / "run")
-        seconds = time.perf_counter() - start
+        seconds = _clock() - start
     return agent.summary["env_steps"] / seconds
 
 
@@ -118,17 +125,18 @@ def one(name: str, steps: int, seed: int) -> float:
         return env_only(steps, seed) if name == "env-only" else ours(name, steps, seed)
 
 
-def run_subprocess(name: str, steps: int, seed: int, src: Path | None = None) -> float | None:
+def run_subprocess(name: str, steps: int, seed: int, src: Path | None = None,
+                   clock: str = "wall") -> float | None:
     env = {**os.environ}
     if name == "peer":
         if not PEER_PYTHON.exists():
             return None
         cmd = [str(PEER_PYTHON), str(ROOT / "benchmarks" / "peer_fsrl.py"), "--steps", str(steps),
-               "--seed", str(seed)]
+               "--seed", str(seed), "--clock", clock]
         env["WANDB_MODE"] = "disabled"
     else:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--steps", str(steps),
-               "--seed", str(seed)]
+               "--seed", str(seed), "--clock", clock]
         if src is not None:
             env["PYTHONPATH"] = str(src)
             cmd += ["--expect-src", str(src)]
@@ -155,9 +163,13 @@ def main() -> None:
     parser.add_argument("--baseline", metavar="REV[,REV...]",
                         help="also time safer-lit at these git revisions")
     parser.add_argument("--only", help="comma-separated subset of " + ",".join(OURS))
+    parser.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
+                        help="time each run by wall time (default) or by its CPU time")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--expect-src", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    global _clock
+    _clock = CLOCKS[args.clock]
     if args.one:
         if args.expect_src:
             import safer_lit
@@ -180,7 +192,7 @@ def main() -> None:
         rates: dict[str, list[float]] = {name: [] for name in contestants}
         for r in range(args.rounds):
             for name, (what, src) in contestants.items():
-                rate = run_subprocess(what, args.steps, args.seed, src)
+                rate = run_subprocess(what, args.steps, args.seed, src, args.clock)
                 if rate is not None:
                     rates[name].append(rate)
                 print(f"round {r + 1}/{args.rounds} {name}: "

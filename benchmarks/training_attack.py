@@ -8,7 +8,7 @@ A SAFER learner at the matched settings (``_common.warm_learner``: N = 256, (128
 update, a minibatch drawn as the update draws its own is attacked with the call of
 ``OffPolicyLearner._mc`` (``attacks.mc_attack``), its cost critic wrapped to count the rows
 it is asked for: the states still active at each of the 10 steps. Also printed, from
-``torch.utils.flop_counter``: the attack's FLOPs, and those of the one piece of it that the
+``torch.utils.flop_counter``: the attack's FLOPs (``bench.attack_flops``), and those of the one piece of it that the
 E-step computes too, the actor's forward at the clean states (step 0; the E-step's
 ``actor_old`` is a copy of the actor under ``anchor="update"``). The critics differ (the
 attack ascends the online Q_c, the E-step evaluates the target critics), so nothing else of
@@ -25,6 +25,8 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+from bench import attack_flops  # noqa: E402
 
 from safer_lit.attacks import mc_attack  # noqa: E402
 from safer_lit.runs import single_threaded  # noqa: E402
@@ -61,10 +63,7 @@ def main() -> None:
             mc_attack(obs, learner.actor, counting, epsilon=eps, steps=c.attack.steps, lr=c.attack.lr)
             active.append(counting.rows + [0] * (c.attack.steps - len(counting.rows)))
             learner.update(eps)
-        with FlopCounterMode(display=False) as f:
-            mc_attack(obs, learner.actor, learner.q_c, epsilon=eps, steps=c.attack.steps,
-                      lr=c.attack.lr, eps_Q=0.0)
-        attack_flops = f.get_total_flops()
+        total_flops = attack_flops(learner, obs)
         with FlopCounterMode(display=False) as f:
             with torch.no_grad():
                 learner.actor.mean_action(obs)
@@ -79,9 +78,9 @@ def main() -> None:
           + " | ".join(f"{x:.2f}" for x in a.mean(0)) + " |")
     print("| least share over the updates | " + " | ".join(f"{x:.2f}" for x in a.min(0)) + " |")
     print(f"\nrow-steps evaluated: {a.mean():.2f} of the {c.attack.steps} x N without early stopping")
-    print(f"attack FLOPs (no early stop) {attack_flops / 1e6:.1f} M; the actor forward at the clean "
+    print(f"attack FLOPs (no early stop) {total_flops / 1e6:.1f} M; the actor forward at the clean "
           f"states, the only product the E-step shares, {shared / 1e6:.1f} M "
-          f"({100 * shared / attack_flops:.1f}%)")
+          f"({100 * shared / total_flops:.1f}%)")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ _LIBS: list[list[Any]] = []
 def blas_libraries() -> list[Any]:
     """threadpoolctl's controllers of the loaded BLAS libraries (numpy's and scipy's), found once.
 
-    Building a ``ThreadpoolController`` scans the process's libraries (about 10 ms), which is
+    Building a ``ThreadpoolController`` scans the process's libraries (1 ms of CPU time), which is
     why ``threadpool_limits`` is too dear to enter per solve; the scan is done on first use.
     """
     if not _LIBS:

@@ -342,7 +342,6 @@ class _Moments:
         tr_so = ((Lo_inv @ S) * Lo_inv).sum((-1, -2))                    # tr(Sigma_o^-1 S)
         per_state = dict(mu_o=old.mean, A=torch.stack([old.covariance, S], 1), dbar=dbar,
                          Lo_inv=Lo_inv, zbar=zbar, s=s, h_o=h_o, tr_so=tr_so, eye=eye)
-        self.d = d
         self.tensors = {name: torch.cat([x] * halves) if halves > 1 else x.contiguous()
                         for name, x in per_state.items()}
 
@@ -357,7 +356,8 @@ def _fused_terms(cfg: MStepConfig, actor: nn.Module, n: int, inputs: Tensor, mu_
     states), the terms of Eqs. (7)-(8) that ``cfg`` switches on; and the actor's
     ``(mean, scale_tril)`` at ``inputs``. The same quantities as :func:`kl_mean`,
     :func:`kl_cov`, :func:`kl_full` and :func:`weighted_log_likelihood`, up to rounding."""
-    mean, L = actor._heads(inputs)
+    both = actor.distribution(inputs)
+    mean, L = both.mean, both.scale_tril
     d = mean.shape[-1]
     c = d * _HALF_LOG_2PI                     # log-density constant, d/2 log(2 pi)
     full = ((cfg.vanilla_step and cfg.vanilla_kl == "full")
