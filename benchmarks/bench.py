@@ -29,6 +29,7 @@ import _common  # noqa: F401  (threads, quiet progress bars)
 
 import argparse  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 
 import torch  # noqa: E402
@@ -140,15 +141,17 @@ def end_to_end(rounds: int, steps: int) -> dict[str, float] | None:
              "cvpo-vanilla+levers": "cvpo-vanilla+levers",
              "cvpo-vanilla-m1+levers": "cvpo-vanilla-m1+levers", "peer": "peer"}
     rates: dict[str, list[float]] = {k: [] for k in names}
-    for _ in range(rounds):
+    for r in range(rounds):
         for key, name in names.items():
             rates[key].append(training.run_subprocess(name, steps, 0, clock="cpu"))
+            print(f"round {r + 1}/{rounds} {key}: {rates[key][-1]:.1f} env steps per CPU s",
+                  file=sys.stderr, flush=True)
     return {k: statistics.median(v) for k, v in rates.items()}
 
 
-def verdict(value: float | None, op: str, target: float) -> str:
+def verdict(value: float | None, op: str, target: float, why: str = "no .venv-peer") -> str:
     if value is None:
-        return "not measured (no .venv-peer)"
+        return f"not measured ({why})"
     ok = value >= target if op == ">=" else value <= target
     return "PASS" if ok else "FAIL"
 
@@ -164,10 +167,8 @@ def main() -> None:
     keep_heap()
     with single_threaded():
         med, flops, gflops = phases(args.updates)
-    e2e = None if args.no_peer else end_to_end(args.rounds, args.steps)
     threads = blas_threads.measure(rounds=3, solves=20)
-    print(_common.machine_line(f"{args.updates} updates per method and setting (CPU time), "
-                               f"end to end {args.rounds} x {args.steps} env steps (wall)", t0))
+    print(_common.machine_line(f"{args.updates} updates per method and setting (CPU time)", t0))
     print(f"\nfloor = FLOPs / {gflops:.0f} GFLOP/s (F.linear at the E-step's hidden layer, "
           "this thread); ratio = CPU time / floor\n")
     print("| phase | " + " | ".join(f"{m} ms | {m} MFLOP | {m} / floor | {m} +levers ms"
@@ -181,6 +182,13 @@ def main() -> None:
             ratio = f"{t / floor:.1f}x" if fl > 0 else "-"
             cells += [f"{1e3 * t:.2f}", f"{fl / 1e6:.0f}", ratio, f"{1e3 * med[(m, 'levers')][k]:.2f}"]
         print(f"| {k} | " + " | ".join(cells) + " |")
+
+    sys.stdout.flush()   # the phases first: the end-to-end runs take minutes
+    e2e = None if args.no_peer else end_to_end(args.rounds, args.steps)
+    if e2e is not None:
+        print(f"\nend to end: {args.rounds} rounds x {args.steps} env steps per contestant, "
+              f"env steps per CPU second, medians: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in e2e.items()))
 
     def floor_ratio(setting):
         return med[("cvpo-vanilla", setting)]["total"] / (flops["cvpo-vanilla"]["total"] / (gflops * 1e9))
@@ -205,10 +213,9 @@ def main() -> None:
             if setting == "levers" and i == 4:
                 row += ["(same code)", ""]
                 continue
-            row += [f"{v:.2f}x" if v is not None else "-", verdict(v, op, target)]
+            why = "--no-peer" if args.no_peer else "no .venv-peer"
+            row += [f"{v:.2f}x" if v is not None else "-", verdict(v, op, target, why)]
         print("| " + " | ".join(row) + " |")
-    if e2e is not None:
-        print("\nend to end, median env steps/s: " + ", ".join(f"{k} {v:.1f}" for k, v in e2e.items()))
 
 
 if __name__ == "__main__":
