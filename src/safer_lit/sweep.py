@@ -342,10 +342,11 @@ def job_dir(job: Job, root: str | os.PathLike) -> Path:
 def eval_files(job: Job, path: str | os.PathLike) -> list[Path]:
     """The evaluation CSVs ``evaluate_cached`` writes for ``job`` (one per setting)."""
     from safer_lit.envs import get_task
+    from safer_lit.evaluate import eval_file_name
 
     b = job.budget_spec
     eps = float(get_task(job.task).epsilon)
-    return [Path(path) / "eval" / f"{s}_eps{eps:g}_n{b.eval_episodes}_k{b.eval_attack_steps}_srun.csv"
+    return [Path(path) / "eval" / eval_file_name(s, eps, b.eval_episodes, b.eval_attack_steps)
             for s in SETTINGS]
 
 
