@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/mstep_levers.py                  # all variants, 40 rounds
     .venv/bin/python benchmarks/mstep_levers.py --no-compile     # skip torch.compile
+    .venv/bin/python benchmarks/mstep_levers.py --variants "default,fused Adam"
     .venv/bin/python benchmarks/mstep_levers.py --compile-cost   # also the compile's cost per process
 
 CVPO-vanilla and SAFER learners at the peer's matched settings (``_common.warm_learner``:
@@ -15,8 +16,9 @@ its own optimizers, so that machine noise hits all variants alike. Variants:
   iteration, the old policy's solves once per M-step);
 * ``fused Adam``: ``fused_adam=True`` (the actor's and the critics' Adam);
 * ``fused loss + Adam``: both;
-* ``compiled + fused Adam``: ``mstep.loss_impl="compiled"`` (the fused terms under
-  ``torch.compile``) with fused Adam.
+* ``compiled loss``: ``mstep.loss_impl="compiled"`` (the fused terms under
+  ``torch.compile``), ``foreach`` Adam;
+* ``compiled + fused Adam``: the same with fused Adam.
 
 Printed: median ms per update and per M-step, and each over the default. Times are this
 thread's CPU time (``time.thread_time``: every phase runs on the one torch thread), so that a
@@ -49,7 +51,7 @@ from safer_lit.training import keep_heap  # noqa: E402
 
 VARIANTS = {"default": ("terms", False), "fused loss": ("fused", False),
             "fused Adam": ("terms", True), "fused loss + Adam": ("fused", True),
-            "compiled + fused Adam": ("compiled", True)}
+            "compiled loss": ("compiled", False), "compiled + fused Adam": ("compiled", True)}
 """Variant -> (``mstep.loss_impl``, ``fused_adam``)."""
 
 
@@ -124,12 +126,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=40)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant")
+    parser.add_argument("--variants", help="comma-separated subset of " + ",".join(VARIANTS)
+                        + " (default: all; 'default' is always run, the ratios' base)")
     parser.add_argument("--compile-cost", action="store_true",
                         help="also time compiling in fresh processes (cold and warm cache)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     keep_heap()
-    variants = [v for v in VARIANTS if not (args.no_compile and VARIANTS[v][0] == "compiled")]
+    chosen = VARIANTS if args.variants is None else ["default", *args.variants.split(",")]
+    unknown = [v for v in chosen if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; valid variants are {list(VARIANTS)}")
+    variants = [v for v in VARIANTS if v in chosen
+                and not (args.no_compile and VARIANTS[v][0] == "compiled")]
     methods = ("cvpo-vanilla", "safer")
     with single_threaded():
         times, first = interleaved(methods, variants, args.rounds)

@@ -5,7 +5,8 @@
 
 Trains CVPO-vanilla and SAFER on Ball-Circle, each in a fresh subprocess, with the default
 config and with each lever of ``benchmarks/mstep_levers.py`` that changes numbers
-(``mstep.loss_impl="fused"``, ``fused_adam``, both), and once more with seed 1 and the
+(``mstep.loss_impl="fused"``, ``fused_adam``, both, ``mstep.loss_impl="compiled"``;
+``--levers`` picks some), and once more with seed 1 and the
 defaults (the scale of seed noise). ``smoke`` is the smoke budget; ``matched`` the peer's
 matched settings at the ``small`` budget (``_common.MATCHED``). For each run it prints the
 largest relative difference from the default run over the progress columns (timing columns
@@ -29,7 +30,8 @@ from pathlib import Path  # noqa: E402
 
 LEVERS = {"default": {}, "fused loss": {"mstep.loss_impl": "fused"},
           "fused Adam": {"fused_adam": True},
-          "fused loss + Adam": {"mstep.loss_impl": "fused", "fused_adam": True}}
+          "fused loss + Adam": {"mstep.loss_impl": "fused", "fused_adam": True},
+          "compiled loss": {"mstep.loss_impl": "compiled"}}
 TIMING = {"wall_time", "steps_per_s"}
 
 
@@ -77,6 +79,8 @@ def main() -> None:
     parser.add_argument("--budget", choices=("smoke", "matched"), default="smoke")
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--methods", default="cvpo-vanilla,safer")
+    parser.add_argument("--levers", help="comma-separated subset of "
+                        + ",".join(k for k in LEVERS if LEVERS[k]) + " (default: all)")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--overrides", default="{}", help=argparse.SUPPRESS)
@@ -86,6 +90,12 @@ def main() -> None:
         print(json.dumps(one(args.one, args.budget, args.epochs, args.seed,
                              json.loads(args.overrides), Path(args.out))))
         return
+    levers = {k: o for k, o in LEVERS.items() if o}
+    if args.levers is not None:
+        unknown = [k for k in args.levers.split(",") if k not in levers]
+        if unknown:
+            parser.error(f"unknown levers {unknown}; valid levers are {list(levers)}")
+        levers = {k: levers[k] for k in args.levers.split(",")}
     t0 = time.perf_counter()
     lines = []
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -93,7 +103,7 @@ def main() -> None:
         for method in args.methods.split(","):
             base = run(method, args.budget, args.epochs, 0, {}, tmp)
             rows = {name: run(method, args.budget, args.epochs, 0, o, tmp)
-                    for name, o in LEVERS.items() if o}
+                    for name, o in levers.items()}
             rows["seed 1 (default)"] = run(method, args.budget, args.epochs, 1, {}, tmp)
             for name, r in rows.items():
                 worst, where = max_rel_diff(r, base)

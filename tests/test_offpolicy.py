@@ -406,5 +406,5 @@ def test_levers_are_config_fields_off_by_default():
         assert learner.mstep.config.loss_impl == "fused"
     finally:
         learner.close()
-    with pytest.raises(ValueError, match="fused_adam"):
+    with pytest.raises(TypeError, match="fused_adam must be a bool"):
         offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"), fused_adam="yes")
