@@ -44,8 +44,10 @@ from safer_lit.runs import single_threaded  # noqa: E402
 from safer_lit.training import keep_heap  # noqa: E402
 
 METHODS = ("cvpo-vanilla", "safer")
-SETTINGS = {"default": ("terms", False), "levers": ("fused", True)}
-"""Config columns: the default, and the candidate levers (fused loss + fused Adam)."""
+SETTINGS = {"default": ("terms", False),
+            "levers": (training.LEVERS["mstep.loss_impl"], training.LEVERS["fused_adam"])}
+"""Config columns: the default, and the candidate levers of ``training.LEVERS`` (fused loss +
+fused Adam), as (``mstep.loss_impl``, ``fused_adam``)."""
 TARGETS = (("cvpo-vanilla / FSRL peer at M = 1, matched settings", ">=", 1.5),
            ("cvpo-vanilla / FSRL peer at Table 4's M = 6", ">=", 1.0),
            ("safer update time / cvpo-vanilla update time", "<=", 1.3),

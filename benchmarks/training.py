@@ -63,6 +63,8 @@ default is 1; Table 4's M, our default, is 6)."""
 LEVERS = {"mstep.loss_impl": "fused", "fused_adam": True}
 """What a ``+levers`` suffix adds to a contestant (``cvpo-vanilla+levers``): issue 24's candidate
 levers, off by default (``benchmarks/mstep_levers.py``)."""
+CHOICES = (*OURS, *(f"{m}+levers" for m in OURS if m != "ppol"))
+"""Every contestant ``--only`` accepts (PPOL has no M-step, so no ``+levers``)."""
 
 
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
@@ -162,7 +164,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--baseline", metavar="REV[,REV...]",
                         help="also time safer-lit at these git revisions")
-    parser.add_argument("--only", help="comma-separated subset of " + ",".join(OURS))
+    parser.add_argument("--only", help="comma-separated subset of " + ",".join(CHOICES))
     parser.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
                         help="time each run by wall time (default) or by its CPU time")
     parser.add_argument("--one", help=argparse.SUPPRESS)
@@ -180,6 +182,9 @@ def main() -> None:
         return
     t0 = time.perf_counter()
     mine = tuple(args.only.split(",")) if args.only else OURS
+    unknown = [m for m in mine if m not in CHOICES]
+    if unknown:
+        parser.error(f"unknown contestants {unknown}; valid contestants are {list(CHOICES)}")
     with tempfile.TemporaryDirectory() as tmp:
         revs = args.baseline.split(",") if args.baseline else []
         srcs = {rev: export_src(rev, Path(tmp) / f"rev{i}") for i, rev in enumerate(revs)}
