@@ -37,8 +37,8 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 import blas_threads  # noqa: E402
 import training  # noqa: E402
-from mstep_levers import Variant  # noqa: E402
-from update import PHASES, timed_update  # noqa: E402
+from mstep_levers import interleaved  # noqa: E402
+from update import PHASES  # noqa: E402
 
 from safer_lit.runs import single_threaded  # noqa: E402
 from safer_lit.training import keep_heap  # noqa: E402
@@ -116,16 +116,7 @@ def gemm_gflops(learner, repeats: int = 50) -> float:
 def phases(updates: int, warm: int = 3):
     """Median CPU seconds per phase, per (method, setting); FLOPs per phase; GFLOP/s."""
     learners = {m: _common.warm_learner(m) for m in METHODS}
-    setups = {(m, s): Variant(learners[m], *SETTINGS[s]) for m in METHODS for s in SETTINGS}
-    times = {key: {k: [] for k in (*PHASES, "total")} for key in setups}
-    for r in range(warm + updates):
-        for (m, s), setup in setups.items():
-            setup.install(learners[m])
-            sink = {k: [] for k in (*PHASES, "total")}
-            timed_update(learners[m], learners[m].config.attack.epsilon, sink, clock=time.thread_time)
-            if r >= warm:
-                for k, xs in sink.items():
-                    times[(m, s)][k] += xs
+    times, _, setups = interleaved(learners, SETTINGS, updates, warm)
     flops = {}
     for m in METHODS:
         setups[(m, "default")].install(learners[m])

@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/mstep_levers.py --no-compile     # skip torch.compile
     .venv/bin/python benchmarks/mstep_levers.py --variants "default,fused Adam"
     .venv/bin/python benchmarks/mstep_levers.py --compile-cost   # also the compile's cost per process
+    .venv/bin/python benchmarks/mstep_levers.py --compile-cost-only
 
 CVPO-vanilla and SAFER learners at the peer's matched settings (``_common.warm_learner``:
 (128, 128) networks, N = 256, K = 32, M = 6, SAFER's 10-step training attack) are updated
@@ -74,10 +75,13 @@ class Variant:
         learner.opt_actor, learner.opt_q_r, learner.opt_q_c = self.opts
 
 
-def interleaved(methods, variants, rounds: int, warm: int = 3):
-    """Per method and variant, the phase times of ``rounds`` updates, variants alternating."""
-    learners = {m: _common.warm_learner(m) for m in methods}
-    setups = {(m, v): Variant(learners[m], *VARIANTS[v]) for m in methods for v in variants}
+def interleaved(learners: dict, variants: dict[str, tuple[str, bool]], rounds: int, warm: int = 3):
+    """Per method and variant, the phase times (CPU) of ``rounds`` updates, variants alternating.
+
+    ``learners``: method -> learner; ``variants``: name -> (``loss_impl``, ``fused_adam``).
+    Returns the times, each variant's first M-step time, and the :class:`Variant` setups."""
+    setups = {(m, v): Variant(learner, *variants[v]) for m, learner in learners.items()
+              for v in variants}
     first_call = {}
     times = {key: {k: [] for k in (*PHASES, "total")} for key in setups}
     for r in range(warm + rounds):
@@ -90,7 +94,7 @@ def interleaved(methods, variants, rounds: int, warm: int = 3):
             if r >= warm:
                 for k, xs in sink.items():
                     times[(m, v)][k] += xs
-    return times, first_call
+    return times, first_call, setups
 
 
 _COMPILE_CHILD = """
@@ -106,7 +110,9 @@ m = MStep(MStepConfig.safer(iterations=6, loss_impl="compiled"))
 opt = torch.optim.Adam(actor.parameters(), lr=2e-3, fused=True)
 t = time.perf_counter(); m.update(actor, old, opt, s, a, w, nu); first = time.perf_counter() - t
 t = time.perf_counter(); m.update(actor, old, opt, s, a, w, nu); second = time.perf_counter() - t
-print(json.dumps({"first_s": first, "second_s": second}))
+import hashlib
+digest = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in actor.parameters()))
+print(json.dumps({"first_s": first, "second_s": second, "digest": digest.hexdigest()[:12]}))
 """
 
 
@@ -130,6 +136,8 @@ def main() -> None:
                         + " (default: all; 'default' is always run, the ratios' base)")
     parser.add_argument("--compile-cost", action="store_true",
                         help="also time compiling in fresh processes (cold and warm cache)")
+    parser.add_argument("--compile-cost-only", action="store_true",
+                        help="only time compiling in fresh processes (no interleaved rounds)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     keep_heap()
@@ -140,8 +148,14 @@ def main() -> None:
     variants = [v for v in VARIANTS if v in chosen
                 and not (args.no_compile and VARIANTS[v][0] == "compiled")]
     methods = ("cvpo-vanilla", "safer")
+    if args.compile_cost_only:
+        cold, warm = compile_cost()
+        print(_common.machine_line("compile per process, SAFER's terms", t0))
+        print(_compile_line(cold, warm))
+        return
     with single_threaded():
-        times, first = interleaved(methods, variants, args.rounds)
+        learners = {m: _common.warm_learner(m) for m in methods}
+        times, first, _ = interleaved(learners, {v: VARIANTS[v] for v in variants}, args.rounds)
     cost = compile_cost() if args.compile_cost and not args.no_compile else None
     print(_common.machine_line(f"M-step levers, {args.rounds} interleaved rounds, K=32, N=256, "
                                f"(128, 128), M=6", t0))
@@ -168,10 +182,15 @@ def main() -> None:
         print(f"{v}: first M-step of the process (compiles, or loads the inductor cache) "
               + ", ".join(f"{m} {first[(m, v)]:.1f} s" for m in methods))
     if cost is not None:
-        cold, warm = cost
-        print(f"compile per process (SAFER's terms, fresh subprocess, new cache dir): first M-step "
-              f"{cold['first_s']:.1f} s cold, {warm['first_s']:.1f} s with the cache the first "
-              f"left; the second M-step {1e3 * cold['second_s']:.0f} ms")
+        print(_compile_line(*cost))
+
+
+def _compile_line(cold: dict, warm: dict) -> str:
+    same = "the same" if cold["digest"] == warm["digest"] else "DIFFERENT"
+    return (f"compile per process (SAFER's terms, fresh subprocess, new cache dir, wall time): "
+            f"first M-step {cold['first_s']:.1f} s cold, {warm['first_s']:.1f} s with the cache "
+            f"the first left; the second M-step {1e3 * cold['second_s']:.0f} ms; the actor's "
+            f"bits after two M-steps {same} cold and warm ({cold['digest']}, {warm['digest']})")
 
 
 if __name__ == "__main__":
