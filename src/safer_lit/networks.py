@@ -518,8 +518,8 @@ def adam(params, lr: float, fused: bool = False) -> torch.optim.Adam:
     On CPU torch defaults to a Python loop over the tensors; the ``foreach`` step
     does the same arithmetic per element, so the updates are bitwise the same
     (``tests/test_networks.py``), with fewer dispatches per step. ``fused=True`` runs the
-    whole step in one kernel per tensor: faster again, but it rounds differently (about
-    1e-8 apart after 50 steps), so it changes a run's numbers.
+    whole step in one kernel per tensor: fewer dispatches again, but it rounds differently
+    (equal to float32 rounding, ``tests/test_networks.py``), so it changes a run's numbers.
     """
     if not isinstance(fused, bool):
         raise TypeError(f"fused must be a bool; got {fused!r}")
