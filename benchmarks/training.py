@@ -34,6 +34,8 @@ What is timed:
   Adam step on (eta, lambda), ours an exact Newton solve). Not our method's setting: it
   shows what the matched settings leave unmatched.
 * ``fsrl-cvpo``: the peer's ``learn()`` wall time (it writes no checkpoint).
+* ``NAME+levers`` (with ``--only``): a contestant with issue 24's candidate levers
+  (:data:`LEVERS`).
 """
 
 from __future__ import annotations
@@ -55,9 +57,21 @@ PEER_PYTHON = ROOT / ".venv-peer" / "bin" / "python"
 TASK = _common.TASK
 MATCHED = _common.MATCHED
 OURS = ("cvpo-vanilla", "safer", "ppol", "cvpo-vanilla-m1")
-PEER_WORK = dict(mstep_iterations=1)
+PEER_WORK = {"mstep.iterations": 1}
 """What ``cvpo-vanilla-m1`` changes: the peer's M-step iterations (FSRL's ``mstep_iter_num``
 default is 1; Table 4's M, our default, is 6)."""
+LEVERS = {"mstep.loss_impl": "fused", "fused_adam": True}
+"""What a ``+levers`` suffix adds to a contestant (``cvpo-vanilla+levers``): issue 24's candidate
+levers, off by default (``benchmarks/mstep_levers.py``)."""
+CHOICES = (*OURS, *(f"{m}+levers" for m in OURS if m != "ppol"))
+"""Every contestant ``--only`` accepts (PPOL has no M-step, so no ``+levers``)."""
+
+
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""How a contestant's run is timed: wall time (what a user waits), or the process's CPU time
+(``--clock cpu``: what preemption on a loaded machine does not inflate; every contestant
+runs on one thread)."""
+_clock = CLOCKS["wall"]
 
 
 def env_only(steps: int, seed: int = 0) -> float:
@@ -69,12 +83,12 @@ def env_only(steps: int, seed: int = 0) -> float:
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     low, high = env.action_space.low, env.action_space.high
-    start = time.perf_counter()
+    start = _clock()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(rng.uniform(low, high))
         if terminated or truncated:
             env.reset()
-    seconds = time.perf_counter() - start
+    seconds = _clock() - start
     env.close()
     return steps / seconds
 
@@ -91,13 +105,14 @@ def ours(method: str, steps: int, seed: int = 0) -> float:
     else:
         module = offpolicy
         epochs = max(2, steps // (envs.get_task(TASK).horizon * 5))
-        extra = PEER_WORK if method == "cvpo-vanilla-m1" else {}
-        config = offpolicy.make_config(method.removesuffix("-m1"), TASK, seed, budget,
-                                       epochs=epochs, **MATCHED, **extra)
+        base, levers = method.removesuffix("+levers"), method.endswith("+levers")
+        extra = {**(PEER_WORK if base.endswith("-m1") else {}), **(LEVERS if levers else {})}
+        config = offpolicy.make_config(base.removesuffix("-m1"), TASK, seed, budget,
+                                       overrides=extra, epochs=epochs, **MATCHED)
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start = _clock()
         agent = module.train(config, Path(tmp) / "run")
-        seconds = time.perf_counter() - start
+        seconds = _clock() - start
     return agent.summary["env_steps"] / seconds
 
 
@@ -112,17 +127,18 @@ def one(name: str, steps: int, seed: int) -> float:
         return env_only(steps, seed) if name == "env-only" else ours(name, steps, seed)
 
 
-def run_subprocess(name: str, steps: int, seed: int, src: Path | None = None) -> float | None:
+def run_subprocess(name: str, steps: int, seed: int, src: Path | None = None,
+                   clock: str = "wall") -> float | None:
     env = {**os.environ}
     if name == "peer":
         if not PEER_PYTHON.exists():
             return None
         cmd = [str(PEER_PYTHON), str(ROOT / "benchmarks" / "peer_fsrl.py"), "--steps", str(steps),
-               "--seed", str(seed)]
+               "--seed", str(seed), "--clock", clock]
         env["WANDB_MODE"] = "disabled"
     else:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--steps", str(steps),
-               "--seed", str(seed)]
+               "--seed", str(seed), "--clock", clock]
         if src is not None:
             env["PYTHONPATH"] = str(src)
             cmd += ["--expect-src", str(src)]
@@ -148,10 +164,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--baseline", metavar="REV[,REV...]",
                         help="also time safer-lit at these git revisions")
-    parser.add_argument("--only", help="comma-separated subset of " + ",".join(OURS))
+    parser.add_argument("--only", help="comma-separated subset of " + ",".join(CHOICES))
+    parser.add_argument("--clock", choices=tuple(CLOCKS), default="wall",
+                        help="time each run by wall time (default) or by its CPU time")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--expect-src", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    global _clock
+    _clock = CLOCKS[args.clock]
     if args.one:
         if args.expect_src:
             import safer_lit
@@ -162,6 +182,9 @@ def main() -> None:
         return
     t0 = time.perf_counter()
     mine = tuple(args.only.split(",")) if args.only else OURS
+    unknown = [m for m in mine if m not in CHOICES]
+    if unknown:
+        parser.error(f"unknown contestants {unknown}; valid contestants are {list(CHOICES)}")
     with tempfile.TemporaryDirectory() as tmp:
         revs = args.baseline.split(",") if args.baseline else []
         srcs = {rev: export_src(rev, Path(tmp) / f"rev{i}") for i, rev in enumerate(revs)}
@@ -174,7 +197,7 @@ def main() -> None:
         rates: dict[str, list[float]] = {name: [] for name in contestants}
         for r in range(args.rounds):
             for name, (what, src) in contestants.items():
-                rate = run_subprocess(what, args.steps, args.seed, src)
+                rate = run_subprocess(what, args.steps, args.seed, src, args.clock)
                 if rate is not None:
                     rates[name].append(rate)
                 print(f"round {r + 1}/{args.rounds} {name}: "

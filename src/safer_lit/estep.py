@@ -113,6 +113,7 @@ from typing import Any
 
 import numpy as np
 
+from .blas import one_blas_thread
 from ._estep_newton import ETA_FLOOR, min_cost as _min_cost, solve as _solve
 from ._estep_problem import Problem as _Problem
 
@@ -405,6 +406,7 @@ def min_cost_in_kl_ball(q_c: Any, delta: float, weights: Any = None, *,
 # The solver
 # ---------------------------------------------------------------------------
 
+@one_blas_thread   # small arrays: one BLAS thread, whatever the caller set (safer_lit.blas)
 def solve_dual(q_r: Any, q_c: Any, kappa: float, delta: float, weights: Any = None, *,
                init: tuple[float, float] | None = None, tol: float = 1e-8,
                max_iter: int = 50) -> DualSolution:
