@@ -14,3 +14,32 @@ settings.load_profile("ci" if os.environ.get("CI", "").lower() in {"1", "true", 
 # One torch thread: the numbers do not depend on the machine's core count, and the
 # two cores of CI are not oversubscribed by tests that run beside notebook kernels.
 torch.set_num_threads(1)
+
+
+# -- one real smoke-budget run, shared by the agent-file and replication tests -------------
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """A finished smoke-budget CVPO-vanilla run (Ball-Circle, seed 0), trained and evaluated
+    (natural, MC, MR) through the sweep's own job (:func:`safer_lit.sweep.run_job`: the
+    evaluations are of the agent in memory), in a session folder: ``(live run dir, job)``.
+    Tests copy it before changing anything."""
+    from safer_lit import sweep
+
+    root = tmp_path_factory.mktemp("smoke-run")
+    old = {k: os.environ.get(k) for k in ("SAFER_LIT_RUNS", "SAFER_LIT_RESULTS", "SAFER_LIT_QUIET")}
+    os.environ.update(SAFER_LIT_RUNS=str(root / "runs"), SAFER_LIT_RESULTS=str(root / "results"),
+                      SAFER_LIT_QUIET="1")
+    try:
+        job = sweep.Job("ball-circle", "cvpo-vanilla", 0, "smoke")
+        result = sweep.run_job(job, root / "runs" / "smoke")
+        assert result.status == "done", result.error
+    finally:
+        for k, v in old.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    from pathlib import Path
+
+    return Path(result.path), job

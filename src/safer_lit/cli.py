@@ -8,6 +8,11 @@
     safer-lit sweep [--budget B] [--grid main|table2|table3|table7] [--tasks T ...]
                     [--methods M ...] [--seeds K ...] [--set FIELD=VALUE ...]
                     [--workers N | --scheduler tcp://HOST:PORT] [--plan]
+    safer-lit evaluate TASK METHOD [--seed K] [--attack natural|mc|mr|mad|random] [--eps X]
+                    [--episodes N] [--episode-seed S] [--budget B]
+    safer-lit agents list [--budget B] [--all]
+    safer-lit agents export RUN_DIR ...
+    safer-lit replicate RUN_DIR
 """
 
 from __future__ import annotations
@@ -114,6 +119,165 @@ def _cmd_sweep(args) -> int:
     return 1 if summary.failed else 0
 
 
+def _error(err: Exception) -> int:
+    print(f"safer-lit: error: {err}", file=sys.stderr)
+    return 2
+
+
+def _pm(values) -> str:
+    std = float(values.std()) if len(values) > 1 else 0.0
+    return f"{float(values.mean()):.2f} ± {std:.2f}"
+
+
+def _cmd_evaluate(args) -> int:
+    from . import evaluate, zoo
+    from .budgets import get_budget
+    from .envs import get_task
+    from .machine import machine_tag
+
+    budget = get_budget(args.budget)
+    try:
+        agent = zoo.load(args.task, args.method, args.seed, args.budget)
+        eps = get_task(args.task).epsilon if args.eps is None else args.eps
+        episodes = budget.eval_episodes if args.episodes is None else args.episodes
+        seed = args.seed if args.episode_seed is None else args.episode_seed
+        run = zoo.find(args.task, args.method, args.seed, args.budget)
+        print(f"agent {run} (trained on {machine_tag(agent.summary.get('machine'))})")
+        print(f"{args.attack} at eps {eps:g}, {episodes} episode(s) of episode seed {seed}, "
+              f"{budget.eval_attack_steps} attack steps, {budget.eval_envs} envs in lockstep")
+        frame = evaluate.evaluate(agent, attack=args.attack, eps=eps, episodes=episodes,
+                                  seed=seed, attack_steps=budget.eval_attack_steps,
+                                  n_envs=budget.eval_envs, progress_bar=True)
+    except (ValueError, TypeError, FileNotFoundError) as err:
+        return _error(err)
+    print(f"reward {_pm(frame.reward)}")
+    print(f"cost   {_pm(frame.cost)}")
+    # the committed evaluation of these settings, if there is one: re-evaluating reproduces it
+    names = [f"{args.attack}_eps{float(eps):g}_n{episodes}_k{budget.eval_attack_steps}_s{s}.csv"
+             for s in (("run", seed) if seed == args.seed else (seed,))]
+    for name in names:
+        recorded = run / "eval" / name
+        if recorded.exists():
+            same = frame.to_csv(index=False) == recorded.read_text()
+            print(f"recorded {recorded}: {'identical' if same else 'DIFFERS'}")
+    return 0
+
+
+def _cmd_agents_list(args) -> int:
+    from . import zoo
+
+    table = zoo.list(args.budget, all_records=args.all)
+    if table.empty:
+        print("no shipped agents" + ("" if args.all else " (--all lists the records without one)"))
+        return 0
+    with __import__("pandas").option_context("display.max_rows", None, "display.width", 200):
+        print(table.drop(columns="path").to_string(index=False))
+    return 0
+
+
+def _cmd_agents_export(args) -> int:
+    from . import zoo
+
+    for run in args.run_dirs:
+        try:
+            print(zoo.export(run))
+        except (ValueError, FileNotFoundError) as err:
+            return _error(err)
+    return 0
+
+
+def _cmd_replicate(args) -> int:
+    from . import replication
+
+    try:
+        comparison = replication.replicate(args.run_dir)
+    except (ValueError, TypeError) as err:
+        return _error(err)
+    print(comparison.text())
+    return 0
+
+
+def _nonnegative_int(value: str) -> int:
+    try:
+        number = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not an int") from None
+    if number < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0; got {number}")
+    return number
+
+
+def _positive_int(value: str) -> int:
+    number = _nonnegative_int(value)
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1; got {number}")
+    return number
+
+
+def _eps(value: str) -> float:
+    import math
+
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
+    if not math.isfinite(number) or number < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; got {value}")
+    return number
+
+
+def _add_evaluate(sub) -> None:
+    from .attacks import ATTACKERS
+    from .envs import TASK_NAMES
+
+    ev = sub.add_parser("evaluate", help="evaluate a shipped agent (natural or under an attack)",
+                        description="Load the agent shipped with a committed record "
+                        "(results/<budget>/runs/<task>/<method>/seed<k>/agent.pt) and print the "
+                        "mean ± std of its episodic reward and cost. With the recorded settings "
+                        "it reproduces the recorded evaluation, and says so.")
+    ev.add_argument("task", choices=TASK_NAMES, metavar="TASK",
+                    help=f"one of {', '.join(TASK_NAMES)}")
+    ev.add_argument("method", metavar="METHOD", help="a method, or a label with overrides such "
+                    "as safer+mstep.xi_adv=0.03 (`safer-lit agents list` shows the shipped ones)")
+    ev.add_argument("--seed", type=_nonnegative_int, default=0, help="training seed (default 0)")
+    ev.add_argument("--attack", choices=tuple(ATTACKERS), default="natural",
+                    help=f"one of {', '.join(ATTACKERS)} (default natural)")
+    ev.add_argument("--eps", type=_eps, help="l_inf attack radius (default: the task's, Table 2)")
+    ev.add_argument("--episodes", type=_positive_int,
+                    help="episodes (default: the budget's eval_episodes)")
+    ev.add_argument("--episode-seed", type=_nonnegative_int,
+                    help="evaluation seed of the episodes (default: the training seed, as the "
+                    "recorded evaluations)")
+    ev.add_argument("--budget", type=_budget, default=DEFAULT_BUDGET,
+                    help=f"whose records, and attack steps and envs (default {DEFAULT_BUDGET})")
+    ev.set_defaults(func=_cmd_evaluate)
+
+
+def _add_agents(sub) -> None:
+    ag = sub.add_parser("agents", help="list the shipped agents, or export one from a checkpoint")
+    ag_sub = ag.add_subparsers(dest="action", required=True)
+    ls = ag_sub.add_parser("list", help="the committed records that ship agent.pt")
+    ls.add_argument("--budget", type=_budget, help="one budget (default: small and paper)")
+    ls.add_argument("--all", action="store_true", help="also the records without an agent")
+    ls.set_defaults(func=_cmd_agents_list)
+    ex = ag_sub.add_parser("export", help="write agent.pt of a finished run from its checkpoint",
+                           description="For runs trained before runs wrote agent.pt: the final "
+                           "checkpoint's actor and critics, and their sha256 in done.json.")
+    ex.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    ex.set_defaults(func=_cmd_agents_export)
+
+
+def _add_replicate(sub) -> None:
+    rp = sub.add_parser("replicate", help="re-train a committed record into the replication area "
+                        "and compare", description="Re-train the run of a committed record "
+                        "(results/<budget>/runs/<task>/<label>/seed<k>) from its config.json into "
+                        "results/<budget>/replications/<machine-tag>/..., evaluate it (natural, "
+                        "MC, MR) and print how it compares with the record: bitwise identical or "
+                        "the first differing epoch, and the evaluation means side by side.")
+    rp.add_argument("run_dir", metavar="RUN_DIR", help="a record folder under results/")
+    rp.set_defaults(func=_cmd_replicate)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="safer-lit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -158,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--plan", action="store_true",
                     help="print the job count and estimated CPU-hours; run nothing")
     sw.set_defaults(func=_cmd_sweep)
+    _add_evaluate(sub)
+    _add_agents(sub)
+    _add_replicate(sub)
     return parser
 
 

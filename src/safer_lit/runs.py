@@ -6,7 +6,9 @@ Every training run, off-policy or on-policy, owns one folder::
         config.json     the full configuration (written once; a resume must match it)
         progress.csv    one row per epoch (Spinning-Up style), appended as the run goes
         checkpoint.pt   the latest state, written atomically every epoch
-        done.json       written last; its presence means the run finished
+        agent.pt        the final agent: weights and sizes only (``safer_lit.training.save_agent``)
+        done.json       written last; its presence means the run finished (with the
+                        machine it ran on and the sha256 of agent.pt)
 
 Checkpoints hold only tensors, numbers, strings, lists and dicts, so they load
 with ``torch.load(..., weights_only=True)``. A run killed at any moment resumes
@@ -156,6 +158,7 @@ class RunDir:
     CONFIG = "config.json"
     PROGRESS = "progress.csv"
     CHECKPOINT = "checkpoint.pt"
+    AGENT = "agent.pt"
     DONE = "done.json"
 
     def __init__(self, path: str | Path, config: dict[str, Any],

@@ -9,8 +9,18 @@ An off-policy run (:mod:`safer_lit.offpolicy`) and an on-policy run
 3. otherwise the learner is built, restored from ``checkpoint.pt`` if there is one,
    and runs epochs: each epoch appends one row to ``progress.csv`` and writes the
    checkpoint atomically, with a progress bar (:mod:`safer_lit.progress`);
-4. after the last epoch, ``done.json`` gets a summary: the learner's counters,
-   the training wall time and env steps per second.
+4. after the last epoch, the trained agent is written to ``agent.pt`` (:func:`save_agent`)
+   and ``done.json`` gets a summary: the learner's counters, the training wall time and env
+   steps per second, the machine (:func:`safer_lit.machine.machine_info`) and the sha256 of
+   ``agent.pt``.
+
+``agent.pt`` is what a run ships (``safer_lit.zoo``): the final actor, Q_r and Q_c as
+float32 tensors, the observation and action sizes, the task, method, seed, network sizes,
+the run's config (JSON text) and its machine; no optimiser state, no replay. It loads with
+``torch.load(weights_only=True)``, and :func:`read_agent` checks it against the sha256 in
+``done.json`` first, so a truncated or altered file is refused with its name. A finished
+run's agent is loaded from ``agent.pt`` when it has one (a committed record has no
+checkpoint), else from the last checkpoint.
 
 Torch (and, with one thread, BLAS) runs on ``config.torch_threads`` threads
 (:func:`safer_lit.runs.single_threaded`). :func:`train` does steps 1-4 for any
@@ -33,7 +43,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -45,10 +57,12 @@ from torch import nn
 from safer_lit.envs import get_task
 from safer_lit.networks import QEnsemble, critic_loss, td_target
 from safer_lit import configs
-from safer_lit.runs import RunDir, single_threaded
+from safer_lit.machine import machine_info
+from safer_lit.runs import RunDir, _jsonable, single_threaded
 
-__all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent", "td_step",
-           "td_steps", "replay_state", "keep_heap"]
+__all__ = ["Agent", "Learner", "run_path", "train", "read_run", "config_from_dict", "load_agent",
+           "AGENT", "AGENT_FORMAT", "AgentFileError", "save_agent", "read_agent", "file_sha256",
+           "td_step", "td_steps", "replay_state", "keep_heap"]
 
 
 @dataclass
@@ -192,8 +206,14 @@ def _train(config, run, make_learner, stop_after, on_epoch, progress_desc):
         seconds = float(run.progress()["wall_time"].sum())
         summary = {"epochs": learner.epoch, "env_steps": learner.env_steps, **learner.counters(),
                    "train_seconds": seconds, "steps_per_s": float(learner.env_steps / seconds)}
+        agent = learner.agent()
+        summary["machine"] = machine_info()
+        # agent.pt before done.json: a run killed in between resumes at its last epoch and
+        # writes both again
+        summary["agent_sha256"] = save_agent(agent, run.path / AGENT, summary["machine"])
         run.mark_done(summary)
-        return learner.agent(summary)
+        agent.summary = summary
+        return agent
     finally:
         learner.close()
 
@@ -223,13 +243,24 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[
 
 def load_agent(run_dir: str | Path, config_cls: type, make_actor: Callable[[Any], nn.Module],
                q_hidden_sizes: Callable[[Any], tuple[int, ...]]) -> Agent:
-    """The :class:`Agent` of the last checkpoint in ``run_dir``, networks in eval mode.
+    """The :class:`Agent` of ``run_dir``, networks in eval mode: its ``agent.pt`` if it has
+    one (checked by :func:`read_agent`), else its last checkpoint.
 
-    ``config_cls`` rebuilds the config from ``config.json``; ``make_actor(config)``
-    builds the actor and ``q_hidden_sizes(config)`` sizes Q_r (2 members) and Q_c (1),
-    whose weights are the checkpoint's ``actor``, ``q_r`` and ``q_c``.
+    ``config_cls`` rebuilds the config (``agent.pt``'s, or ``config.json``);
+    ``make_actor(config)`` builds the actor and ``q_hidden_sizes(config)`` sizes Q_r
+    (2 members) and Q_c (1), whose weights are the file's ``actor``, ``q_r`` and ``q_c``.
     """
-    values, state, summary = read_run(run_dir)
+    run_dir = Path(run_dir)
+    if (run_dir / AGENT).exists():
+        blob = read_agent(run_dir / AGENT)
+        values, state = json.loads(blob["config"]), blob
+        summary = json.loads((run_dir / RunDir.DONE).read_text())
+    elif (run_dir / RunDir.CHECKPOINT).exists():
+        values, state, summary = read_run(run_dir)
+    else:
+        raise FileNotFoundError(f"{run_dir} holds no agent: neither {AGENT} nor "
+                                f"{RunDir.CHECKPOINT} (a record written before runs shipped "
+                                f"their agents has only its CSV/JSON files)")
     config = config_from_dict(config_cls, values)
     spec = get_task(config.task)
     hidden = q_hidden_sizes(config)
@@ -237,9 +268,104 @@ def load_agent(run_dir: str | Path, config_cls: type, make_actor: Callable[[Any]
     q_r = QEnsemble(spec.obs_dim, spec.act_dim, hidden, n_members=2)
     q_c = QEnsemble(spec.obs_dim, spec.act_dim, hidden, n_members=1)
     for module, name in ((actor, "actor"), (q_r, "q_r"), (q_c, "q_c")):
-        module.load_state_dict(state[name])
+        try:
+            module.load_state_dict(state[name])
+        except RuntimeError as err:
+            raise AgentFileError(f"{run_dir}: the {name} weights do not fit the networks of "
+                                 f"its config: {err}") from None
         module.eval()
     return Agent(actor, q_r, q_c, config, summary)
+
+
+# -----------------------------------------------------------------------------
+# agent.pt: the shipped agent
+# -----------------------------------------------------------------------------
+
+AGENT = RunDir.AGENT
+"""File name of a finished run's agent (beside ``done.json``)."""
+AGENT_FORMAT = 1
+"""Version of the layout :func:`save_agent` writes."""
+
+
+class AgentFileError(ValueError):
+    """An ``agent.pt`` that is truncated, altered, or does not match its run."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _hidden_sizes(module: nn.Module) -> list[int]:
+    """Widths of a network's hidden layers: a QEnsemble's member, or an actor's trunk."""
+    if isinstance(module, QEnsemble):
+        return [int(w.shape[0]) for w in module.weights[:module.n_layers - 1]]
+    return [int(m.out_features) for m in module.trunk if isinstance(m, nn.Linear)]
+
+
+def _weights(module: nn.Module) -> dict[str, torch.Tensor]:
+    # clones: each tensor saved with its own storage, nothing but the weights
+    return {k: v.detach().to(torch.float32).clone().contiguous()
+            for k, v in module.state_dict().items()}
+
+
+def save_agent(agent: Agent, path: str | Path, machine: dict[str, Any] | None = None) -> str:
+    """Write ``agent`` to ``path`` (atomically) as ``agent.pt``; return the file's sha256.
+
+    The file is a dict of tensors, numbers and strings (``torch.load(weights_only=True)``):
+    ``actor``, ``q_r``, ``q_c`` (state dicts, float32), ``obs_dim``, ``act_dim``, ``task``,
+    ``method``, ``seed``, ``actor_hidden_sizes``, ``q_hidden_sizes``, ``config`` (the run's
+    config as JSON text), ``machine`` (:func:`safer_lit.machine.machine_info`, JSON text;
+    ``{}`` when unknown) and ``format`` (:data:`AGENT_FORMAT`).
+    """
+    config = agent.config
+    spec = get_task(config.task)
+    blob = {"format": AGENT_FORMAT, "task": config.task, "method": config.method,
+            "seed": int(config.seed), "obs_dim": int(spec.obs_dim), "act_dim": int(spec.act_dim),
+            "actor_hidden_sizes": _hidden_sizes(agent.actor),
+            "q_hidden_sizes": _hidden_sizes(agent.q_r),
+            "config": json.dumps(_jsonable(config.to_dict()), sort_keys=True),
+            "machine": json.dumps(machine or {}, sort_keys=True),
+            "actor": _weights(agent.actor), "q_r": _weights(agent.q_r), "q_c": _weights(agent.q_c)}
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+    return file_sha256(path)
+
+
+def read_agent(path: str | Path, sha256: str | None = None) -> dict[str, Any]:
+    """The contents of an ``agent.pt`` (:func:`save_agent`), after checking its sha256.
+
+    The expected hash is ``sha256`` or, by default, ``agent_sha256`` of the ``done.json``
+    beside the file. A file whose hash differs (truncated, altered, or not this run's) or
+    that does not load raises :class:`AgentFileError` naming it.
+    """
+    path = Path(path)
+    if sha256 is None:
+        done = path.parent / RunDir.DONE
+        recorded = json.loads(done.read_text()).get("agent_sha256") if done.exists() else None
+        if not recorded:
+            raise AgentFileError(f"{path}: cannot be checked, {done} records no agent_sha256")
+        sha256 = recorded
+    actual = file_sha256(path)
+    if actual != sha256:
+        raise AgentFileError(f"{path} is corrupt: its sha256 is {actual}, but {sha256} was "
+                             f"recorded (the file is truncated, altered, or from another run); "
+                             f"restore it (git checkout) or re-run the run")
+    try:
+        blob = torch.load(path, weights_only=True)
+    except Exception as err:  # noqa: BLE001 -- any unpickling failure is a bad file
+        raise AgentFileError(f"{path} does not load as an agent file: {err}") from None
+    missing = [k for k in ("actor", "q_r", "q_c", "config", "task", "method", "seed")
+               if not isinstance(blob, dict) or k not in blob]
+    if missing:
+        raise AgentFileError(f"{path} is not an agent file: it lacks {missing}")
+    return blob
 
 
 def td_step(critic: nn.Module, target: nn.Module, optimizer: torch.optim.Optimizer,

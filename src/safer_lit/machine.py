@@ -1,0 +1,141 @@
+"""The machine a run was trained on: what its numbers depend on besides the seed.
+
+The same seed on the same machine gives the same numbers bit for bit. On another machine
+the float kernels may differ: torch dispatches its vectorised kernels by the CPU's
+instruction set (``torch.backends.cpu.get_cpu_capability()``: ``AVX2``, ``AVX512``, ...;
+``ATEN_CPU_CAPABILITY`` pins it), its matrix products go through the MKL it is built with
+(``MKL_CBWR`` pins MKL's code path), and numpy's OpenBLAS picks a core type
+(``OPENBLAS_CORETYPE`` pins it). A summed float depends on the order of its terms, so two
+kernels give different last bits, and a training run amplifies them epoch by epoch.
+
+:func:`machine_info` records all of that in ``done.json`` and in the shipped ``agent.pt``:
+the CPU model, torch's CPU capability, the BLAS libraries with their core types
+(``threadpoolctl``) and torch's own BLAS, the versions of torch, numpy and pybullet, and the
+kernel-pinning variables that were set. :func:`machine_tag` derives a short name from it
+(``amd-epyc-avx2``, ``intel-xeon-avx512``): the folder of a replication under
+``results/<budget>/replications/``. :func:`same_kernels` says whether two records ran the
+same kernels, i.e. whether they must agree bit for bit.
+"""
+
+from __future__ import annotations
+
+import platform
+import re
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = ["PINNING_VARIABLES", "machine_info", "machine_tag", "cpu_model", "same_kernels",
+           "kernels", "UNKNOWN_TAG"]
+
+PINNING_VARIABLES: tuple[str, ...] = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OPENBLAS_CORETYPE",
+                                      "ONEDNN_MAX_CPU_ISA")
+"""Environment variables that pin a library's kernel dispatch (recorded when set)."""
+UNKNOWN_TAG = "unrecorded-machine"
+"""Tag of a record that names no machine (written before records carried one)."""
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU's model name: ``/proc/cpuinfo``'s first ``model name`` (or ``cpuinfo``, its
+    text), else :func:`platform.processor`, else ``"unknown"``."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    match = re.search(r"^model name\s*:\s*(.+)$", cpuinfo, flags=re.M)
+    if match:
+        return match.group(1).strip()
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _version(package: str) -> str | None:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _torch_blas() -> str | None:
+    """torch's own BLAS (linked into libtorch, so threadpoolctl cannot see it)."""
+    import torch
+
+    text = torch.__config__.show()
+    match = re.search(r"Math Kernel Library Version ([^\s]+)", text)
+    if match:
+        return f"mkl {match.group(1)}"
+    match = re.search(r"BLAS_INFO=([^,\s]+)", text)
+    return match.group(1) if match else None
+
+
+def machine_info() -> dict[str, Any]:
+    """What the numbers of a run on this machine depend on, as plain JSON data.
+
+    ``blas`` lists the BLAS/OpenMP libraries loaded in this process
+    (``threadpoolctl.threadpool_info()``: API, library, version, core type and threading
+    layer; not the thread counts or file paths). ``pinned`` holds the
+    :data:`PINNING_VARIABLES` that are set. ``tag`` is :func:`machine_tag` of the rest.
+    """
+    import os
+
+    import torch
+    from threadpoolctl import threadpool_info
+
+    blas = [{k: lib.get(k) for k in ("user_api", "internal_api", "prefix", "version",
+                                     "architecture", "threading_layer") if lib.get(k) is not None}
+            for lib in threadpool_info()]
+    info = {
+        "cpu": cpu_model(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "machine": platform.machine(),
+        "blas": sorted(blas, key=lambda d: (d.get("user_api", ""), d.get("prefix", ""))),
+        "torch_blas": _torch_blas(),
+        "torch": torch.__version__,
+        "numpy": _version("numpy"),
+        "pybullet": _version("pybullet"),
+        "python": platform.python_version(),
+        "pinned": {k: os.environ[k] for k in PINNING_VARIABLES if os.environ.get(k)},
+    }
+    info["tag"] = machine_tag(info)
+    return info
+
+
+_NOISE = re.compile(r"\((?:r|tm)\)|\b(?:cpu|processor|\d+-core)\b", flags=re.I)
+
+
+def machine_tag(info: Mapping[str, Any] | None) -> str:
+    """A short folder name for a machine: vendor, family and CPU capability, lower case.
+
+    ``AMD EPYC 7B13`` with ``AVX2`` -> ``amd-epyc-avx2``; ``Intel(R) Xeon(R) Platinum 8375C
+    CPU @ 2.90GHz`` with ``AVX512`` -> ``intel-xeon-avx512``. A record without a machine
+    (``None`` or ``{}``) is :data:`UNKNOWN_TAG`.
+    """
+    if not info:
+        return UNKNOWN_TAG
+    if info.get("tag"):
+        return str(info["tag"])
+    words = re.sub(r"[^a-z0-9]+", " ", _NOISE.sub(" ", str(info.get("cpu", "")).split("@")[0])
+                   .lower()).split()
+    name = words[:2] if words else ["unknown"]
+    capability = re.sub(r"[^a-z0-9]+", "", str(info.get("cpu_capability") or "").lower())
+    return "-".join(name + ([capability] if capability else []))
+
+
+def kernels(info: Mapping[str, Any] | None) -> tuple | None:
+    """What decides the float kernels a run executed: CPU capability, BLAS core types,
+    torch's BLAS, torch and numpy versions, pinning variables. ``None`` for a record
+    without a machine."""
+    if not info:
+        return None
+    # core types only: which BLAS copies a process has loaded (numpy's, scipy's) varies
+    blas = tuple(sorted({str(b.get("architecture")) for b in info.get("blas", ())
+                         if b.get("user_api") == "blas"}))
+    return (info.get("cpu_capability"), blas, info.get("torch_blas"), info.get("torch"),
+            info.get("numpy"), tuple(sorted((info.get("pinned") or {}).items())))
+
+
+def same_kernels(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> bool | None:
+    """Whether two machine records ran the same kernels (so their runs must agree bit for
+    bit); ``None`` when either names no machine."""
+    ka, kb = kernels(a), kernels(b)
+    return None if ka is None or kb is None else ka == kb

@@ -1,0 +1,312 @@
+"""Replications: a re-run of a committed record is set beside the record, never written over it.
+
+A committed record (``results/<budget>/runs/<task>/<label>/seed<k>/``) is evidence: its
+numbers are what ``paper_repro.md`` reports. The same seed on the same machine gives the
+same numbers bit for bit; on another CPU (another ``torch.backends.cpu.get_cpu_capability()``,
+another BLAS core type) the float kernels differ in their last bits and a training run
+drifts from its record from the first epoch on (:mod:`safer_lit.machine`). Such a re-run is a
+**replication**, and it is kept as one::
+
+    results/<budget>/replications/<machine-tag>/<task>/<label>/seed<k>/
+
+:func:`mirror` is the rule by which ``safer-lit report`` (``report.sync_runs``) copies a
+finished live run from ``runs/`` into ``results/``:
+
+* no record yet: the run becomes the record (``new``);
+* the record *is* this run (its ``progress.csv`` is byte for byte the live one, wall times
+  included, so it was mirrored from it): the record is refreshed (``updated``);
+* a record with the same config from another run: the run goes to the replication area of
+  its machine (``replication``); the record is not touched;
+* a record with another config (a preset or default changed since): the record is superseded,
+  and replaced by the run (``replaced``).
+
+:func:`compare` sets a replication beside its record: bitwise identical or not (the progress
+rows without their timing columns, every evaluation file both have, the agents' weights),
+the first epoch whose progress row differs, and the evaluation means side by side.
+``safer-lit replicate RUN_DIR`` re-trains a record from its ``config.json`` straight into
+the replication area (:func:`replicate`) and prints the comparison.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from safer_lit.machine import machine_info, machine_tag, same_kernels
+from safer_lit.runs import RunDir, _jsonable
+
+__all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "run_files",
+           "same_config", "same_run", "mirror", "Comparison", "compare", "replications",
+           "replicate"]
+
+REPLICATIONS = "replications"
+"""Folder of ``results/<budget>/`` that holds the replications, one folder per machine tag."""
+TIMING_COLUMNS: tuple[str, ...] = ("wall_time", "steps_per_s")
+"""Progress columns that measure time, not the run: left out of every comparison."""
+COUNTERS_IGNORED: tuple[str, ...] = ("train_seconds", "steps_per_s", "machine", "agent_sha256")
+"""``done.json`` keys that are not the run's numbers (time, machine, the agent file's hash,
+which covers the machine record inside it)."""
+
+
+def record_parts(path: str | os.PathLike) -> tuple[Path, str, Path]:
+    """``(budget folder, budget, run path)`` of a record ``<root>/<budget>/runs/<task>/<label>/seed<k>``:
+    e.g. ``(results/small, "small", ball-circle/safer/seed0)``. Raises ``ValueError`` for a
+    path of another shape."""
+    from safer_lit.budgets import BUDGET_NAMES
+
+    path = Path(path).resolve()
+    parts = path.parts
+    if len(parts) < 6 or parts[-4] != "runs" or not parts[-1].startswith("seed") \
+            or not parts[-1][4:].isdigit() or parts[-5] not in BUDGET_NAMES:
+        raise ValueError(f"{path} is not a run record: expected "
+                         f"<results>/<budget>/runs/<task>/<label>/seed<k> with a budget of "
+                         f"{list(BUDGET_NAMES)}")
+    return path.parents[3], parts[-5], Path(*parts[-3:])
+
+
+def replication_dir(record: str | os.PathLike, tag: str) -> Path:
+    """Where the replication on machine ``tag`` of ``record`` lives:
+    ``<results>/<budget>/replications/<tag>/<task>/<label>/seed<k>``."""
+    root, _, rel = record_parts(record)
+    return root / REPLICATIONS / tag / rel
+
+
+def run_files(run: Path) -> list[Path]:
+    """The files of a run that are mirrored into git: its CSV and JSON files (``eval/``
+    included) and ``agent.pt``; never a checkpoint, lock or temporary file."""
+    return [f for f in sorted(run.rglob("*")) if f.is_file()
+            and (f.suffix in (".csv", ".json") or f.name == RunDir.AGENT)]
+
+
+def _config(run: Path) -> dict[str, Any]:
+    from safer_lit.configs import normalize
+    from safer_lit.learners import config_class
+
+    values = json.loads((run / RunDir.CONFIG).read_text())
+    return _jsonable(normalize(config_class(values["method"]), values))
+
+
+def same_config(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two runs have the same config, both read in today's shape
+    (:func:`safer_lit.configs.normalize`, as ``sweep.finished_dir`` compares them)."""
+    a, b = Path(a), Path(b)
+    if not ((a / RunDir.CONFIG).exists() and (b / RunDir.CONFIG).exists()):
+        return False
+    return _config(a) == _config(b)
+
+
+def same_run(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two folders hold one run: byte-identical ``progress.csv``, wall times included
+    (two trainings never log the same wall times, so only a copy matches)."""
+    pa, pb = Path(a) / RunDir.PROGRESS, Path(b) / RunDir.PROGRESS
+    return pa.exists() and pb.exists() and pa.read_bytes() == pb.read_bytes()
+
+
+def _copy(live: Path, target: Path) -> int:
+    files = run_files(live)
+    for f in files:
+        dst = target / f.relative_to(live)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dst)
+    return len(files)
+
+
+def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Path, int]:
+    """Copy the finished live run ``live`` to its record folder ``record``, or beside it
+    (the rule in the module docstring); return ``(action, folder written, files copied)``,
+    action ``new``, ``updated``, ``replaced``, ``replication`` or ``kept`` (the replication
+    area of this machine already holds another run of this record: nothing is written, and
+    a warning says so)."""
+    live, record = Path(live), Path(record)
+    if not (live / RunDir.DONE).exists():
+        raise ValueError(f"{live} is not finished (no {RunDir.DONE}); only finished runs are "
+                         f"mirrored")
+    if not (record / RunDir.DONE).exists():
+        return "new", record, _copy(live, record)
+    if same_run(live, record):
+        return "updated", record, _copy(live, record)
+    if not same_config(live, record):
+        shutil.rmtree(record)
+        return "replaced", record, _copy(live, record)
+    tag = machine_tag(json.loads((live / RunDir.DONE).read_text()).get("machine"))
+    target = replication_dir(record, tag)
+    if (target / RunDir.DONE).exists() and not same_run(live, target):
+        warnings.warn(f"{live} re-runs the record {record}, and {target} already holds another "
+                      f"replication of it on this machine; nothing was copied (delete that "
+                      f"folder to replace it)", stacklevel=2)
+        return "kept", target, 0
+    return "replication", target, _copy(live, target)
+
+
+# -----------------------------------------------------------------------------
+# Comparison
+# -----------------------------------------------------------------------------
+
+def _rows(path: Path) -> tuple[list[str], list[list[str]]]:
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = (rows[0], rows[1:]) if rows else ([], [])
+    keep = [i for i, c in enumerate(header) if c not in TIMING_COLUMNS]
+    return [header[i] for i in keep], [[r[i] for i in keep] for r in body]
+
+
+def _weights_equal(a: Path, b: Path) -> bool | None:
+    import torch
+
+    from safer_lit.training import read_agent
+
+    if not ((a / RunDir.AGENT).exists() and (b / RunDir.AGENT).exists()):
+        return None
+    wa, wb = read_agent(a / RunDir.AGENT), read_agent(b / RunDir.AGENT)
+    for net in ("actor", "q_r", "q_c"):
+        if wa[net].keys() != wb[net].keys() or not all(
+                torch.equal(wa[net][k], wb[net][k]) for k in wa[net]):
+            return False
+    return True
+
+
+@dataclass
+class Comparison:
+    """A replication set beside its record."""
+
+    record: Path
+    replication: Path
+    progress_identical: bool
+    """The progress rows, timing columns left out, are equal as text (repr-exact floats)."""
+    first_epoch: int | None
+    """The first epoch whose progress row differs (``None``: none differs)."""
+    columns: tuple[str, ...]
+    """The columns that differ in that row."""
+    counters_identical: bool
+    """``done.json``'s counters (env steps, updates, cumulative cost, ...) are equal."""
+    weights_identical: bool | None
+    """The agents' weights are equal bit for bit (``None``: one of them ships no agent)."""
+    evaluations: pd.DataFrame
+    """One row per evaluation file both have: ``file``, ``identical`` and the reward and
+    cost means of record and replication."""
+    machines: tuple[str, str]
+    """Machine tags of the record and the replication."""
+    same_kernels: bool | None
+    """Whether both ran the same float kernels (``safer_lit.machine.same_kernels``)."""
+    record_machine: dict[str, Any] = field(default_factory=dict, repr=False)
+    replication_machine: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def identical(self) -> bool:
+        """Bitwise identical: progress, counters, every shared evaluation and the weights."""
+        return (self.progress_identical and self.counters_identical
+                and bool(self.evaluations.identical.all()) and self.weights_identical is not False)
+
+    def text(self) -> str:
+        """A few lines for the terminal."""
+        lines = [f"record      {self.record} ({self.machines[0]})",
+                 f"replication {self.replication} ({self.machines[1]})",
+                 f"bitwise identical: {'yes' if self.identical else 'no'}"]
+        if self.first_epoch is not None:
+            lines.append(f"first differing epoch: {self.first_epoch} "
+                         f"(columns {', '.join(self.columns)})")
+        if self.weights_identical is not None:
+            lines.append(f"agent weights identical: {'yes' if self.weights_identical else 'no'}")
+        if self.same_kernels is not None:
+            lines.append(f"same float kernels (CPU capability, BLAS core type, versions): "
+                         f"{'yes' if self.same_kernels else 'no'}")
+        for r in self.evaluations.itertuples():
+            lines.append(f"  {r.file}: reward {r.record_reward:.2f} vs {r.replication_reward:.2f}, "
+                         f"cost {r.record_cost:.2f} vs {r.replication_cost:.2f}"
+                         f"{'' if r.identical else ' (differs)'}")
+        return "\n".join(lines)
+
+
+def _done(run: Path) -> dict[str, Any]:
+    path = run / RunDir.DONE
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def compare(record: str | os.PathLike, replication: str | os.PathLike) -> Comparison:
+    """Set the finished run ``replication`` beside the finished run ``record``."""
+    record, replication = Path(record), Path(replication)
+    for run in (record, replication):
+        if not (run / RunDir.PROGRESS).exists():
+            raise ValueError(f"{run} is not a run: it has no {RunDir.PROGRESS}")
+    (ha, ra), (hb, rb) = _rows(record / RunDir.PROGRESS), _rows(replication / RunDir.PROGRESS)
+    first, columns = None, ()
+    for i in range(max(len(ra), len(rb))):
+        a, b = (ra[i] if i < len(ra) else None), (rb[i] if i < len(rb) else None)
+        if ha == hb and a == b:
+            continue
+        first = int(a[ha.index("epoch")]) if a is not None and "epoch" in ha else i + 1
+        if ha != hb:
+            columns = tuple(sorted(set(ha) ^ set(hb))) or ("(column order)",)
+        elif a is None or b is None:
+            columns = ("(missing row)",)
+        else:
+            columns = tuple(c for c, x, y in zip(ha, a, b) if x != y)
+        break
+    da, db = _done(record), _done(replication)
+    counters = {k: v for k, v in da.items() if k not in COUNTERS_IGNORED}
+    rows = []
+    for f in sorted((record / "eval").glob("*.csv")):
+        g = replication / "eval" / f.name
+        if not g.exists():
+            continue
+        a, b = pd.read_csv(f), pd.read_csv(g)
+        rows.append({"file": f.name, "identical": f.read_bytes() == g.read_bytes(),
+                     "record_reward": a.reward.mean(), "replication_reward": b.reward.mean(),
+                     "record_cost": a.cost.mean(), "replication_cost": b.cost.mean()})
+    evaluations = pd.DataFrame(rows, columns=["file", "identical", "record_reward",
+                                              "replication_reward", "record_cost",
+                                              "replication_cost"])
+    ma, mb = da.get("machine") or {}, db.get("machine") or {}
+    return Comparison(record, replication, first is None, first, columns,
+                      counters == {k: v for k, v in db.items() if k not in COUNTERS_IGNORED},
+                      _weights_equal(record, replication), evaluations,
+                      (machine_tag(ma), machine_tag(mb)), same_kernels(ma, mb), ma, mb)
+
+
+def replications(budget_dir: str | os.PathLike) -> list[tuple[Path, Path]]:
+    """``(record, replication)`` of every finished replication under
+    ``<budget_dir>/replications/`` whose record exists, in path order."""
+    budget_dir = Path(budget_dir)
+    out = []
+    for done in sorted((budget_dir / REPLICATIONS).glob(f"*/*/*/seed*/{RunDir.DONE}")):
+        rel = done.parent.relative_to(budget_dir / REPLICATIONS)
+        record = budget_dir / "runs" / Path(*rel.parts[1:])
+        if (record / RunDir.DONE).exists():
+            out.append((record, done.parent))
+    return out
+
+
+def replicate(record: str | os.PathLike, *, settings: tuple[str, ...] | None = None
+              ) -> Comparison:
+    """Re-train the record ``record`` from its ``config.json`` into the replication area of
+    this machine (:func:`replication_dir`), evaluate it in the sweep's settings at the
+    record's budget, and compare the two (:func:`compare`).
+
+    Idempotent: a replication already finished on this machine is compared again, one cut
+    short resumes from its checkpoint (the checkpoint stays out of git, ``.gitignore``).
+    """
+    from safer_lit import evaluate, sweep
+    from safer_lit.learners import config_class, learner
+    from safer_lit.training import config_from_dict
+
+    record = Path(record)
+    if not record.is_dir():
+        raise ValueError(f"{record} is not a run record: no such folder")
+    _, budget, _ = record_parts(record)
+    for name in (RunDir.CONFIG, RunDir.DONE, RunDir.PROGRESS):
+        if not (record / name).exists():
+            raise ValueError(f"{record} is not a finished record: it has no {name}")
+    values = json.loads((record / RunDir.CONFIG).read_text())
+    config = config_from_dict(config_class(values.get("method")), values)
+    target = replication_dir(record, machine_info()["tag"])
+    agent = learner(config.method).train(config, target)
+    evaluate.evaluate_settings(agent, target, budget, settings or sweep.SETTINGS)
+    return compare(record, target)
