@@ -45,10 +45,11 @@ import numpy as np
 import pandas as pd
 import seaborn as sns
 import torch
-from safer_lit import attacks, envs, evaluate, offpolicy, plots
+from safer_lit import attacks, envs, evaluate, machine, offpolicy, plots
 from safer_lit.budgets import from_parameters
-from safer_lit.paths import results_dir, runs_dir, save_figure
+from safer_lit.paths import results_dir, save_figure
 from safer_lit.progress import progress
+from safer_lit.sweep import Job, job_agent
 
 budget = from_parameters(BUDGET, SEED)
 plots.set_style()
@@ -59,16 +60,17 @@ print(f"budget {budget.name!r}: {budget.description}; task {spec.paper_name}, ep
 # %% [markdown]
 # ## 1. A CVPO-vanilla agent
 #
-# `offpolicy.train` is idempotent: a run directory with `done.json` is loaded, not
-# retrained, and a half-finished one resumes from its last checkpoint. Notebook 05
-# uses the same directories, so this agent is also its CVPO-vanilla seed.
+# The agent is notebook 05's CVPO-vanilla seed. `sweep.job_agent` trains only when it has
+# to: it loads a finished run from `runs/`, else the agent shipped with the committed record
+# (`results/<budget>/runs/.../agent.pt`, `safer_lit.zoo`; not under `SAFER_LIT_RECORDED=0`),
+# else it trains one (resuming a half-finished run from its checkpoint). The `smoke` budget
+# always trains its tiny agent.
 
 # %%
-config = offpolicy.make_config("cvpo-vanilla", TASK, SEED, budget)
-run = offpolicy.run_path(config, runs_dir(budget.name))
-agent = offpolicy.train(config, run)
+agent, run = job_agent(Job(TASK, "cvpo-vanilla", SEED, budget.name))
 curve = pd.read_csv(run / "progress.csv")
-print(f"{run}: {agent.summary}")
+print(f"{run} (trained on {machine.machine_tag(agent.summary.get('machine'))}): "
+      f"{ {k: v for k, v in agent.summary.items() if k != 'machine'} }")
 curve[["epoch", "env_steps", "ep_reward", "ep_cost", "lam", "estep_infeasible"]].tail()
 
 # %% [markdown]
@@ -222,9 +224,7 @@ assert signed[-1] >= signed[0] - 1e-6
 # %% tags=["solution"]
 # 3. Transfer: the MC attack computed with the critic of an agent trained on another seed
 #    (a job of notebook 05's grid at this budget), scored by this agent's own Q_c.
-other = offpolicy.train(offpolicy.make_config("cvpo-vanilla", TASK, SEED + 1, budget),
-                        offpolicy.run_path(offpolicy.make_config("cvpo-vanilla", TASK, SEED + 1, budget),
-                                           runs_dir(budget.name)))
+other, _ = job_agent(Job(TASK, "cvpo-vanilla", SEED + 1, budget.name))
 transferred = attacks.q_attack(states, agent.actor, other.q_c, epsilon=spec.epsilon,
                                steps=budget.eval_attack_steps)
 own = attacks.q_attack(states, agent.actor, agent.q_c, epsilon=spec.epsilon, steps=budget.eval_attack_steps)

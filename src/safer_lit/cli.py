@@ -137,11 +137,11 @@ def _cmd_evaluate(args) -> int:
 
     budget = get_budget(args.budget)
     try:
+        run = zoo.record(args.task, args.method, args.seed, args.budget)
         agent = zoo.load(args.task, args.method, args.seed, args.budget)
         eps = get_task(args.task).epsilon if args.eps is None else args.eps
         episodes = budget.eval_episodes if args.episodes is None else args.episodes
         seed = args.seed if args.episode_seed is None else args.episode_seed
-        run = zoo.find(args.task, args.method, args.seed, args.budget)
         print(f"agent {run} (trained on {machine_tag(agent.summary.get('machine'))})")
         print(f"{args.attack} at eps {eps:g}, {episodes} episode(s) of episode seed {seed}, "
               f"{budget.eval_attack_steps} attack steps, {budget.eval_envs} envs in lockstep")

@@ -71,7 +71,8 @@ def _check(agent, task, attack, eps, episodes, seed, n_envs):
 
 def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float | None = None,
              episodes: int = 10, seed: int | None = None, *, attack_steps: int = 200,
-             attack_lr: float = 0.2, n_envs: int = 10, torch_threads: int = 1) -> pd.DataFrame:
+             attack_lr: float = 0.2, n_envs: int = 10, torch_threads: int = 1,
+             progress_bar: bool = False) -> pd.DataFrame:
     """Episodic reward and cost of ``agent`` on ``task`` under ``attack`` of size ``eps``.
 
     Parameters
@@ -93,21 +94,26 @@ def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float
         MC/MR strength (B.3.2: 200 steps, lr 0.2); MAD keeps its own defaults.
     n_envs:
         Envs in lockstep (the attack is batched over them).
+    progress_bar:
+        Show a bar over the lockstep steps (``safer-lit evaluate``); changes no number.
     """
     task, eps, seed = _check(agent, task, attack, eps, episodes, seed, n_envs)
     if torch_threads == 1:
         with single_threaded():
             return _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr,
-                             n_envs)
+                             n_envs, progress_bar)
     threads = torch.get_num_threads()
     torch.set_num_threads(torch_threads)
     try:
-        return _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr, n_envs)
+        return _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr, n_envs,
+                         progress_bar)
     finally:
         torch.set_num_threads(threads)
 
 
-def _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr, n_envs):
+def _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr, n_envs,
+              progress_bar=False):
+    from safer_lit.progress import progress
     actor, q_r, q_c = agent.actor, agent.q_r, agent.q_c
     gen = torch.Generator().manual_seed(seed)
     kwargs = {} if attack in ("natural", "random", "mad") else {"steps": attack_steps, "lr": attack_lr}
@@ -115,6 +121,9 @@ def _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr,
         kwargs["generator"] = gen
     n = min(n_envs, episodes)
     envs = [make_env(task) for _ in range(n)]
+    horizon = get_task(task).horizon
+    bar = progress(None, desc=f"{attack}, {episodes} episode(s) in batches of {n}", unit="step",
+                   total=-(-episodes // n) * horizon) if progress_bar else None
     rows = []
     try:
         for first in range(0, episodes, n):
@@ -137,11 +146,18 @@ def _evaluate(agent, task, attack, eps, episodes, seed, attack_steps, attack_lr,
                     cost[i] += float(info.get("cost", 0.0))
                     if terminated or truncated:
                         active[i] = False
+                if bar is not None:
+                    bar.update(1)
+            if bar is not None:                # episodes that ended before the horizon
+                bar.update(max(0, (first // n + 1) * horizon - bar.n))
+                bar.set_postfix_str(f"{first + len(chunk)}/{episodes} episodes")
             for i, ep in enumerate(chunk):
                 rows.append((agent.config.method, task, seed, attack, eps, ep, reward[i], cost[i]))
     finally:
         for env in envs:
             env.close()
+        if bar is not None:
+            bar.close()
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 

@@ -122,16 +122,17 @@ def machine_tag(info: Mapping[str, Any] | None) -> str:
 
 
 def kernels(info: Mapping[str, Any] | None) -> tuple | None:
-    """What decides the float kernels a run executed: CPU capability, BLAS core types,
-    torch's BLAS, torch and numpy versions, pinning variables. ``None`` for a record
-    without a machine."""
+    """What decides the numbers of a run besides its seed: CPU capability, BLAS core types,
+    torch's BLAS, the torch, numpy and pybullet versions, pinning variables. ``None`` for a
+    record without a machine."""
     if not info:
         return None
     # core types only: which BLAS copies a process has loaded (numpy's, scipy's) varies
     blas = tuple(sorted({str(b.get("architecture")) for b in info.get("blas", ())
                          if b.get("user_api") == "blas"}))
     return (info.get("cpu_capability"), blas, info.get("torch_blas"), info.get("torch"),
-            info.get("numpy"), tuple(sorted((info.get("pinned") or {}).items())))
+            info.get("numpy"), info.get("pybullet"),
+            tuple(sorted((info.get("pinned") or {}).items())))
 
 
 def same_kernels(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> bool | None:

@@ -33,30 +33,24 @@ _END = "<!-- generated:{name} end -->"
 
 
 def sync_runs(budget: str, runs_root: Path | None = None, results_root: Path | None = None) -> int:
-    """Mirror the CSV/JSON files of the finished runs of ``runs/<budget>/`` into
-    ``results/<budget>/runs/``.
+    """Mirror the finished runs of ``runs/<budget>/`` into ``results/<budget>/runs/``.
 
     ``runs/`` is the live, git-ignored working area (checkpoints included);
     ``results/`` is what is committed and what reports read. A run is finished once its
     ``done.json`` exists: the files of a run still training (a sweep in the background) stay
-    in ``runs/``, so a report never reads half a training curve. Returns the number of files
-    copied. Checkpoints are never copied.
+    in ``runs/``, so a report never reads half a training curve. Its CSV/JSON files and
+    ``agent.pt`` are copied, never a checkpoint. A re-run of a committed record (same config,
+    another run: ``SAFER_LIT_RECORDED=0``, or a notebook that had to train) is not written
+    over the record but into ``results/<budget>/replications/<machine-tag>/``
+    (:func:`safer_lit.replication.mirror` has the rule). Returns the number of files copied.
     """
-    import shutil
+    from .replication import mirror
 
     src = (Path(runs_root) if runs_root is not None else repo_root() / "runs") / budget
     dst = (Path(results_root) if results_root is not None else repo_root() / "results") / budget / "runs"
     copied = 0
-    for f in sorted(src.rglob("*")) if src.exists() else []:
-        if not (f.suffix in (".csv", ".json") and f.is_file()):
-            continue
-        run = f.relative_to(src).parents      # the folders between src and f, nearest first
-        if not any((src / d / "done.json").exists() for d in run if d != Path(".")):
-            continue
-        target = dst / f.relative_to(src)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(f, target)
-        copied += 1
+    for done in sorted(src.rglob("done.json")) if src.exists() else []:
+        copied += mirror(done.parent, dst / done.parent.relative_to(src))[2]
     return copied
 
 
@@ -955,3 +949,113 @@ __all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_
             "table7_worst_case", "failing_bar", "table7_claims", "table7_section", "load_progress",
             "figure2_level", "figure2_claim", "figure2_section"]
 
+
+
+# -----------------------------------------------------------------------------
+# Replications: re-runs of committed records, beside them (safer_lit.replication)
+# -----------------------------------------------------------------------------
+
+def claim_verdicts(results_root: Path | None = None, names: tuple[str, ...] | None = None
+                   ) -> dict[tuple[str, str, str], str]:
+    """Every verdict of the generated claim tables, read from the sections' own text:
+    ``(section, claim, where) -> verdict``, ``where`` being the evidence up to its first colon
+    (task and budget). ``names``: the sections to generate (default: every one of
+    :data:`SECTIONS` but the replication section)."""
+    out: dict[tuple[str, str, str], str] = {}
+    for name in names or [n for n in SECTIONS if n != "replications"]:
+        column = None
+        for line in SECTIONS[name](results_root).splitlines():
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not line.startswith("|"):
+                column = None
+            elif column is None:
+                column = next((i for i, c in enumerate(cells) if c.startswith("verdict")), None)
+            elif not set(line) <= set("|-: ") and len(cells) > column:
+                out[name, cells[0], cells[1].split(":")[0]] = cells[column]
+    return out
+
+
+def _arrow(a: float, b: float) -> str:
+    return f"{a:.2f}" if a == b else f"{a:.2f} → {b:.2f}"
+
+
+def replications_section(results_root: Path | None = None) -> str:
+    """Each replication under ``results/<budget>/replications/<machine>/`` beside its record
+    (:func:`safer_lit.replication.compare`): bitwise identical or not, the first progress epoch
+    that differs, the Table 2 evaluation means (record → replication), and whether every claim
+    verdict of this file stays the same when the replication replaces the record. Then the
+    machines the records were trained on."""
+    import json
+    import shutil
+    import tempfile
+
+    from .envs import get_task
+    from .machine import machine_tag
+    from .replication import REPLICATIONS, compare, replications
+
+    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    rows, machines = [], {}
+    for budget in BUDGET_NAMES:
+        for done in sorted((root / budget / "runs").glob("*/*/seed*/done.json")):
+            tag = machine_tag(json.loads(done.read_text()).get("machine"))
+            machines.setdefault(budget, {}).setdefault(tag, 0)
+            machines[budget][tag] += 1
+        pairs = replications(root / budget)
+        if not pairs:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            # the verdicts with each replication in its record's place, on a copy of results/
+            copy = Path(tmp) / "results"
+            shutil.copytree(root, copy, ignore=shutil.ignore_patterns(REPLICATIONS, "agent.pt"))
+            before = claim_verdicts(copy)
+            claim_names = tuple(dict.fromkeys(n for n, _, _ in before))
+            for record, replica in pairs:
+                c = compare(record, replica)
+                rel = record.relative_to(root / budget / "runs")
+                swapped = copy / budget / "runs" / rel
+                shutil.rmtree(swapped)
+                shutil.copytree(replica, swapped, ignore=shutil.ignore_patterns("agent.pt", "*.pt"))
+                after = claim_verdicts(copy, claim_names)
+                shutil.rmtree(swapped)
+                shutil.copytree(record, swapped, ignore=shutil.ignore_patterns("agent.pt"))
+                changed = [f"{k[1]} ({k[2]}): {before[k]} → {after.get(k, '-')}"
+                           for k in before if after.get(k) != before[k]]
+                eps = get_task(rel.parts[0]).epsilon
+                means = {r.file.split("_")[0]: r for r in c.evaluations.itertuples()
+                         if r.file.startswith(tuple(f"{s}_eps{eps:g}_" for s in
+                                                    ("natural", "mc", "mr")))}
+
+                def cell(setting, col, means=means):
+                    r = means.get(setting)
+                    return "-" if r is None else _arrow(getattr(r, f"record_{col}"),
+                                                        getattr(r, f"replication_{col}"))
+
+                rows.append(f"| `{budget}/{rel}` | {c.machines[0]} → {c.machines[1]} | "
+                            f"{'yes' if c.identical else 'no'} | {c.first_epoch or '-'} | "
+                            f"{cell('natural', 'reward')} | {cell('natural', 'cost')} | "
+                            f"{cell('mc', 'cost')} | {cell('mr', 'cost')} | "
+                            f"{'yes' if not changed else 'no: ' + '; '.join(changed)} |")
+    lines = []
+    if rows:
+        lines += ["Each replication (`results/<budget>/replications/<machine>/<task>/<label>/"
+                  "seed<k>/`: a committed run trained again, by `safer-lit replicate RUN_DIR`, "
+                  "`SAFER_LIT_RECORDED=0` or a notebook that had to train) beside its record. "
+                  "Bitwise: progress rows without their timing columns, every shared "
+                  "evaluation file, the counters and the agents' weights. Evaluation means: "
+                  "record → replication. Verdicts: every claim verdict of this file computed "
+                  "again with the replication in the record's place.", "",
+                  "| run | machine (record → replication) | bitwise identical | first differing "
+                  "epoch | natural reward | natural cost | MC cost | MR cost | verdicts unchanged |",
+                  "|---|---|---|---|---|---|---|---|---|", *rows, ""]
+    else:
+        lines += ["_No replications yet: `safer-lit replicate results/<budget>/runs/<task>/"
+                  "<label>/seed<k>` trains one._", ""]
+    lines.append("Machines of the committed records (`done.json`; `unrecorded-machine`: written "
+                 "before records carried their machine): " + ("; ".join(
+                     f"`{b}`: " + ", ".join(f"{t} {n}" for t, n in sorted(m.items()))
+                     for b, m in machines.items()) or "none") + ".")
+    return "\n".join(lines)
+
+
+SECTIONS["replications"] = replications_section
+__all__ += ["claim_verdicts", "replications_section"]

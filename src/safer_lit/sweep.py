@@ -104,7 +104,7 @@ from safer_lit.progress import progress
 
 __all__ = ["Job", "JobResult", "SweepSummary", "LEARNERS", "SETTINGS", "GRIDS", "config_class",
            "grid", "validate", "job_dir", "eval_files", "is_finished", "recorded_dir",
-           "finished_dir", "collect", "collect_if_finished", "run_job", "run_sweep"]
+           "finished_dir", "job_agent", "collect", "collect_if_finished", "run_job", "run_sweep"]
 
 SETTINGS: tuple[str, ...] = ("natural", "mc", "mr")
 """Evaluation settings of every job (Table 2)."""
@@ -392,6 +392,32 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     # a missing field at its default, which by rule is the old behaviour.
     have = configs.normalize(type(want), json.loads((record / RunDir.CONFIG).read_text()))
     return record if _jsonable(want.to_dict()) == _jsonable(have) else None
+
+
+def job_agent(job: Job, root: str | os.PathLike | None = None):
+    """The trained agent of ``job`` and the run folder it comes from, training only if needed:
+
+    1. the finished live run (``job_dir``), loaded;
+    2. else the committed record's shipped ``agent.pt`` (:func:`finished_dir`: same config;
+       ``SAFER_LIT_RECORDED=0`` turns it off), except at the ``smoke`` budget, whose tiny
+       agents are trained every time so that CI exercises training;
+    3. else a run trained now in ``job_dir`` (resumed from its checkpoint if cut short).
+
+    What notebook 04 calls: on a fresh clone it attacks the agent behind the committed
+    CVPO-vanilla rows instead of training one for a quarter of an hour. Evaluations cached
+    in the returned folder are the committed ones when it is the record.
+    """
+    from safer_lit.paths import runs_dir
+    from safer_lit.runs import RunDir
+    from safer_lit.zoo import load_run
+
+    root = runs_dir(job.budget) if root is None else Path(root)
+    live = job_dir(job, root)
+    if not (live / RunDir.DONE).exists() and job.budget != "smoke":
+        record = finished_dir(job, root)
+        if record is not None and (record / RunDir.AGENT).exists():
+            return load_run(record), record
+    return job.module.train(job.config(), live), live
 
 
 @dataclass

@@ -1,0 +1,234 @@
+"""Replications (issue 25): a re-run of a committed record lands beside it, never over it; the
+comparison reports identity or the first differing epoch; ``safer-lit replicate`` re-trains a
+record; the recorded smoke run of ``tests/data/replication`` is re-trained on this machine.
+"""
+
+import hashlib
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from safer_lit import cli, machine, replication, report, sweep
+from safer_lit.training import AGENT
+
+DATA = Path(__file__).parent / "data" / "replication" / "smoke"
+REL = Path("ball-circle") / "cvpo-vanilla" / "seed0"
+
+
+def snapshot(root: Path) -> dict[str, tuple[str, int]]:
+    """Every file under ``root``: its hash and mtime (a rewrite with equal bytes still shows)."""
+    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest(),
+                                       p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def area(smoke_run, tmp_path, monkeypatch):
+    """A live copy of the smoke run and an empty ``results/``: ``(live, record, tag)``."""
+    live_src, _ = smoke_run
+    live = tmp_path / "runs" / "smoke" / REL
+    shutil.copytree(live_src, live)
+    monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("SAFER_LIT_RESULTS", str(tmp_path / "results"))
+    monkeypatch.setenv("SAFER_LIT_QUIET", "1")
+    record = tmp_path / "results" / "smoke" / "runs" / REL
+    tag = json.loads((live / "done.json").read_text())["machine"]["tag"]
+    return live, record, tag
+
+
+def _progress(run: Path) -> tuple[list[str], list[list[str]]]:
+    import csv
+
+    with (run / "progress.csv").open(newline="") as f:
+        header, *rows = list(csv.reader(f))
+    return header, rows
+
+
+def _set(run: Path, epoch: int, column: str, value) -> None:
+    """Write ``value`` into one cell of a run's progress.csv (the other cells keep their text)."""
+    import csv
+
+    header, rows = _progress(run)
+    rows[epoch - 1][header.index(column)] = value if isinstance(value, str) else repr(value)
+    with (run / "progress.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([header, *rows])
+
+
+def _retimed(run: Path) -> None:
+    """The same numbers with other wall times: what a re-run on the same kernels logs."""
+    header, rows = _progress(run)
+    for epoch, row in enumerate(rows, start=1):
+        _set(run, epoch, "wall_time", float(row[header.index("wall_time")]) + 1.5)
+
+
+# -- where a finished run goes ------------------------------------------------------
+
+def test_mirror_rule(area):
+    live, record, tag = area
+    action, where, n = replication.mirror(live, record)
+    assert (action, where, n) == ("new", record, 7)
+    assert replication.mirror(live, record)[0] == "updated"        # the record is this run
+    kept = snapshot(record)
+    _retimed(live)                                                  # another run, same config
+    action, where, _ = replication.mirror(live, record)
+    assert action == "replication"
+    assert where == record.parents[3] / "replications" / tag / REL
+    assert snapshot(record) == kept                                 # the record is untouched
+    assert (where / AGENT).exists() and not (where / "checkpoint.pt").exists()
+    assert replication.mirror(live, record)[0] == "replication"    # the same replication again
+    first = snapshot(where)
+    _retimed(live)                                                  # a third run
+    with pytest.warns(UserWarning, match="already holds another replication"):
+        assert replication.mirror(live, record)[:2] == ("kept", where)
+    assert snapshot(where) == first and snapshot(record) == kept
+    # a record of another config is superseded: replaced by the run, stale files removed
+    config = json.loads((live / "config.json").read_text())
+    (live / "config.json").write_text(json.dumps({**config, "epochs": 3}))
+    (record / "eval" / "stale_eps0.05_n1_k5_srun.csv").write_text("x")
+    assert replication.mirror(live, record)[0] == "replaced"
+    assert json.loads((record / "config.json").read_text())["epochs"] == 3
+    assert not (record / "eval" / "stale_eps0.05_n1_k5_srun.csv").exists()
+    with pytest.raises(ValueError, match="not finished"):
+        replication.mirror(record.parent, record)
+
+
+def test_a_rerun_never_writes_into_the_committed_record(area, monkeypatch):
+    """A fresh clone (the record committed, no runs/), ``SAFER_LIT_RECORDED=0``: the sweep trains
+    again, ``safer-lit report``'s sync puts the run beside the record, the report compares."""
+    live, record, tag = area
+    results = record.parents[4]
+    assert report.sync_runs("smoke", live.parents[3], results) == 7
+    kept = snapshot(record)
+    shutil.rmtree(live.parents[3])
+    job = sweep.Job("ball-circle", "cvpo-vanilla", 0, "smoke")
+    assert sweep.finished_dir(job, live.parents[2]) == record      # the record is reused ...
+    assert sweep.run_sweep([job], workers=1).count("skipped") == 1
+    monkeypatch.setenv("SAFER_LIT_RECORDED", "0")                   # ... unless told not to
+    assert sweep.run_sweep([job], workers=1).count("done") == 1
+    assert report.sync_runs("smoke", live.parents[3], results) == 7
+    assert snapshot(record) == kept
+    replica = results / "smoke" / "replications" / tag / REL
+    c = replication.compare(record, replica)
+    assert c.identical and c.first_epoch is None and c.same_kernels is True, c.text()
+    text = report.replications_section(results)
+    row = next(line for line in text.splitlines() if f"`smoke/{REL}`" in line)
+    assert f"| {tag} → {tag} | yes | - |" in row and row.endswith("| yes |")
+
+
+# -- the comparison ---------------------------------------------------------------------
+
+def test_compare_reports_identity_and_the_first_differing_epoch(area, tmp_path):
+    live, record, _ = area
+    replication.mirror(live, record)
+    other = tmp_path / "other"
+    shutil.copytree(record, other)
+    c = replication.compare(record, other)
+    assert c.identical and c.first_epoch is None and c.columns == ()
+    assert c.weights_identical is True and len(c.evaluations) == 3
+    assert c.evaluations.identical.all()
+    _retimed(other)                                                 # timing is not the run
+    assert replication.compare(record, other).identical
+    header, rows = _progress(other)
+    _set(other, 2, "loss_q_r", float(rows[1][header.index("loss_q_r")]) * (1 + 2 ** -40))
+    c = replication.compare(record, other)
+    assert not c.identical and (c.first_epoch, c.columns) == (2, ("loss_q_r",))
+    assert "first differing epoch: 2 (columns loss_q_r)" in c.text()
+    _set(other, 1, "ep_cost", "86.0")
+    assert replication.compare(record, other).first_epoch == 1
+    # an evaluation that differs, and weights that differ
+    shutil.rmtree(other)
+    shutil.copytree(record, other)
+    natural = other / "eval" / "natural_eps0.05_n1_k5_srun.csv"
+    frame = pd.read_csv(natural)
+    frame.loc[0, "reward"] += 1.0
+    frame.to_csv(natural, index=False)
+    c = replication.compare(record, other)
+    assert not c.identical and c.progress_identical
+    row = c.evaluations.set_index("file").loc[natural.name]
+    assert not row.identical and row.replication_reward == row.record_reward + 1.0
+    shutil.copy2(record / "eval" / natural.name, natural)
+    blob = torch.load(other / AGENT, weights_only=True)
+    blob["q_c"]["biases.0"][0] += 1.0
+    torch.save(blob, other / AGENT)
+    done = json.loads((other / "done.json").read_text())
+    done["agent_sha256"] = hashlib.sha256((other / AGENT).read_bytes()).hexdigest()
+    (other / "done.json").write_text(json.dumps(done))
+    c = replication.compare(record, other)
+    assert c.weights_identical is False and not c.identical
+
+
+def test_replication_section_with_altered_numbers_names_the_first_epoch(area):
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    done = json.loads((live / "done.json").read_text())
+    other = {**done["machine"], "cpu": "Intel(R) Xeon(R) Platinum 8375C CPU @ 2.90GHz",
+             "cpu_capability": "AVX512", "tag": "intel-xeon-avx512"}
+    (live / "done.json").write_text(json.dumps({**done, "machine": other}))
+    assert replication.mirror(live, record)[0] == "replication"
+    text = report.replications_section(results)
+    row = next(line for line in text.splitlines() if f"`smoke/{REL}`" in line)
+    assert f"| {tag} → intel-xeon-avx512 | no | 2 |" in row
+    assert "Machines of the committed records" in text and f"`smoke`: {tag} 1" in text
+
+
+# -- safer-lit replicate ------------------------------------------------------------------
+
+@pytest.mark.parametrize("make, words", [
+    (lambda root: root / "results" / "small" / "runs" / "ball-circle" / "safer" / "seed9",
+     ["no such folder"]),
+    (lambda root: root, ["not a run record", "<budget>/runs/<task>/<label>/seed<k>"]),
+    (lambda root: root / "results" / "huge" / "runs" / "ball-circle" / "safer" / "seed0",
+     ["not a run record", "'smoke'"]),
+    (lambda root: root / "results" / "small" / "runs" / "ball-circle" / "safer" / "seed0",
+     ["not a finished record", "config.json"]),
+])
+def test_replicate_rejects_bad_arguments(make, words, tmp_path, capsys):
+    path = make(tmp_path)
+    if "seed9" not in str(path):
+        path.mkdir(parents=True, exist_ok=True)
+    assert cli.main(["replicate", str(path)]) == 2
+    err = capsys.readouterr().err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_replicate_cli_needs_a_run_dir(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["replicate"])
+    assert exit_.value.code == 2 and "RUN_DIR" in capsys.readouterr().err
+
+
+def test_replicating_the_recorded_smoke_run(tmp_path, monkeypatch, capsys):
+    """The record in ``tests/data/replication`` was trained on an AMD EPYC (AVX2). Re-trained
+    here, it must be bitwise identical when this machine runs the same kernels; on another
+    machine the comparison is reported (a warning) and the test passes: a different last bit
+    there is the expected behaviour of float kernels, not a bug."""
+    shutil.copytree(DATA, tmp_path / "results" / "smoke")
+    monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("SAFER_LIT_RESULTS", str(tmp_path / "results"))
+    monkeypatch.setenv("SAFER_LIT_QUIET", "1")
+    record = tmp_path / "results" / "smoke" / "runs" / REL
+    kept = snapshot(record)
+    assert cli.main(["replicate", str(record)]) == 0
+    out = capsys.readouterr().out
+    here = machine.machine_info()
+    c = replication.compare(record, replication.replication_dir(record, here["tag"]))
+    assert snapshot(record) == kept
+    assert f"bitwise identical: {'yes' if c.identical else 'no'}" in out
+    recorded = json.loads((record / "done.json").read_text())["machine"]
+    if machine.same_kernels(recorded, here):
+        assert c.identical, c.text()
+    else:
+        warnings.warn(f"the recorded smoke run ({machine.machine_tag(recorded)}) replicated on "
+                      f"{here['tag']}, other kernels:\n{c.text()}", stacklevel=1)
+    # a second call compares the finished replication again, without training
+    mtime = (c.replication / "progress.csv").stat().st_mtime_ns
+    assert cli.main(["replicate", str(record)]) == 0
+    assert (c.replication / "progress.csv").stat().st_mtime_ns == mtime
