@@ -68,7 +68,7 @@ peer-venv: $(PEER_STAMP)
 
 bench: venv
 	@# peer_*.py run inside .venv-peer; the suites call them themselves when it exists.
-	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*|*/bitwise.py) continue;; esac; \
+	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*|*/bitwise.py|*/kernels.py) continue;; esac; \
 	    echo "== $$script"; $(BIN)/python $$script || exit 1; done
 
 clean:

@@ -45,9 +45,9 @@ import numpy as np
 import pandas as pd
 import seaborn as sns
 import torch
-from safer_lit import attacks, envs, evaluate, machine, offpolicy, plots
+from safer_lit import attacks, envs, evaluate, machine, offpolicy, plots, replication
 from safer_lit.budgets import from_parameters
-from safer_lit.paths import results_dir, save_figure
+from safer_lit.paths import save_figure
 from safer_lit.progress import progress
 from safer_lit.sweep import Job, job_agent
 
@@ -64,10 +64,13 @@ print(f"budget {budget.name!r}: {budget.description}; task {spec.paper_name}, ep
 # to: it loads a finished run from `runs/`, else the agent shipped with the committed record
 # (`results/<budget>/runs/.../agent.pt`, `safer_lit.zoo`; not under `SAFER_LIT_RECORDED=0`),
 # else it trains one (resuming a half-finished run from its checkpoint). The `smoke` budget
-# always trains its tiny agent.
+# always trains its tiny agent. An agent trained again beside a committed record is a
+# replication: this notebook's tables then go to `results/<budget>/replications/<machine>/`,
+# beside the record's, not over them (`replication.tables_dir`).
 
 # %%
 agent, run = job_agent(Job(TASK, "cvpo-vanilla", SEED, budget.name))
+OUT = replication.tables_dir(budget.name, run)
 curve = pd.read_csv(run / "progress.csv")
 print(f"{run} (trained on {machine.machine_tag(agent.summary.get('machine'))}): "
       f"{ {k: v for k, v in agent.summary.items() if k != 'machine'} }")
@@ -124,7 +127,7 @@ for name in progress(["natural", "random", "mad", "mc", "mr"], desc="attacks"):
                                            attack_steps=budget.eval_attack_steps,
                                            n_envs=budget.eval_envs))
 results = pd.concat(frames, ignore_index=True)
-results.to_csv(results_dir(budget.name) / "04_attacks_episodes.csv", index=False)
+results.to_csv(OUT / "04_attacks_episodes.csv", index=False)
 table = results.groupby("attack", sort=False)[["reward", "cost"]].agg(["mean", "std"]).round(2)
 table
 
@@ -159,7 +162,7 @@ for scale in progress(budget.attack_eps_scales, desc="eps sweep"):
                                               attack_steps=budget.eval_attack_steps,
                                               n_envs=budget.eval_envs))
 sweep = pd.concat(sweep, ignore_index=True)
-sweep.to_csv(results_dir(budget.name) / "04_attacks_eps_sweep.csv", index=False)
+sweep.to_csv(OUT / "04_attacks_eps_sweep.csv", index=False)
 fig, ax = plt.subplots(figsize=(5, 3))
 sns.lineplot(sweep, x="eps", y="cost", hue="attack", marker="o", errorbar="sd", ax=ax)
 ax.axhline(spec.cost_limit, color="k", ls="--", lw=1, label="cost limit")

@@ -232,3 +232,37 @@ def test_replicating_the_recorded_smoke_run(tmp_path, monkeypatch, capsys):
     mtime = (c.replication / "progress.csv").stat().st_mtime_ns
     assert cli.main(["replicate", str(record)]) == 0
     assert (c.replication / "progress.csv").stat().st_mtime_ns == mtime
+
+
+def test_records_under_an_older_label_spelling_are_found_and_kept(area):
+    """Records written when overrides were named by their bare field (``safer+xi_adv=0.03``)
+    are the records of today's ``safer+mstep.xi_adv=0.03`` jobs: the sweep reuses them and
+    ``sync_runs`` mirrors into them instead of starting a second folder."""
+    live, record, _ = area
+    results = record.parents[4]
+    config = json.loads((live / "config.json").read_text())
+    config["mstep"]["xi"] = 0.03
+    (live / "config.json").write_text(json.dumps(config))
+    labelled = live.parents[1] / "cvpo-vanilla+mstep.xi=0.03" / "seed0"
+    shutil.move(live, labelled)
+    old = record.parents[1] / "cvpo-vanilla+xi=0.03" / "seed0"
+    shutil.copytree(labelled, old, ignore=shutil.ignore_patterns("checkpoint.pt"))
+    job = sweep.Job("ball-circle", "cvpo-vanilla", 0, "smoke", {"xi": 0.03})
+    assert job.label == "cvpo-vanilla+mstep.xi=0.03"
+    assert sweep.recorded_dir(job, live.parents[2]) == old
+    shutil.rmtree(labelled.parent)
+    assert sweep.finished_dir(job, live.parents[2]) == old
+    shutil.copytree(old, labelled)
+    assert report.sync_runs("smoke", live.parents[3], results) == 7
+    assert sorted(p.name for p in record.parents[1].iterdir()) == ["cvpo-vanilla+xi=0.03"]
+
+
+def test_a_replications_notebook_tables_go_beside_the_records(area):
+    live, record, tag = area
+    results = record.parents[3]                                     # results_dir("smoke")
+    assert replication.tables_dir("smoke", live) == results        # no record yet
+    replication.mirror(live, record)
+    assert replication.tables_dir("smoke", live) == results        # the record is this run
+    assert replication.tables_dir("smoke", record) == results      # the shipped agent
+    _retimed(live)                                                  # trained again
+    assert replication.tables_dir("smoke", live) == results / "replications" / tag

@@ -43,8 +43,10 @@ import pandas as pd
 from safer_lit.machine import machine_info, machine_tag, same_kernels
 from safer_lit.runs import RunDir, _jsonable
 
-__all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "run_files",
-           "same_config", "same_run", "mirror", "Comparison", "compare", "replications",
+__all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "record_of",
+           "run_files",
+           "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
+           "replications",
            "replicate"]
 
 REPLICATIONS = "replications"
@@ -77,6 +79,22 @@ def replication_dir(record: str | os.PathLike, tag: str) -> Path:
     ``<results>/<budget>/replications/<tag>/<task>/<label>/seed<k>``."""
     root, _, rel = record_parts(record)
     return root / REPLICATIONS / tag / rel
+
+
+def record_of(records: str | os.PathLike, rel: str | os.PathLike, budget: str) -> Path:
+    """The record folder under ``records`` (``results/<budget>/runs``) of the live run at
+    ``rel`` (``<task>/<label>/seed<k>``): ``sweep.record_folder``, so a record whose folder
+    spells the same job another way is found; ``records / rel`` for a folder that is no job."""
+    from safer_lit.sweep import record_folder
+
+    rel = Path(rel)
+    if len(rel.parts) == 3 and rel.parts[2].startswith("seed") and rel.parts[2][4:].isdigit():
+        try:
+            return record_folder(records, rel.parts[0], rel.parts[1], int(rel.parts[2][4:]),
+                                 budget)
+        except (ValueError, TypeError):
+            pass
+    return Path(records) / rel
 
 
 def run_files(run: Path) -> list[Path]:
@@ -144,6 +162,29 @@ def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Pat
                       f"folder to replace it)", stacklevel=2)
         return "kept", target, 0
     return "replication", target, _copy(live, target)
+
+
+def tables_dir(budget: str, run: str | os.PathLike) -> Path:
+    """Where a notebook writes the tables it computes from the agent of ``run``:
+    ``results/<budget>/`` when ``run`` is a committed record, or a live run no record has
+    (yet); ``results/<budget>/replications/<machine-tag>/`` when ``run`` re-runs a committed
+    record (another run of the same job), so that the record's tables are not overwritten by
+    a replication's."""
+    from safer_lit.paths import results_dir, runs_dir
+
+    run = Path(run).resolve()
+    root = results_dir(budget)
+    live_root = runs_dir(budget).resolve()
+    if live_root not in run.parents:
+        return root                                   # the record itself (or elsewhere)
+    record = record_of(root / "runs", run.relative_to(live_root), budget)
+    if not (record / RunDir.DONE).exists() or same_run(run, record):
+        return root
+    tag = machine_tag(_done(run).get("machine")) if (run / RunDir.DONE).exists() \
+        else machine_info()["tag"]
+    path = root / REPLICATIONS / tag
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 # -----------------------------------------------------------------------------

@@ -44,13 +44,13 @@ def sync_runs(budget: str, runs_root: Path | None = None, results_root: Path | N
     over the record but into ``results/<budget>/replications/<machine-tag>/``
     (:func:`safer_lit.replication.mirror` has the rule). Returns the number of files copied.
     """
-    from .replication import mirror
+    from .replication import mirror, record_of
 
     src = (Path(runs_root) if runs_root is not None else repo_root() / "runs") / budget
     dst = (Path(results_root) if results_root is not None else repo_root() / "results") / budget / "runs"
     copied = 0
     for done in sorted(src.rglob("done.json")) if src.exists() else []:
-        copied += mirror(done.parent, dst / done.parent.relative_to(src))[2]
+        copied += mirror(done.parent, record_of(dst, done.parent.relative_to(src), budget))[2]
     return copied
 
 

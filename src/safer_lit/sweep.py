@@ -103,7 +103,8 @@ from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
 from safer_lit.progress import progress
 
 __all__ = ["Job", "JobResult", "SweepSummary", "LEARNERS", "SETTINGS", "GRIDS", "config_class",
-           "grid", "validate", "job_dir", "eval_files", "is_finished", "recorded_dir",
+           "grid", "validate", "job_dir", "eval_files", "is_finished", "parse_label",
+           "canonical_label", "record_folder", "recorded_dir",
            "finished_dir", "job_agent", "collect", "collect_if_finished", "run_job", "run_sweep"]
 
 SETTINGS: tuple[str, ...] = ("natural", "mc", "mr")
@@ -359,14 +360,65 @@ RECORDED_ENV = "SAFER_LIT_RECORDED"
 """Set to ``0`` to ignore the committed run records and re-run every job."""
 
 
+def parse_label(label: str) -> tuple[str, dict[str, Any]]:
+    """The inverse of :attr:`Job.label`: ``"safer+mstep.xi_adv=0.03"`` -> ``("safer",
+    {"mstep.xi_adv": 0.03})``. Raises ``ValueError`` for an unknown method (listing them) or
+    an override that is not ``field=value``."""
+    from safer_lit.learners import learner
+    from safer_lit.notebooks import parse_parameter
+
+    if not isinstance(label, str):
+        raise TypeError(f"method must be a string such as 'safer' or 'safer+mstep.xi_adv=0.03'; "
+                        f"got {label!r} of type {type(label).__name__}")
+    method, *parts = label.split("+")
+    learner(method)
+    overrides = {}
+    for part in parts:
+        if "=" not in part:
+            raise ValueError(f"override {part!r} in {label!r} must look like field=value, "
+                             f"e.g. mstep.xi_adv=0.03")
+        key, value = parse_parameter(part)
+        overrides[key] = value
+    return method, overrides
+
+
+def canonical_label(task: str, label: str, seed: int, budget: str) -> str:
+    """The :attr:`Job.label` of the job ``label`` names: overrides by full path, those equal to
+    what the preset and budget give dropped (``safer+xi_adv=0.05`` on Ball-Circle is ``safer``)."""
+    method, overrides = parse_label(label)
+    return Job(task, method, seed, budget, overrides).canonical().label
+
+
+def record_folder(records: str | os.PathLike, task: str, label: str, seed: int,
+                  budget: str) -> Path:
+    """``<records>/<task>/<folder>/seed<k>``: the record of the run ``label`` (a
+    :attr:`Job.label`), in the folder of that name, or in one that names the same job another
+    way (``safer+xi_adv=0.03``: written before overrides were named by their field path);
+    where a new record goes when there is neither."""
+    task_dir = Path(records) / task
+    exact = task_dir / label / f"seed{seed}"
+    if exact.exists() or not task_dir.is_dir():
+        return exact
+    want = canonical_label(task, label, seed, budget)
+    for folder in sorted(p for p in task_dir.iterdir() if p.is_dir() and p.name != label):
+        try:
+            same = canonical_label(task, folder.name, seed, budget) == want
+        except (ValueError, TypeError):     # not a run label
+            same = False
+        if same and (folder / f"seed{seed}").exists():
+            return folder / f"seed{seed}"
+    return task_dir / want / f"seed{seed}"
+
+
 def recorded_dir(job: Job, root: str | os.PathLike) -> Path:
     """Where the committed record of ``job`` lives: the mirror of ``job_dir(job, root)``
     under ``results/<budget>/runs/`` (``safer_lit.report.sync_runs`` writes it: config,
-    progress, ``done.json`` and evaluations; no checkpoint)."""
+    progress, ``done.json``, evaluations and ``agent.pt``; no checkpoint), in a folder of the
+    job's label or of an older spelling of it (:func:`record_folder`)."""
     from safer_lit.paths import results_dir
 
-    root = Path(root)
-    return results_dir(job.budget) / "runs" / job_dir(job, root).relative_to(root)
+    return record_folder(results_dir(job.budget) / "runs", job.task, job.label, job.seed,
+                         job.budget)
 
 
 def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:

@@ -13,7 +13,8 @@ override of the run (``safer+mstep.xi_adv=0.03``, :attr:`safer_lit.sweep.Job.lab
 
 * :func:`load` ``(task, method, seed, budget)``: a shipped agent, by name; ``method`` may be
   a label with overrides. Records whose folder spells an override by its bare name
-  (``safer+xi_adv=0.03``, written before field paths) are found under either spelling.
+  (``safer+xi_adv=0.03``, written before field paths) are found under either spelling
+  (:func:`safer_lit.sweep.record_folder`); :func:`record` is the folder.
 * :func:`list`: a table of the committed records and which of them ship an agent.
 * :func:`load_run`: the agent of any run directory, live (``runs/``) or committed.
 * :func:`export`: writes ``agent.pt`` for a finished run that has a checkpoint but no agent
@@ -34,13 +35,13 @@ from typing import Any
 import pandas as pd
 
 from safer_lit.budgets import BUDGET_NAMES, get_budget
-from safer_lit.learners import METHOD_NAMES, learner
+from safer_lit.learners import learner
 from safer_lit.machine import machine_tag
 from safer_lit.runs import RunDir
 from safer_lit.training import AGENT, Agent, read_agent, save_agent
 
-__all__ = ["load", "find", "list", "load_run", "export", "parse_label", "records_dir",
-           "NoAgent", "NotRecorded"]
+__all__ = ["load", "find", "record", "list", "load_run", "export", "records_dir", "NoAgent",
+           "NotRecorded"]
 
 LISTED_BUDGETS: tuple[str, ...] = ("small", "paper")
 """Budgets whose records are committed (``smoke`` writes under ``build/``)."""
@@ -62,35 +63,6 @@ def records_dir(budget: str) -> Path:
     return results_dir(budget) / "runs"
 
 
-def parse_label(label: str) -> tuple[str, dict[str, Any]]:
-    """``"safer+mstep.xi_adv=0.03"`` -> ``("safer", {"mstep.xi_adv": 0.03})``; raises
-    ``ValueError`` for an unknown method or an override that is not ``field=value``."""
-    from safer_lit.notebooks import parse_parameter
-
-    if not isinstance(label, str):
-        raise TypeError(f"method must be a string such as 'safer' or 'safer+mstep.xi_adv=0.03'; "
-                        f"got {label!r} of type {type(label).__name__}")
-    method, *parts = label.split("+")
-    learner(method)                     # unknown methods raise, listing the valid ones
-    overrides = {}
-    for part in parts:
-        if "=" not in part:
-            raise ValueError(f"override {part!r} in {label!r} must look like field=value, "
-                             f"e.g. mstep.xi_adv=0.03")
-        key, value = parse_parameter(part)
-        overrides[key] = value
-    return method, overrides
-
-
-def _canonical(task: str, label: str, seed: int, budget: str) -> str:
-    """The label :class:`safer_lit.sweep.Job` gives ``label``'s run (overrides by full path,
-    those equal to the defaults dropped)."""
-    from safer_lit.sweep import Job
-
-    method, overrides = parse_label(label)
-    return Job(task, method, seed, budget, overrides).canonical().label
-
-
 def _check(task: str, seed: int, budget: str) -> None:
     from safer_lit.envs import TASK_NAMES
 
@@ -103,31 +75,26 @@ def _check(task: str, seed: int, budget: str) -> None:
         raise ValueError(f"seed must be >= 0; got {seed}")
 
 
-def _labels(task_dir: Path) -> builtins.list[str]:
-    return sorted(p.name for p in task_dir.iterdir() if p.is_dir()) if task_dir.is_dir() else []
-
-
 def record(task: str, method: str, seed: int = 0, budget: str = "small") -> Path:
-    """The record folder of ``(task, method, seed)`` at ``budget``; :class:`NotRecorded`
-    (naming what is recorded) when there is none."""
+    """The record folder of ``(task, method, seed)`` at ``budget``
+    (:func:`safer_lit.sweep.record_folder`); :class:`NotRecorded`, naming what is recorded,
+    when there is none."""
+    from safer_lit.sweep import canonical_label, record_folder
+
     _check(task, seed, budget)
-    want = _canonical(task, method, seed, budget)
+    canonical_label(task, method, seed, budget)       # unknown methods and fields raise here
     task_dir = records_dir(budget) / task
-    labels = _labels(task_dir)
-    for label in labels:
-        try:
-            same = _canonical(task, label, seed, budget) == want
-        except (ValueError, TypeError):
-            same = False                 # a folder that is no run label (none should exist)
-        if same:
-            seeds = sorted(int(p.name[4:]) for p in (task_dir / label).glob("seed*")
-                           if p.name[4:].isdigit() and (p / RunDir.DONE).exists())
-            if seed not in seeds:
-                raise NotRecorded(f"no {budget!r} record of {method} on {task} with seed {seed}; "
-                                 f"recorded seeds are {seeds} ({task_dir / label})")
-            return task_dir / label / f"seed{seed}"
+    path = record_folder(records_dir(budget), task, method, seed, budget)
+    if (path / RunDir.DONE).exists():
+        return path
+    if path.parent.is_dir():
+        seeds = sorted(int(p.name[4:]) for p in path.parent.glob("seed*")
+                       if p.name[4:].isdigit() and (p / RunDir.DONE).exists())
+        raise NotRecorded(f"no {budget!r} record of {method} on {task} with seed {seed}; "
+                          f"recorded seeds are {seeds} ({path.parent})")
+    labels = sorted(p.name for p in task_dir.iterdir() if p.is_dir()) if task_dir.is_dir() else []
     raise NotRecorded(f"no {budget!r} record of {method!r} on {task!r}; recorded methods "
-                     f"(labels) are {labels or 'none'} in {task_dir}")
+                      f"(labels) are {labels or 'none'} in {task_dir}")
 
 
 def find(task: str, method: str, seed: int = 0, budget: str = "small") -> Path | None:
