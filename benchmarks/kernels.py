@@ -41,10 +41,10 @@ SETTINGS: dict[str, dict[str, str]] = {
     "MKL_CBWR=COMPATIBLE": {"MKL_CBWR": "COMPATIBLE"},
     "MKL_CBWR=AVX2": {"MKL_CBWR": "AVX2"},
     "OPENBLAS_CORETYPE=Prescott": {"OPENBLAS_CORETYPE": "Prescott"},
-    "all three, AVX2": {"ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "AVX2",
-                        "OPENBLAS_CORETYPE": "Haswell"},
-    "all three, generic": {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE",
-                           "OPENBLAS_CORETYPE": "Prescott"},
+    "avx2+COMPATIBLE+Haswell": {"ATEN_CPU_CAPABILITY": "avx2", "MKL_CBWR": "COMPATIBLE",
+                                "OPENBLAS_CORETYPE": "Haswell"},
+    "default+COMPATIBLE+Prescott": {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE",
+                                    "OPENBLAS_CORETYPE": "Prescott"},
 }
 """Environment settings tried; ``unset`` is the reference."""
 DIGEST_RUNS = ("smoke:cvpo-vanilla", "smoke:safer", "matched:cvpo-vanilla")

@@ -266,3 +266,34 @@ def test_a_replications_notebook_tables_go_beside_the_records(area):
     assert replication.tables_dir("smoke", record) == results      # the shipped agent
     _retimed(live)                                                  # trained again
     assert replication.tables_dir("smoke", live) == results / "replications" / tag
+
+
+def test_replication_section_names_a_verdict_that_changes(tmp_path):
+    """A replication whose attacked costs fall below the rule's bar flips 'CVPO-vanilla is
+    vulnerable' when it replaces its record: the section says so, claim and both verdicts."""
+    root = tmp_path / "results"
+
+    def run(base, mc, mr):
+        d = base / REL
+        (d / "eval").mkdir(parents=True)
+        for attack, cost in (("natural", 0.0), ("mc", mc), ("mr", mr)):
+            pd.DataFrame({"method": "cvpo-vanilla", "task": "ball-circle", "seed": 0,
+                          "attack": attack, "eps": 0.05, "episode": [0, 1], "reward": 500.0,
+                          "cost": cost}).to_csv(d / "eval" / f"{attack}_eps0.05_n2_k200_srun.csv",
+                                                index=False)
+        (d / "progress.csv").write_text("epoch,ep_reward,wall_time\n1,1.0,0.5\n")
+        (d / "done.json").write_text("{}")
+
+    run(root / "small" / "runs", 30.0, 12.0)
+    run(root / "small" / "replications" / "intel-xeon-avx512", 3.0, 4.0)
+    verdicts = report.claim_verdicts(root, ("claims",))
+    key = ("claims", "CVPO-vanilla is vulnerable to MC/MR attacks", "ball-circle, `small`, 1 seed(s)")
+    assert verdicts[key] == "reproduced"
+    text = report.replications_section(root)
+    row = next(line for line in text.splitlines() if f"`small/{REL}`" in line)
+    assert "| unrecorded-machine → intel-xeon-avx512 | no | - | 500.00 | 0.00 | 30.00 → 3.00 | " \
+        "12.00 → 4.00 | no: " in row
+    changed = row.split("| no: ")[1].rstrip(" |").split("; ")
+    assert changed == ["CVPO-vanilla MC cost >= 3x its natural cost and >= 10: met → NOT met",
+                       "CVPO-vanilla is vulnerable to MC/MR attacks (ball-circle, `small`, "
+                       "1 seed(s)): reproduced → not reproduced"]

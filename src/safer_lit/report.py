@@ -950,7 +950,6 @@ __all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_
             "figure2_level", "figure2_claim", "figure2_section"]
 
 
-
 # -----------------------------------------------------------------------------
 # Replications: re-runs of committed records, beside them (safer_lit.replication)
 # -----------------------------------------------------------------------------
@@ -958,8 +957,8 @@ __all__ += ["ABLATION_METHODS", "load_runs", "paper_table2_form", "compare_with_
 def claim_verdicts(results_root: Path | None = None, names: tuple[str, ...] | None = None
                    ) -> dict[tuple[str, str, str], str]:
     """Every verdict of the generated claim tables, read from the sections' own text:
-    ``(section, claim, where) -> verdict``, ``where`` being the evidence up to its first colon
-    (task and budget). ``names``: the sections to generate (default: every one of
+    ``(section, claim, where) -> verdict``, ``where`` being the evidence before the verdict up
+    to its first colon (task and budget; ``""`` when the verdict comes first). ``names``: the sections to generate (default: every one of
     :data:`SECTIONS` but the replication section)."""
     out: dict[tuple[str, str, str], str] = {}
     for name in names or [n for n in SECTIONS if n != "replications"]:
@@ -971,7 +970,8 @@ def claim_verdicts(results_root: Path | None = None, names: tuple[str, ...] | No
             elif column is None:
                 column = next((i for i, c in enumerate(cells) if c.startswith("verdict")), None)
             elif not set(line) <= set("|-: ") and len(cells) > column:
-                out[name, cells[0], cells[1].split(":")[0]] = cells[column]
+                where = cells[1].split(":")[0] if column > 1 else ""
+                out[name, cells[0], where] = cells[column]
     return out
 
 
@@ -1018,8 +1018,8 @@ def replications_section(results_root: Path | None = None) -> str:
                 after = claim_verdicts(copy, claim_names)
                 shutil.rmtree(swapped)
                 shutil.copytree(record, swapped, ignore=shutil.ignore_patterns("agent.pt"))
-                changed = [f"{k[1]} ({k[2]}): {before[k]} → {after.get(k, '-')}"
-                           for k in before if after.get(k) != before[k]]
+                changed = [f"{k[1]}{f' ({k[2]})' if k[2] else ''}: {before[k]} → "
+                           f"{after.get(k, '-')}" for k in before if after.get(k) != before[k]]
                 eps = get_task(rel.parts[0]).epsilon
                 means = {r.file.split("_")[0]: r for r in c.evaluations.itertuples()
                          if r.file.startswith(tuple(f"{s}_eps{eps:g}_" for s in
@@ -1030,7 +1030,8 @@ def replications_section(results_root: Path | None = None) -> str:
                     return "-" if r is None else _arrow(getattr(r, f"record_{col}"),
                                                         getattr(r, f"replication_{col}"))
 
-                rows.append(f"| `{budget}/{rel}` | {c.machines[0]} → {c.machines[1]} | "
+                tag = replica.relative_to(root / budget / REPLICATIONS).parts[0]
+                rows.append(f"| `{budget}/{rel}` | {c.machines[0]} → {tag} | "
                             f"{'yes' if c.identical else 'no'} | {c.first_epoch or '-'} | "
                             f"{cell('natural', 'reward')} | {cell('natural', 'cost')} | "
                             f"{cell('mc', 'cost')} | {cell('mr', 'cost')} | "

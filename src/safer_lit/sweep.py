@@ -702,11 +702,12 @@ def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
 
     Returns ``evaluations`` (one row per episode, :data:`safer_lit.evaluate.COLUMNS` plus
     ``label``), ``progress`` (every ``progress.csv`` row, with ``task``, ``method``,
-    ``label``, ``seed``) and ``runs`` (each job's ``done.json`` and where it was read
-    from). A job that is not finished raises ``ValueError`` naming it: run the sweep first.
+    ``label``, ``seed``) and ``runs`` (each job's ``done.json``, its machine as a tag, and
+    where it was read from). A job that is not finished raises ``ValueError`` naming it: run the sweep first.
     """
     import pandas as pd
 
+    from safer_lit.machine import machine_tag
     from safer_lit.paths import runs_dir
 
     evals, curves, runs = [], [], []
@@ -719,6 +720,8 @@ def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
         evals += [pd.read_csv(f).assign(label=job.label) for f in eval_files(job, path)]
         curves.append(pd.read_csv(path / "progress.csv").assign(**tags))
         done = json.loads((path / "done.json").read_text())
+        if "machine" in done:                # one column: the machine's tag (safer_lit.machine)
+            done["machine"] = machine_tag(done["machine"])
         runs.append({**tags, **done, "path": str(path)})
     return {"evaluations": pd.concat(evals, ignore_index=True),
             "progress": pd.concat(curves, ignore_index=True), "runs": pd.DataFrame(runs)}
