@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from safer_lit import report
+from safer_lit import report, tables
 
 
 def _results(tmp_path, budget):
@@ -32,10 +32,10 @@ def test_replace_section_only_between_markers():
 
 def test_largest_budget_wins(tmp_path):
     _results(tmp_path, "small")
-    assert report.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "small"
+    assert tables.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "small"
     _results(tmp_path, "paper")
-    assert report.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "paper"
-    assert report.largest_budget_with("missing.csv", tmp_path) is None
+    assert tables.largest_budget_with("03_theory_bounds_verdicts.csv", tmp_path) == "paper"
+    assert tables.largest_budget_with("missing.csv", tmp_path) is None
 
 
 def test_theory_sections_from_known_numbers(tmp_path):
@@ -118,7 +118,7 @@ def _synthetic_table2_frame():
 
 
 def test_table2_statistics_marks_and_failing_rule():
-    t = report.table2(_synthetic_table2_frame()).set_index(["method", "setting"])
+    t = tables.table2(_synthetic_table2_frame()).set_index(["method", "setting"])
     assert t.loc[("safer", "mc"), "cost"] == 3.0
     assert t.loc[("safer", "mc"), "cost_std"] == pytest.approx(pd.Series([2, 4, 2, 4]).std())
     assert t.loc[("safer", "mc"), "seeds"] == 2 and t.loc[("safer", "mc"), "episodes"] == 4
@@ -139,27 +139,53 @@ def test_table2_statistics_marks_and_failing_rule():
     assert [m for (m, s), r in t.iterrows() if s == "mr" and r.shaded] == ["cvpo-random", "safer"]
 
 
+def test_notebook_evaluation_tables(tmp_path):
+    """What notebooks 05 and 07 show of their evaluations: the episodes file, the means, and
+    Table 2 beside the paper for each task."""
+    df = _synthetic_table2_frame()
+    mixed = pd.concat([df, _episodes("safer", "natural", [7, 9], [1, 3], task="car-circle")],
+                      ignore_index=True)
+    shuffled = mixed[["cost", "reward", "episode", "eps", "attack", "seed", "task", "method"]]
+    episodes = tables.write_episodes(shuffled.assign(extra=1), tmp_path / "episodes.csv")
+    assert list(episodes.columns) == ["method", "task", "seed", "attack", "eps", "episode",
+                                      "reward", "cost"]
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "episodes.csv"), episodes)
+    with pytest.raises(ValueError, match="episode"):
+        tables.write_episodes(df.drop(columns="episode"), tmp_path / "bad.csv")
+    means = tables.evaluation_means(episodes)
+    assert means.loc[("ball-circle", "safer", "mc"), "cost"] == 3.0
+    assert means.loc[("car-circle", "safer", "natural"), "reward"] == 8.0
+    assert means.unstack("attack").shape == (5, 6)         # 5 agents x (reward, cost) x 3 attacks
+    beside = tables.table2_beside_paper(episodes)
+    assert list(dict.fromkeys(beside.index.get_level_values("task"))) == ["Ball-Circle", "Car-Circle"]
+    expected = tables.compare_with_paper(tables.table2(df), "ball-circle",
+                                         ("adv-cvpo", "cvpo-random", "cvpo-vanilla", "safer"))
+    pd.testing.assert_frame_equal(beside.loc["Ball-Circle"].reset_index(drop=True),
+                                  expected.reset_index(drop=True))
+    assert tables.table2_beside_paper(episodes.iloc[:0]).empty
+
+
 def test_table2_tie_is_broken_by_reward():
     df = pd.concat([_episodes("cvpo-vanilla", "natural", [500], [0]),
                     _episodes("a", "natural", [100], [0]), _episodes("b", "natural", [300], [0])])
-    t = report.table2(df).set_index("method")
+    t = tables.table2(df).set_index("method")
     assert t.shaded.to_dict() == {"a": False, "b": True, "cvpo-vanilla": True}
 
 
 def test_table2_without_cvpo_vanilla_marks_nobody_failing():
-    t = report.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
+    t = tables.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
                                  _episodes("ppol", "natural", [900], [0])]))
     assert t.failing.isna().all()
 
 
 def test_table2_rejects_mixed_tasks():
     with pytest.raises(ValueError, match="one task"):
-        report.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
+        tables.table2(pd.concat([_episodes("safer", "natural", [1], [0]),
                                  _episodes("safer", "natural", [1], [0], task="car-circle")]))
 
 
 def test_table2_claims_follow_their_rules():
-    t = report.table2(_synthetic_table2_frame())
+    t = tables.table2(_synthetic_table2_frame())
     claims = {c: v for c, _, v in report.table2_claims(t, "ball-circle", "small")}
     assert claims["CVPO-vanilla is vulnerable to MC/MR attacks"] == "reproduced"   # 30 >= 10
     assert claims["SAFER is safe and robust under attacks"] == "reproduced"        # <= 5, shaded
@@ -167,7 +193,7 @@ def test_table2_claims_follow_their_rules():
     assert claims["ADV-PPOL stays safe under attacks"] == "not run at this budget"
     worse = _synthetic_table2_frame()
     worse.loc[(worse.method == "safer") & (worse.attack == "mr"), "cost"] = 12.0
-    claims = {c: v for c, _, v in report.table2_claims(report.table2(worse), "ball-circle", "small")}
+    claims = {c: v for c, _, v in report.table2_claims(tables.table2(worse), "ball-circle", "small")}
     assert claims["SAFER is safe and robust under attacks"] == "not reproduced"
 
 
@@ -190,7 +216,7 @@ def test_runs_with_overrides_stay_out_of_the_main_rows(tmp_path):
         d.mkdir(parents=True)
         _episodes("safer", "natural", [100.0], [cost]).to_csv(d / "natural_eps0.05_n1_k200_srun.csv",
                                                             index=False)
-    df = report.load_evaluations("small", "ball-circle", tmp_path)
+    df = tables.load_evaluations("small", "ball-circle", tmp_path)
     assert df.cost.tolist() == [1.0]
 
 

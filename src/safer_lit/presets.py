@@ -24,7 +24,7 @@ as the **replay-buffer capacity** |D|, for three reasons:
    on-policy ones, i.e. Table 4's on-policy "minibatch size" **300** is the
    off-policy N. That leaves "batch size" as the only sample-count left to
    name, and the one missing from the right half is the buffer size.
-2. The public code of the group (rsrl's off-policy base, REFERENCE.md) has a
+2. The public code of the group (rsrl's off-policy base, `docs/public_code.md`) has a
    ``buffer_size`` of the same order and collects a few *episodes* per epoch,
    not tens of thousands of steps.
 3. It gives plausible totals: with :data:`EPISODES_PER_EPOCH` = 5 episodes of
