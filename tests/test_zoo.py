@@ -267,6 +267,32 @@ def test_cli_evaluate_prints_mean_and_std_and_matches_the_record(shipped, capsys
     assert "2 episode(s) of episode seed 5" in out and "recorded" not in out
 
 
+def test_cli_evaluate_runs_each_mc_mr_form_as_the_sweep_does(shipped, capsys):
+    """``--form sign``: the sign form with its steps at the budget, labelled mc-sign; the file
+    ``evaluate_settings(form="sign")`` writes into the record is what it reproduces."""
+    record, _ = shipped
+    agent = zoo.load_run(record)
+    budget = get_budget("smoke")
+    evaluate.evaluate_settings(agent, record, budget, ("mc",), form="sign")
+    name = evaluate.eval_file_name("mc", 0.05, 1, evaluate.budget_attack_steps("sign", budget),
+                                   None, "sign")
+    assert name.startswith("mc-sign_") and (record / "eval" / name).exists()
+    assert cli.main(["evaluate", "ball-circle", "cvpo-vanilla", "--budget", "smoke",
+                     "--attack", "mc", "--form", "sign"]) == 0
+    out = capsys.readouterr().out
+    assert "mc-sign at eps 0.05" in out and f"{name}: identical" in out
+    assert cli.main(["evaluate", "ball-circle", "cvpo-vanilla", "--budget", "smoke",
+                     "--attack", "mr", "--form", "adam"]) == 0
+    assert "mr-adam at eps 0.05" in capsys.readouterr().out
+
+
+def test_cli_evaluate_rejects_a_form_for_settings_without_one(shipped, capsys):
+    assert cli.main(["evaluate", "ball-circle", "cvpo-vanilla", "--budget", "smoke",
+                     "--attack", "natural", "--form", "sign"]) == 2
+    err = capsys.readouterr().err
+    assert "--form applies to the attacks ['mc', 'mr'] only" in err and "natural" in err
+
+
 @pytest.mark.parametrize("argv, words", [
     (["moon-run", "safer"], ["invalid choice", "'moon-run'", "ball-circle"]),
     (["ball-circle", "safer", "--attack", "fgsm"], ["invalid choice", "'fgsm'", "natural", "mad"]),
@@ -276,6 +302,8 @@ def test_cli_evaluate_prints_mean_and_std_and_matches_the_record(shipped, capsys
     (["ball-circle", "safer", "--seed", "-1"], ["--seed", ">= 0"]),
     (["ball-circle", "safer", "--episode-seed", "x"], ["--episode-seed", "'x'"]),
     (["ball-circle", "safer", "--budget", "huge"], ["'huge'", "smoke"]),
+    (["ball-circle", "safer", "--attack", "mc", "--form", "fgsm"],
+     ["--form", "invalid choice", "'fgsm'", "'gradient'", "'sign'", "'adam'"]),
 ])
 def test_cli_evaluate_rejects_bad_arguments(argv, words, capsys):
     with pytest.raises(SystemExit) as exit_:

@@ -9,8 +9,9 @@
     safer-lit sweep [--budget B] [--grid main|table2|table3|table7] [--tasks T ...]
                     [--methods M ...] [--seeds K ...] [--set FIELD=VALUE ...]
                     [--workers N | --scheduler tcp://HOST:PORT] [--plan]
-    safer-lit evaluate TASK METHOD [--seed K] [--attack natural|mc|mr|mad|random] [--eps X]
-                    [--episodes N] [--episode-seed S] [--budget B]
+    safer-lit evaluate TASK METHOD [--seed K] [--attack natural|mc|mr|mad|random]
+                    [--form gradient|sign|adam] [--eps X] [--episodes N] [--episode-seed S]
+                    [--budget B]
     safer-lit agents list [--budget B] [--all]
     safer-lit agents export RUN_DIR ...
     safer-lit replicate RUN_DIR
@@ -147,30 +148,40 @@ def _pm(values) -> str:
 
 def _cmd_evaluate(args) -> int:
     from . import evaluate, zoo
+    from .attacks import DEFAULT_FORM
     from .budgets import get_budget
     from .envs import get_task
     from .machine import machine_tag
 
     budget = get_budget(args.budget)
     try:
+        if args.form is not None and args.attack not in evaluate.FORM_ATTACKS:
+            raise ValueError(f"--form applies to the attacks {list(evaluate.FORM_ATTACKS)} only; "
+                             f"got --attack {args.attack} --form {args.form}")
+        form = DEFAULT_FORM if args.form is None else args.form
+        # the sweep's steps (evaluate_settings): the form's at this budget for MC/MR; the
+        # other settings' file names keep the legacy k
+        steps = (evaluate.budget_attack_steps(form, budget)
+                 if args.attack in evaluate.FORM_ATTACKS else budget.eval_attack_steps)
         run = zoo.record(args.task, args.method, args.seed, args.budget)
         agent = zoo.load(args.task, args.method, args.seed, args.budget)
         eps = get_task(args.task).epsilon if args.eps is None else args.eps
         episodes = budget.eval_episodes if args.episodes is None else args.episodes
         seed = args.seed if args.episode_seed is None else args.episode_seed
+        label = evaluate.setting_label(args.attack, form)
         print(f"agent {run} (trained on {machine_tag(agent.summary.get('machine'))})")
-        print(f"{args.attack} at eps {eps:g}, {episodes} episode(s) of episode seed {seed}, "
-              f"{budget.eval_attack_steps} attack steps, {budget.eval_envs} envs in lockstep")
+        print(f"{label} at eps {eps:g}, {episodes} episode(s) of episode seed {seed}, "
+              f"{steps} attack steps, {budget.eval_envs} envs in lockstep")
         frame = evaluate.evaluate(agent, attack=args.attack, eps=eps, episodes=episodes,
-                                  seed=seed, attack_steps=budget.eval_attack_steps,
+                                  seed=seed, attack_form=form, attack_steps=steps,
                                   n_envs=budget.eval_envs, progress_bar=True)
     except (ValueError, TypeError, FileNotFoundError) as err:
         return _error(err)
     print(f"reward {_pm(frame.reward)}")
     print(f"cost   {_pm(frame.cost)}")
     # the committed evaluation of these settings, if there is one: re-evaluating reproduces it
-    names = [f"{args.attack}_eps{float(eps):g}_n{episodes}_k{budget.eval_attack_steps}_s{s}.csv"
-             for s in (("run", seed) if seed == args.seed else (seed,))]
+    names = [evaluate.eval_file_name(args.attack, eps, episodes, steps, s, form)
+             for s in ((None, seed) if seed == args.seed else (seed,))]
     for name in names:
         recorded = run / "eval" / name
         if recorded.exists():
@@ -243,7 +254,7 @@ def _eps(value: str) -> float:
 
 
 def _add_evaluate(sub) -> None:
-    from .attacks import ATTACKERS
+    from .attacks import ATTACKERS, DEFAULT_FORM, FORM_NAMES
     from .envs import TASK_NAMES
 
     ev = sub.add_parser("evaluate", help="evaluate a shipped agent (natural or under an attack)",
@@ -258,6 +269,9 @@ def _add_evaluate(sub) -> None:
     ev.add_argument("--seed", type=_nonnegative_int, default=0, help="training seed (default 0)")
     ev.add_argument("--attack", choices=tuple(ATTACKERS), default="natural",
                     help=f"one of {', '.join(ATTACKERS)} (default natural)")
+    ev.add_argument("--form", choices=FORM_NAMES, metavar="FORM",
+                    help=f"MC/MR attack form, one of {', '.join(FORM_NAMES)} (default "
+                    f"{DEFAULT_FORM}: Eq. 68; steps and lr are the form's at the budget)")
     ev.add_argument("--eps", type=_eps, help="l_inf attack radius (default: the task's, Table 2)")
     ev.add_argument("--episodes", type=_positive_int,
                     help="episodes (default: the budget's eval_episodes)")
