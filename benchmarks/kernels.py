@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/kernels.py                 # every setting, 2 timing rounds
     .venv/bin/python benchmarks/kernels.py --rounds 3 --epochs 2
+    .venv/bin/python benchmarks/kernels.py --settings unset ATEN_CPU_CAPABILITY=default \
+        --runs smoke:cvpo-vanilla smoke:safer --timed smoke:safer --rounds 3   # a quick look
 
 A run's numbers depend on the float kernels that computed them (``safer_lit.machine``):
 torch dispatches its vectorised kernels by CPU capability (``ATEN_CPU_CAPABILITY`` pins it:
@@ -32,6 +34,8 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+from bitwise import RUNS  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SETTINGS: dict[str, dict[str, str]] = {
@@ -85,44 +89,54 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--epochs", type=int, default=2, help="epochs of each run (default 2)")
     parser.add_argument("--rounds", type=int, default=2, help="interleaved timing rounds")
+    parser.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS),
+                        metavar="SETTING", help=f"settings to try, of {list(SETTINGS)} "
+                        "(default all; unset, the reference, is always run)")
+    parser.add_argument("--runs", nargs="+", choices=RUNS, default=list(DIGEST_RUNS),
+                        metavar="RUN", help=f"runs compared bitwise, of {list(RUNS)} "
+                        f"(default {list(DIGEST_RUNS)})")
+    parser.add_argument("--timed", choices=RUNS, default=TIMED_RUN, metavar="RUN",
+                        help=f"the run timed in every round (default {TIMED_RUN})")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         child(args.child, args.epochs, Path(args.out))
         return
+    settings = ["unset", *(s for s in args.settings if s != "unset")]
+    digest_runs = tuple(dict.fromkeys([*args.runs, args.timed]))
     t0 = time.perf_counter()
     digests: dict[tuple[str, str], dict] = {}
-    seconds: dict[str, list[float]] = {s: [] for s in SETTINGS}
+    seconds: dict[str, list[float]] = {s: [] for s in settings}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for round_ in range(args.rounds):
-            for setting in SETTINGS:
-                runs = DIGEST_RUNS if round_ == 0 else (TIMED_RUN,)
+            for setting in settings:
+                runs = digest_runs if round_ == 0 else (args.timed,)
                 for run in runs:
                     r = run_child(run, args.epochs, setting, tmp, f"r{round_}")
                     digests.setdefault((setting, run), r)
-                    if run == TIMED_RUN:
+                    if run == args.timed:
                         seconds[setting].append(r["train_seconds"])
     print(f"{'setting':30s} {'capability':>10s} {'openblas':>9s}  "
-          + "  ".join(f"{r:>20s}" for r in DIGEST_RUNS) + f"  {'s (median)':>10s} {'ratio':>6s}")
+          + "  ".join(f"{r:>20s}" for r in digest_runs) + f"  {'s (median)':>10s} {'ratio':>6s}")
     base_time = statistics.median(seconds["unset"])
-    for setting in SETTINGS:
+    for setting in settings:
         cells = []
-        for run in DIGEST_RUNS:
+        for run in digest_runs:
             a, b = digests[setting, run], digests["unset", run]
             differ = sum(a["tensors"].get(k) != b["tensors"].get(k)
                          for k in set(a["tensors"]) | set(b["tensors"]))
             same = a["progress"] == b["progress"] and differ == 0
             cells.append("identical" if same else f"DIFFERS ({differ} tensors)")
         t = statistics.median(seconds[setting])
-        d = digests[setting, TIMED_RUN]
+        d = digests[setting, args.timed]
         print(f"{setting:30s} {d['capability']:>10s} {','.join(d['coretype']):>9s}  "
               + "  ".join(f"{c:>20s}" for c in cells) + f"  {t:10.1f} {t / base_time:6.2f}")
     from safer_lit.machine import machine_info
 
     m = machine_info()
-    print(_common.machine_line(f"{args.epochs}-epoch runs vs unset; timing: {TIMED_RUN}, "
+    print(_common.machine_line(f"{args.epochs}-epoch runs vs unset; timing: {args.timed}, "
                                f"{args.rounds} interleaved rounds", t0))
     print(f"# cpu {m['cpu']} | torch capability {m['cpu_capability']} | torch BLAS "
           f"{m['torch_blas']} | " + ", ".join(f"{b.get('internal_api')} {b.get('version')} "
