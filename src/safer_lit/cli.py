@@ -271,7 +271,7 @@ def _add_evaluate(sub) -> None:
                     help=f"one of {', '.join(ATTACKERS)} (default natural)")
     ev.add_argument("--form", choices=FORM_NAMES, metavar="FORM",
                     help=f"MC/MR attack form, one of {', '.join(FORM_NAMES)} (default "
-                    f"{DEFAULT_FORM}: Eq. 68; steps and lr are the form's at the budget)")
+                    f"{DEFAULT_FORM}: Eq. 68; the form's steps at the budget, and its lr)")
     ev.add_argument("--eps", type=_eps, help="l_inf attack radius (default: the task's, Table 2)")
     ev.add_argument("--episodes", type=_positive_int,
                     help="episodes (default: the budget's eval_episodes)")
