@@ -71,6 +71,21 @@ def test_done_json_names_the_machine(smoke_run):
     assert machine.same_kernels(m, machine.machine_info()) is True
 
 
+def test_the_machine_names_the_blas_a_run_computes_with():
+    """numpy's and scipy's BLAS, not every copy loaded: SCS (cvxpy's) brings an OpenBLAS of its
+    own that names this CPU's core type differently (Zen, not Haswell), and a run trained after
+    a test imported cvxpy must still name the same kernels as one trained before."""
+    import cvxpy  # noqa: F401
+    import scs  # noqa: F401
+    from threadpoolctl import threadpool_info
+
+    loaded = [lib["filepath"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    kept = [lib["filepath"] for lib in machine.run_libraries() if lib["user_api"] == "blas"]
+    assert any("scs" in Path(f).parent.name for f in loaded), loaded
+    assert kept and set(kept) < set(loaded)
+    assert all(Path(f).parent.name.split(".")[0] in ("numpy", "scipy") for f in kept), kept
+
+
 @pytest.mark.parametrize("cpu, capability, tag", [
     ("AMD EPYC 7B13", "AVX2", "amd-epyc-avx2"),
     ("AMD EPYC", "AVX2", "amd-epyc-avx2"),

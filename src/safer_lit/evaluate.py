@@ -207,7 +207,7 @@ def _evaluate(agent, task, attack, label, eps, episodes, seed, kwargs, n_envs, p
     n = min(n_envs, episodes)
     envs = [make_env(task) for _ in range(n)]
     horizon = get_task(task).horizon
-    bar = progress(None, desc=f"{attack}, {episodes} episode(s) in batches of {n}", unit="step",
+    bar = progress(None, desc=f"{label}, {episodes} episode(s) in batches of {n}", unit="step",
                    total=-(-episodes // n) * horizon) if progress_bar else None
     rows = []
     try:

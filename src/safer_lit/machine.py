@@ -68,22 +68,45 @@ def _torch_blas() -> str | None:
     return match.group(1) if match else None
 
 
+def run_libraries() -> list[dict[str, Any]]:
+    """The BLAS and OpenMP libraries of ``threadpoolctl.threadpool_info()`` that a run computes
+    with: the OpenMP runtimes, and the BLAS copies of numpy and scipy (the E-step's), both
+    imported first. Other packages bring their own copies (cvxpy's SCS an older OpenBLAS,
+    which names the same CPU's core type differently), so the whole list depends on what the
+    process happened to import; the BLAS copies of numpy and scipy do not. Where neither ships
+    its own (a system or conda BLAS), every BLAS loaded is kept."""
+    from pathlib import Path
+
+    import numpy
+    import scipy.linalg  # noqa: F401  (loads scipy's BLAS)
+    from threadpoolctl import threadpool_info
+
+    libs = threadpool_info()
+    homes = [Path(numpy.__file__).parent, Path(scipy.linalg.__file__).parent.parent]
+    # numpy/, numpy.libs/, scipy/, scipy.libs/ beside them in site-packages
+    owned = [lib for lib in libs if lib.get("user_api") == "blas" and any(
+        Path(lib.get("filepath", "")).is_relative_to(home.parent)
+        and Path(lib["filepath"]).relative_to(home.parent).parts[0].split(".")[0] == home.name
+        for home in homes)]
+    blas = owned or [lib for lib in libs if lib.get("user_api") == "blas"]
+    return [lib for lib in libs if lib.get("user_api") != "blas"] + blas
+
+
 def machine_info() -> dict[str, Any]:
     """What the numbers of a run on this machine depend on, as plain JSON data.
 
-    ``blas`` lists the BLAS/OpenMP libraries loaded in this process
+    ``blas`` lists the BLAS/OpenMP libraries a run computes with
     (``threadpoolctl.threadpool_info()``: API, library, version, core type and threading
-    layer; not the thread counts or file paths). ``pinned`` holds the
+    layer; not the thread counts or file paths): :func:`run_libraries`. ``pinned`` holds the
     :data:`PINNING_VARIABLES` that are set. ``tag`` is :func:`machine_tag` of the rest.
     """
     import os
 
     import torch
-    from threadpoolctl import threadpool_info
 
     blas = [{k: lib.get(k) for k in ("user_api", "internal_api", "prefix", "version",
                                      "architecture", "threading_layer") if lib.get(k) is not None}
-            for lib in threadpool_info()]
+            for lib in run_libraries()]
     info = {
         "cpu": cpu_model(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
@@ -127,7 +150,7 @@ def kernels(info: Mapping[str, Any] | None) -> tuple | None:
     record without a machine."""
     if not info:
         return None
-    # core types only: which BLAS copies a process has loaded (numpy's, scipy's) varies
+    # core types only: numpy's and scipy's copies may be one library or two
     blas = tuple(sorted({str(b.get("architecture")) for b in info.get("blas", ())
                          if b.get("user_api") == "blas"}))
     return (info.get("cpu_capability"), blas, info.get("torch_blas"), info.get("torch"),
