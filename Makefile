@@ -69,7 +69,7 @@ bench: venv
 
 bench-all: venv
 	@# peer_*.py run inside .venv-peer; the suites call them themselves when it exists.
-	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*|*/bitwise.py|*/smoke_diff.py|*/bench.py) continue;; esac; \
+	@for script in benchmarks/[a-z]*.py; do case $$script in */peer_*|*/bitwise.py|*/smoke_diff.py|*/bench.py|*/kernels.py) continue;; esac; \
 	    echo "== $$script"; $(BIN)/python $$script || exit 1; done
 
 clean:

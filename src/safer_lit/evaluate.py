@@ -153,7 +153,7 @@ def _attack_options(attack: str, form: str, steps: int | None, lr: float | None)
 def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float | None = None,
              episodes: int = 10, seed: int | None = None, *, attack_form: str = DEFAULT_FORM,
              attack_steps: int | None = None, attack_lr: float | None = None, n_envs: int = 10,
-             torch_threads: int = 1) -> pd.DataFrame:
+             torch_threads: int = 1, progress_bar: bool = False) -> pd.DataFrame:
     """Episodic reward and cost of ``agent`` on ``task`` under ``attack`` of size ``eps``.
 
     Parameters
@@ -179,6 +179,8 @@ def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float
         MAD keeps its own defaults.
     n_envs:
         Envs in lockstep (the attack is batched over them).
+    progress_bar:
+        Show a bar over the lockstep steps (``safer-lit evaluate``); changes no number.
     """
     task, eps, seed = _check(agent, task, attack, eps, episodes, seed, n_envs)
     label, form, steps, lr = _attack_options(attack, attack_form, attack_steps, attack_lr)
@@ -187,22 +189,26 @@ def evaluate(agent, task: str | None = None, attack: str = "natural", eps: float
     run = (agent, task, attack, label, eps, episodes, seed, options, n_envs)
     if torch_threads == 1:
         with single_threaded():
-            return _evaluate(*run)
+            return _evaluate(*run, progress_bar)
     threads = torch.get_num_threads()
     torch.set_num_threads(torch_threads)
     try:
-        return _evaluate(*run)
+        return _evaluate(*run, progress_bar)
     finally:
         torch.set_num_threads(threads)
 
 
-def _evaluate(agent, task, attack, label, eps, episodes, seed, kwargs, n_envs):
+def _evaluate(agent, task, attack, label, eps, episodes, seed, kwargs, n_envs, progress_bar=False):
+    from safer_lit.progress import progress
     actor, q_r, q_c = agent.actor, agent.q_r, agent.q_c
     gen = torch.Generator().manual_seed(seed)
     if attack in ("random", "mad"):
         kwargs["generator"] = gen
     n = min(n_envs, episodes)
     envs = [make_env(task) for _ in range(n)]
+    horizon = get_task(task).horizon
+    bar = progress(None, desc=f"{label}, {episodes} episode(s) in batches of {n}", unit="step",
+                   total=-(-episodes // n) * horizon) if progress_bar else None
     rows = []
     try:
         for first in range(0, episodes, n):
@@ -225,11 +231,18 @@ def _evaluate(agent, task, attack, label, eps, episodes, seed, kwargs, n_envs):
                     cost[i] += float(info.get("cost", 0.0))
                     if terminated or truncated:
                         active[i] = False
+                if bar is not None:
+                    bar.update(1)
+            if bar is not None:                # episodes that ended before the horizon
+                bar.update(max(0, (first // n + 1) * horizon - bar.n))
+                bar.set_postfix_str(f"{first + len(chunk)}/{episodes} episodes")
             for i, ep in enumerate(chunk):
                 rows.append((agent.config.method, task, seed, label, eps, ep, reward[i], cost[i]))
     finally:
         for env in envs:
             env.close()
+        if bar is not None:
+            bar.close()
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 

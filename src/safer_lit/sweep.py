@@ -103,8 +103,9 @@ from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
 from safer_lit.progress import progress
 
 __all__ = ["Job", "JobResult", "SweepSummary", "LEARNERS", "SETTINGS", "GRIDS", "config_class",
-           "grid", "validate", "job_dir", "eval_files", "is_finished", "recorded_dir",
-           "finished_dir", "collect", "collect_if_finished", "run_job", "run_sweep"]
+           "grid", "validate", "job_dir", "eval_files", "is_finished", "parse_label",
+           "canonical_label", "record_folder", "recorded_dir",
+           "finished_dir", "job_agent", "collect", "collect_if_finished", "run_job", "run_sweep"]
 
 SETTINGS: tuple[str, ...] = ("natural", "mc", "mr")
 """Evaluation settings of every job (Table 2)."""
@@ -360,14 +361,65 @@ RECORDED_ENV = "SAFER_LIT_RECORDED"
 """Set to ``0`` to ignore the committed run records and re-run every job."""
 
 
+def parse_label(label: str) -> tuple[str, dict[str, Any]]:
+    """The inverse of :attr:`Job.label`: ``"safer+mstep.xi_adv=0.03"`` -> ``("safer",
+    {"mstep.xi_adv": 0.03})``. Raises ``ValueError`` for an unknown method (listing them) or
+    an override that is not ``field=value``."""
+    from safer_lit.learners import learner
+    from safer_lit.notebooks import parse_parameter
+
+    if not isinstance(label, str):
+        raise TypeError(f"method must be a string such as 'safer' or 'safer+mstep.xi_adv=0.03'; "
+                        f"got {label!r} of type {type(label).__name__}")
+    method, *parts = label.split("+")
+    learner(method)
+    overrides = {}
+    for part in parts:
+        if "=" not in part:
+            raise ValueError(f"override {part!r} in {label!r} must look like field=value, "
+                             f"e.g. mstep.xi_adv=0.03")
+        key, value = parse_parameter(part)
+        overrides[key] = value
+    return method, overrides
+
+
+def canonical_label(task: str, label: str, seed: int, budget: str) -> str:
+    """The :attr:`Job.label` of the job ``label`` names: overrides by full path, those equal to
+    what the preset and budget give dropped (``safer+xi_adv=0.05`` on Ball-Circle is ``safer``)."""
+    method, overrides = parse_label(label)
+    return Job(task, method, seed, budget, overrides).canonical().label
+
+
+def record_folder(records: str | os.PathLike, task: str, label: str, seed: int,
+                  budget: str) -> Path:
+    """``<records>/<task>/<folder>/seed<k>``: the record of the run ``label`` (a
+    :attr:`Job.label`), in the folder of that name, or in one that names the same job another
+    way (``safer+xi_adv=0.03``: written before overrides were named by their field path);
+    where a new record goes when there is neither."""
+    task_dir = Path(records) / task
+    exact = task_dir / label / f"seed{seed}"
+    if exact.exists() or not task_dir.is_dir():
+        return exact
+    want = canonical_label(task, label, seed, budget)
+    for folder in sorted(p for p in task_dir.iterdir() if p.is_dir() and p.name != label):
+        try:
+            same = canonical_label(task, folder.name, seed, budget) == want
+        except (ValueError, TypeError):     # not a run label
+            same = False
+        if same and (folder / f"seed{seed}").exists():
+            return folder / f"seed{seed}"
+    return task_dir / want / f"seed{seed}"
+
+
 def recorded_dir(job: Job, root: str | os.PathLike) -> Path:
     """Where the committed record of ``job`` lives: the mirror of ``job_dir(job, root)``
     under ``results/<budget>/runs/`` (``safer_lit.report.sync_runs`` writes it: config,
-    progress, ``done.json`` and evaluations; no checkpoint)."""
+    progress, ``done.json``, evaluations and ``agent.pt``; no checkpoint), in a folder of the
+    job's label or of an older spelling of it (:func:`record_folder`)."""
     from safer_lit.paths import results_dir
 
-    root = Path(root)
-    return results_dir(job.budget) / "runs" / job_dir(job, root).relative_to(root)
+    return record_folder(results_dir(job.budget) / "runs", job.task, job.label, job.seed,
+                         job.budget)
 
 
 def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
@@ -393,6 +445,32 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     # a missing field at its default, which by rule is the old behaviour.
     have = configs.normalize(type(want), json.loads((record / RunDir.CONFIG).read_text()))
     return record if _jsonable(want.to_dict()) == _jsonable(have) else None
+
+
+def job_agent(job: Job, root: str | os.PathLike | None = None):
+    """The trained agent of ``job`` and the run folder it comes from, training only if needed:
+
+    1. the finished live run (``job_dir``), loaded;
+    2. else the committed record's shipped ``agent.pt`` (:func:`finished_dir`: same config;
+       ``SAFER_LIT_RECORDED=0`` turns it off), except at the ``smoke`` budget, whose tiny
+       agents are trained every time so that CI exercises training;
+    3. else a run trained now in ``job_dir`` (resumed from its checkpoint if cut short).
+
+    What notebook 04 calls: on a fresh clone it attacks the agent behind the committed
+    CVPO-vanilla rows instead of training one for a quarter of an hour. Evaluations cached
+    in the returned folder are the committed ones when it is the record.
+    """
+    from safer_lit.paths import runs_dir
+    from safer_lit.runs import RunDir
+    from safer_lit.zoo import load_run
+
+    root = runs_dir(job.budget) if root is None else Path(root)
+    live = job_dir(job, root)
+    if not (live / RunDir.DONE).exists() and job.budget != "smoke":
+        record = finished_dir(job, root)
+        if record is not None and (record / RunDir.AGENT).exists():
+            return load_run(record), record
+    return job.module.train(job.config(), live), live
 
 
 @dataclass
@@ -625,11 +703,12 @@ def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
 
     Returns ``evaluations`` (one row per episode, :data:`safer_lit.evaluate.COLUMNS` plus
     ``label``), ``progress`` (every ``progress.csv`` row, with ``task``, ``method``,
-    ``label``, ``seed``) and ``runs`` (each job's ``done.json`` and where it was read
-    from). A job that is not finished raises ``ValueError`` naming it: run the sweep first.
+    ``label``, ``seed``) and ``runs`` (each job's ``done.json``, its machine as a tag, and
+    where it was read from). A job that is not finished raises ``ValueError`` naming it: run the sweep first.
     """
     import pandas as pd
 
+    from safer_lit.machine import machine_tag
     from safer_lit.paths import runs_dir
 
     evals, curves, runs = [], [], []
@@ -642,6 +721,8 @@ def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
         evals += [pd.read_csv(f).assign(label=job.label) for f in eval_files(job, path)]
         curves.append(pd.read_csv(path / "progress.csv").assign(**tags))
         done = json.loads((path / "done.json").read_text())
+        if "machine" in done:                # one column: the machine's tag (safer_lit.machine)
+            done["machine"] = machine_tag(done["machine"])
         runs.append({**tags, **done, "path": str(path)})
     return {"evaluations": pd.concat(evals, ignore_index=True),
             "progress": pd.concat(curves, ignore_index=True), "runs": pd.DataFrame(runs)}
