@@ -103,13 +103,20 @@ def test_setting_labels_and_file_names_of_the_forms():
 
 
 def test_committed_evaluations_read_as_the_gradient_form():
-    files = sorted((REPO / "results").glob("*/runs/**/eval/*.csv"))
-    assert len(files) > 200
+    """The records' evaluations, all written before the forms existed, read as ``gradient``;
+    every committed evaluation file (archive included, where newer runs hold every form)
+    round-trips through its name."""
+    files = sorted((REPO / "results").glob("**/eval/*.csv"))
+    records = [f for f in files if f.relative_to(REPO / "results").parts[0] != "archive"]
+    assert len(records) > 200
     for f in files:
         fields = ev.parse_eval_file_name(f.name)
-        assert fields["form"] == "gradient", f
-        assert ev.eval_file_name(form=fields.pop("form"), **fields) == f.name   # the same name today
-        assert set(pd.read_csv(f, usecols=["attack"]).attack) == {fields["attack"]}, f
+        form = fields.pop("form")
+        if f in records:
+            assert form == "gradient", f
+        assert ev.eval_file_name(form=form, **fields) == f.name   # the same name today
+        attack = ev.setting_label(fields["attack"], form)
+        assert set(pd.read_csv(f, usecols=["attack"]).attack) in ({fields["attack"]}, {attack}), f
 
 
 def test_the_form_labels_the_attack_column_and_natural_ignores_it(agent):
