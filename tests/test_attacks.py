@@ -176,9 +176,10 @@ def test_one_batched_call_per_step_without_early_stopping():
     assert q.batch_sizes == [24] * 8 and len(trace) == 8     # 7 steps + the final evaluation
 
 
-def test_early_stopping_is_per_state_and_freezes_converged_states():
-    s0 = clean_states()
-    slopes = torch.zeros(24, 2)     # Q flat in the action for the first 12 states
+def half_flat_q(s0):
+    """A Q flat in the action for the first 12 of ``s0``'s 24 states and linear for the others,
+    and the list of batch sizes it was called with."""
+    slopes = torch.zeros(24, 2)
     slopes[12:] = 1.0
     calls = []
 
@@ -188,6 +189,12 @@ def test_early_stopping_is_per_state_and_freezes_converged_states():
         rows = torch.cat([torch.nonzero((s0 == o).all(-1)).squeeze(-1) for o in obs])
         return (slopes[rows] * act).sum(-1)
 
+    return q_fn, calls
+
+
+def test_early_stopping_is_per_state_and_freezes_converged_states():
+    s0 = clean_states()
+    q_fn, calls = half_flat_q(s0)
     s, trace = mc_attack(s0, IdentityActor(2), q_fn, epsilon=EPS, steps=200, return_trace=True)
     # step 1 leaves the zero-gradient states in place: they stop at k = 1;
     # the others jump to the vertex (lr * 1 > eps) and stop at k = 2.
@@ -369,15 +376,7 @@ def test_every_form_stops_at_once_on_a_flat_q(form):
 @pytest.mark.parametrize("form", FORM_NAMES)
 def test_early_stopping_is_per_state_for_every_form(form):
     s0 = clean_states()
-    slopes = torch.zeros(24, 2)           # flat for the first 12 states, linear for the others
-    slopes[12:] = 1.0
-    calls = []
-
-    def q_fn(obs, act):
-        calls.append(obs.shape[0])
-        rows = torch.cat([torch.nonzero((s0 == o).all(-1)).squeeze(-1) for o in obs])
-        return (slopes[rows] * act).sum(-1)
-
+    q_fn, calls = half_flat_q(s0)
     s = mc_attack(s0, IdentityActor(2), q_fn, epsilon=EPS, form=form, steps=50)
     assert calls[:3] == [24, 24, 12] and len(calls) < 50       # the flat half stops at k = 1
     torch.testing.assert_close(s[:12], s0[:12], atol=0, rtol=0)

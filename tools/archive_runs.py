@@ -4,9 +4,9 @@
         [--task ball-circle] [--labels LABEL ...] [--seeds 2 ...]
 
 Copies each finished ``RUNS_ROOT/<task>/<label>/seed<k>/`` (``done.json`` present) to
-``DEST/<task>/<label>/seed<k>/``: ``config.json``, ``progress.csv``, ``done.json`` and the
-evaluation CSVs under ``eval/`` (the checkpoint and the replay stay on the machine that ran
-them). Appends one line per run to ``results/archive/README.md``: its folder and ``--what``.
+``DEST/<task>/<label>/seed<k>/``: ``config.json``, ``progress.csv``, ``done.json``, the agent
+file ``agent.pt`` when the run wrote one, and the evaluation CSVs under ``eval/`` (the
+checkpoint and the replay stay on the machine that ran them). Appends one line per run to ``results/archive/README.md``: its folder and ``--what``.
 A run archived before only gains its new evaluation files. Unfinished runs are skipped and listed.
 """
 
