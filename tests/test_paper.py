@@ -1,11 +1,24 @@
 """safer_lit.paper: the published tables, entered once, checked against the paper."""
 
+import hashlib
+import os
+from pathlib import Path
+
 import pytest
 
 from safer_lit import paper
-from safer_lit.paths import repo_root
 
-PAPER_TXT = repo_root().parent / "shared" / "paper.txt"
+PAPER_TXT = os.environ.get("SAFER_LIT_PAPER_TXT")
+"""The paper's text as a file, when a reader has it (it is not in the repository)."""
+
+BLOCK_SHA256 = {
+    "TABLE5_TEXT": "583255452cf3d121",
+    "TABLE6_TEXT": "04653b335bc51687",
+    "TABLE7_TEXT": "7ef464570de7447a",
+    "TABLE8_TEXT": "d6b8f0e78b517c01",
+}
+"""The first 16 hex digits of each transcribed block's SHA-256, taken when every block was
+checked verbatim against the paper's text (the test below): an edit of a block fails here."""
 
 
 def test_table5_shape_and_failing_marks():
@@ -44,10 +57,17 @@ def test_unknown_key_names_choices():
         paper.value(paper.table5(), "ball-circel", "safer", "natural", "reward")
 
 
-@pytest.mark.skipif(not PAPER_TXT.exists(), reason="../shared/paper.txt is not beside the repo")
-@pytest.mark.parametrize("block", ["TABLE5_TEXT", "TABLE6_TEXT", "TABLE7_TEXT", "TABLE8_TEXT"])
+@pytest.mark.parametrize("block", sorted(BLOCK_SHA256))
+def test_blocks_are_the_checked_transcription(block):
+    digest = hashlib.sha256(getattr(paper, block).encode()).hexdigest()
+    assert digest[:16] == BLOCK_SHA256[block]
+
+
+@pytest.mark.skipif(not PAPER_TXT, reason="set SAFER_LIT_PAPER_TXT to the paper's text to check "
+                                          "the blocks verbatim")
+@pytest.mark.parametrize("block", sorted(BLOCK_SHA256))
 def test_blocks_are_verbatim_from_the_paper(block):
-    assert getattr(paper, block) in PAPER_TXT.read_text()
+    assert getattr(paper, block) in Path(PAPER_TXT).read_text()
 
 
 def test_table6_and_the_drone_run_inconsistency():
