@@ -59,7 +59,8 @@ DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 def _problem(dtype):
     """An actor moved off its snapshot (every KL has a gradient) and an E-step batch whose q*
-    favours a large first action (``tests/test_mstep.py``'s ``problem`` with shift 0.05)."""
+    favours a large first action: ``tests/test_mstep.py``'s ``problem`` with shift 0.05, copied
+    so that the pinned bits do not move with that file."""
     torch.manual_seed(0)
     actor = GaussianActor(D_S, D_A, hidden_sizes=(32, 32)).to(dtype)
     old = make_target(actor)

@@ -95,7 +95,8 @@ depends on the particles only through $\sum_k q_k$, $\sum_k q_k (a_k - \mu_o)$ a
 $\sum_k q_k (a_k-\mu_o)(a_k-\mu_o)^\top$, so an iteration needs one solve of the new
 Cholesky factors against the identity, and the old policy's solves are made once per M-step.
 The two agree to rounding (``tests/test_mstep.py``); they are different sums, so a run's
-numbers change with the choice.
+numbers change with the choice. Either way the terms go to one assembly, :func:`_assemble`:
+the multipliers' steps of Eqs. (64)-(65) and the loss $-L$ of Eq. (62).
 """
 
 from __future__ import annotations
@@ -354,9 +355,10 @@ def _fused_terms(cfg: MStepConfig, actor: nn.Module, n: int, inputs: Tensor, mu_
                  A: Tensor, dbar: Tensor, Lo_inv: Tensor, zbar: Tensor, s: Tensor, h_o: Tensor,
                  tr_so: Tensor, eye: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor]:
     r"""One iteration's KLs and likelihoods from the moments of :class:`_Moments` (mean over
-    states), the terms of Eqs. (7)-(8) that ``cfg`` switches on; and the actor's
-    ``(mean, scale_tril)`` at ``inputs``. The same quantities as :func:`kl_mean`,
-    :func:`kl_cov`, :func:`kl_full` and :func:`weighted_log_likelihood`, up to rounding."""
+    states), the terms of Eqs. (7)-(8) that ``cfg`` switches on, named as :func:`_assemble`
+    takes them; and the actor's ``(mean, scale_tril)`` at ``inputs``. The same quantities as
+    :meth:`MStep._terms` makes with :func:`kl_mean`, :func:`kl_cov`, :func:`kl_full` and
+    :func:`weighted_log_likelihood`, up to rounding."""
     both = actor.distribution(inputs)
     mean, L = both.mean, both.scale_tril
     d = mean.shape[-1]
@@ -390,22 +392,82 @@ def _fused_terms(cfg: MStepConfig, actor: nn.Module, n: int, inputs: Tensor, mu_
     out: dict[str, Tensor] = {}
     if cfg.vanilla_step:
         if cfg.vanilla_kl == "decoupled":
-            out["k_mean"], out["k_cov"] = at(0.5 * o_ee, 0), at(kl_cov_s, 0)
+            out["kl_mean"], out["kl_cov"] = at(0.5 * o_ee, 0), at(kl_cov_s, 0)
             out["mle"] = at(wll_mean_s + wll_cov_s, 0)
         else:
-            out["k_full"], out["mle"] = at(kl_cov_s + 0.5 * q_ee, 0), at(wll_full_s, 0)
+            out["kl"], out["mle"] = at(kl_cov_s + 0.5 * q_ee, 0), at(wll_full_s, 0)
     if cfg.adversarial_kl:
         if cfg.adversarial_kl_form == "full":
-            out["k_adv"] = at(kl_cov_s + 0.5 * q_ee, 1)
+            out["kl_adv"] = at(kl_cov_s + 0.5 * q_ee, 1)
         elif cfg.adversarial_kl_form == "decoupled":
-            out["k_adv"] = at(0.5 * o_ee + kl_cov_s, 1)
+            out["kl_adv"] = at(0.5 * o_ee + kl_cov_s, 1)
         else:
-            out["k_adv_mean"], out["k_adv_cov"] = at(0.5 * o_ee, 1), at(kl_cov_s, 1)
+            out["kl_adv_mean"], out["kl_adv_cov"] = at(0.5 * o_ee, 1), at(kl_cov_s, 1)
     if cfg.adversarial_mle:
         form = cfg.adversarial_mle_form
         out["mle_adv"] = at(wll_full_s if form == "full" else
                             wll_mean_s if form == "mean" else wll_mean_s + wll_cov_s, 1)
     return out, mean, L
+
+
+def _ascended(value: Tensor, kl: Tensor, bound: float, lr: float, cap: float) -> Tensor:
+    r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
+    return (value - lr * (bound - float(kl.detach()))).clamp(0.0, cap)
+
+
+def _assemble(cfg: MStepConfig, terms: dict[str, Tensor], beta: dict[str, Tensor]
+              ) -> tuple[Tensor, dict[str, Tensor]]:
+    r"""One iteration of the descent-ascent of Eqs. (63)-(66) from its terms: ``(loss, beta)``.
+
+    ``terms`` are the iteration's tensors, each a mean over states, as ``cfg`` switches them
+    on: ``mle`` (the vanilla likelihood of Eq. 7, decoupled or full as ``vanilla_kl``),
+    ``kl_mean`` and ``kl_cov`` (decoupled vanilla KL) or ``kl`` (full), ``kl_adv`` (the
+    adversarial KL of Eq. 8, full or decoupled) or ``kl_adv_mean`` and ``kl_adv_cov``
+    (``"separate"``), and ``mle_adv`` (the adversarial likelihood of Eq. 8).
+
+    First each active multiplier of ``beta`` (``MStep.MULTIPLIERS``, not changed in place)
+    takes its step of Eqs. (64)-(65) from its KL (Algorithm 2, line 19); $\tilde\beta$ only
+    under the ``dual`` schedule. ``beta`` is returned with every multiplier after that step.
+    Then ``loss`` is $-L$ of Eq. (62) at the stepped multipliers, without the constants
+    $\beta\xi$, $\tilde\beta\tilde\xi$ (they do not depend on $\theta$): the function the
+    policy step of Eq. (66) descends. Its terms are added in one fixed order (vanilla
+    likelihood, vanilla KLs, adversarial KLs, adversarial likelihood), the same for every
+    ``loss_impl``.
+    """
+    beta = dict(beta)
+
+    def penalty(name: str, kl: Tensor, bound: float, lr: float, cap: float,
+                ascend: bool = True) -> Tensor:
+        """Multiplier ``name`` times ``kl``, after the multiplier's step when ``ascend``."""
+        if ascend:
+            beta[name] = _ascended(beta[name], kl, bound, lr, cap)
+        return float(beta[name]) * kl
+
+    # -- vanilla M-step, Eq. (7) -----------------------------------------------
+    if cfg.vanilla_step:
+        loss = -terms["mle"]
+        if cfg.vanilla_kl == "decoupled":
+            loss = loss + penalty("beta_mean", terms["kl_mean"], cfg.xi, cfg.lr_beta_mean,
+                                  cfg.beta_mean_max)
+            loss = loss + penalty("beta_cov", terms["kl_cov"], cfg.xi_cov, cfg.lr_beta_cov,
+                                  cfg.beta_cov_max)
+        else:
+            loss = loss + penalty("beta", terms["kl"], cfg.xi, cfg.lr_beta, cfg.beta_max)
+    else:
+        loss = next(iter(terms.values())).new_zeros(())
+    # -- adversarial step, Eq. (8) ---------------------------------------------
+    if cfg.adversarial_kl:
+        separate = cfg.adversarial_kl_form == "separate"
+        # beta_tilde takes Eq. (65)'s step only under "dual"; otherwise it is scheduled
+        loss = loss + penalty("beta_tilde", terms["kl_adv_mean" if separate else "kl_adv"],
+                              cfg.xi_adv, cfg.lr_beta_tilde, cfg.beta_tilde_max,
+                              ascend=cfg.beta_tilde_schedule == "dual")
+        if separate:
+            loss = loss + penalty("beta_tilde_cov", terms["kl_adv_cov"], cfg.xi_cov,
+                                  cfg.lr_beta_cov, cfg.beta_cov_max)
+    if cfg.adversarial_mle:
+        loss = loss - terms["mle_adv"]
+    return loss, beta
 
 
 class MStep:
@@ -447,6 +509,10 @@ class MStep:
         for name in self.MULTIPLIERS:
             setattr(self, name, torch.as_tensor(state[name], dtype=torch.float64).clone().reshape(()))
 
+    def _multipliers(self) -> dict[str, Tensor]:
+        """Every multiplier now, by name (not copied: :func:`_assemble` does not change them)."""
+        return {name: getattr(self, name) for name in self.MULTIPLIERS}
+
     def beta_tilde_at(self, epochs_of_attack: int) -> float:
         r"""The scheduled $\tilde\beta$ in the attack's epoch ``epochs_of_attack`` (0 = the first
         epoch of the eps ramp; earlier epochs count as 0): ``beta_tilde_value`` under ``fixed``,
@@ -463,11 +529,6 @@ class MStep:
         r"""Set $\tilde\beta$ for the coming epoch (:meth:`beta_tilde_at`); a no-op under ``dual``."""
         if self.config.beta_tilde_schedule != "dual":
             self.beta_tilde = torch.tensor(self.beta_tilde_at(epochs_of_attack), dtype=torch.float64)
-
-    @staticmethod
-    def _ascended(value: Tensor, kl: Tensor, bound: float, lr: float, cap: float) -> Tensor:
-        r"""$\beta \leftarrow \mathrm{clip}(\beta - \alpha (\xi - D_{KL}), 0, \beta_{max})$, Eqs. (64)-(65)."""
-        return (value - lr * (bound - float(kl.detach()))).clamp(0.0, cap)
 
     def _adversarial_kl(self, ref: CholeskyGaussian, new_adv: CholeskyGaussian) -> Tensor:
         r"""The KL of the $\tilde\xi$ constraint of Eq. (8), full or decoupled, mean over states."""
@@ -498,58 +559,6 @@ class MStep:
         if self._compiled is None or self._compiled[0] != key:
             self._compiled = (key, torch.compile(fn, dynamic=False))
         return self._compiled[1]
-
-    def _fused_iterations(self, cfg: MStepConfig, actor: nn.Module,
-                          optimizer: torch.optim.Optimizer, params: list[Tensor],
-                          old: CholeskyGaussian, inputs: Tensor, actions: Tensor,
-                          weights: Tensor) -> tuple[float, float, float]:
-        """The iterations of :meth:`update` under ``loss_impl`` "fused" or "compiled": the same
-        ascent of Eqs. (64)-(65) and step of Eq. (66), with the terms of :func:`_fused_terms`.
-        Returns the last iteration's ``(loss, mle, mle_adv)``."""
-        n = actions.shape[0]
-        moments = _Moments(old, actions, weights, 2 if cfg.robust else 1).tensors
-        terms = self._terms_fn(cfg, actor)
-        loss_value = mle_value = mle_adv_value = float("nan")
-        for it in range(cfg.iterations):
-            t, mean, L = terms(n, inputs, **moments)
-            loss = -t["mle"] if cfg.vanilla_step else mean.new_zeros(())
-            if cfg.vanilla_step and cfg.vanilla_kl == "decoupled":
-                self._ascend("beta_mean", t["k_mean"], cfg.xi, cfg.lr_beta_mean, cfg.beta_mean_max)
-                self._ascend("beta_cov", t["k_cov"], cfg.xi_cov, cfg.lr_beta_cov, cfg.beta_cov_max)
-                loss = loss + float(self.beta_mean) * t["k_mean"] + float(self.beta_cov) * t["k_cov"]
-            elif cfg.vanilla_step:
-                self._ascend("beta", t["k_full"], cfg.xi, cfg.lr_beta, cfg.beta_max)
-                loss = loss + float(self.beta) * t["k_full"]
-            if cfg.adversarial_kl:
-                separate = cfg.adversarial_kl_form == "separate"
-                k_adv = t["k_adv_mean"] if separate else t["k_adv"]
-                if cfg.beta_tilde_schedule == "dual":
-                    self._ascend("beta_tilde", k_adv, cfg.xi_adv, cfg.lr_beta_tilde,
-                                 cfg.beta_tilde_max)
-                loss = loss + float(self.beta_tilde) * k_adv
-                if separate:
-                    self._ascend("beta_tilde_cov", t["k_adv_cov"], cfg.xi_cov, cfg.lr_beta_cov,
-                                 cfg.beta_cov_max)
-                    loss = loss + float(self.beta_tilde_cov) * t["k_adv_cov"]
-            if cfg.adversarial_mle:
-                loss = loss - t["mle_adv"]
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-            optimizer.step()
-            if it == cfg.iterations - 1:
-                loss_value = float(loss.detach())
-                if cfg.adversarial_mle:
-                    mle_adv_value = float(t["mle_adv"].detach())
-                with torch.no_grad():
-                    new = CholeskyGaussian(mean[:n].detach(), L[:n].detach())
-                    mle_value = float(weighted_log_likelihood(new, actions, weights))
-        return loss_value, mle_value, mle_adv_value
-
-    def _ascend(self, name: str, kl: Tensor, bound: float, lr: float, cap: float) -> None:
-        """Take multiplier ``name``'s step of Eqs. (64)-(65) in place (:meth:`_ascended`)."""
-        setattr(self, name, self._ascended(getattr(self, name), kl, bound, lr, cap))
 
     def _batch(self, actor: nn.Module, actor_old: nn.Module, states, actions, weights,
                perturbed_states, adversarial: bool):
@@ -604,75 +613,41 @@ class MStep:
 
         return cfg, states, actions, weights, old, inputs, forward
 
-    def _loss(self, cfg: MStepConfig, old: CholeskyGaussian, new: CholeskyGaussian,
-              new_adv: CholeskyGaussian | None, actions: Tensor, weights: Tensor
-              ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
-        r"""One iteration's objective: ``(loss, terms, multipliers)``.
+    def _terms(self, cfg: MStepConfig, old: CholeskyGaussian, new: CholeskyGaussian,
+               new_adv: CholeskyGaussian | None, actions: Tensor, weights: Tensor
+               ) -> dict[str, Tensor]:
+        r"""One iteration's terms of Eq. (62) under ``loss_impl="terms"``, each by its own
+        closed form (:func:`kl_mean`, :func:`kl_cov`, :func:`kl_full`,
+        :func:`weighted_log_likelihood`), named as :func:`_assemble` takes them.
 
-        First each active multiplier takes its step of Eqs. (64)-(65) from the KL at the
-        current $\theta$ (Algorithm 2, line 19); ``multipliers`` holds every multiplier after
-        that step (the object's own are not changed here). Then ``loss`` is $-L$ of Eq. (62)
-        at those multipliers, without the constants $\beta\xi$, $\tilde\beta\tilde\xi$ (they
-        do not depend on $\theta$): the function the policy step of Eq. (66) descends.
-        ``terms`` are the tensors it is built of, each a mean over states: ``mle_mean`` and
-        ``mle_cov`` (the decoupled vanilla likelihood) or ``mle`` (full), ``kl_mean`` and
-        ``kl_cov`` or ``kl``, ``kl_adv`` (or ``kl_adv_mean`` and ``kl_adv_cov`` under
-        ``"separate"``) and ``mle_adv``, as the configuration includes them.
+        The order they are made in (vanilla KL, vanilla likelihood, adversarial KL, adversarial
+        likelihood) is part of the numbers: autograd sums the gradients that flow into a tensor
+        several terms share in an order set by when the terms were made, so making the
+        likelihood first changes the last bits (``tests/test_mstep_digests.py`` catches it).
         """
-        beta = {name: getattr(self, name) for name in self.MULTIPLIERS}
         terms: dict[str, Tensor] = {}
-        loss = new.mean.new_zeros(())
         # -- vanilla M-step, Eq. (7) -------------------------------------------
         if cfg.vanilla_step:
             if cfg.vanilla_kl == "decoupled":
-                k_mean, k_cov = kl_mean(old, new).mean(), kl_cov(old, new).mean()
-                beta["beta_mean"] = self._ascended(beta["beta_mean"], k_mean, cfg.xi,
-                                                   cfg.lr_beta_mean, cfg.beta_mean_max)
-                beta["beta_cov"] = self._ascended(beta["beta_cov"], k_cov, cfg.xi_cov,
-                                                  cfg.lr_beta_cov, cfg.beta_cov_max)
-                mle_mean = weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
-                                                   actions, weights)
-                mle_cov = weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
-                                                  actions, weights)
-                loss = loss - (mle_mean + mle_cov) + float(beta["beta_mean"]) * k_mean \
-                    + float(beta["beta_cov"]) * k_cov
-                terms.update(mle_mean=mle_mean, mle_cov=mle_cov, kl_mean=k_mean, kl_cov=k_cov)
+                terms["kl_mean"], terms["kl_cov"] = kl_mean(old, new).mean(), kl_cov(old, new).mean()
+                terms["mle"] = weighted_log_likelihood(CholeskyGaussian(new.mean, old.scale_tril),
+                                                       actions, weights) \
+                    + weighted_log_likelihood(CholeskyGaussian(old.mean, new.scale_tril),
+                                              actions, weights)
             else:
-                k_full = kl_full(old, new).mean()
-                beta["beta"] = self._ascended(beta["beta"], k_full, cfg.xi, cfg.lr_beta,
-                                              cfg.beta_max)
-                mle = weighted_log_likelihood(new, actions, weights)
-                loss = loss - mle + float(beta["beta"]) * k_full
-                terms.update(mle=mle, kl=k_full)
+                terms["kl"] = kl_full(old, new).mean()
+                terms["mle"] = weighted_log_likelihood(new, actions, weights)
         # -- adversarial step, Eq. (8) -----------------------------------------
         if cfg.adversarial_kl:
             ref = new.detach() if cfg.stop_gradient else old
-            dual = cfg.beta_tilde_schedule == "dual"   # otherwise beta_tilde is scheduled
             if cfg.adversarial_kl_form == "separate":
-                k_adv_mean = kl_mean(ref, new_adv).mean()
-                k_adv_cov = kl_cov(ref, new_adv).mean()
-                if dual:
-                    beta["beta_tilde"] = self._ascended(beta["beta_tilde"], k_adv_mean,
-                                                        cfg.xi_adv, cfg.lr_beta_tilde,
-                                                        cfg.beta_tilde_max)
-                beta["beta_tilde_cov"] = self._ascended(beta["beta_tilde_cov"], k_adv_cov,
-                                                        cfg.xi_cov, cfg.lr_beta_cov,
-                                                        cfg.beta_cov_max)
-                loss = loss + float(beta["beta_tilde"]) * k_adv_mean \
-                    + float(beta["beta_tilde_cov"]) * k_adv_cov
-                terms.update(kl_adv_mean=k_adv_mean, kl_adv_cov=k_adv_cov)
+                terms["kl_adv_mean"] = kl_mean(ref, new_adv).mean()
+                terms["kl_adv_cov"] = kl_cov(ref, new_adv).mean()
             else:
-                k_adv = self._adversarial_kl(ref, new_adv)
-                if dual:
-                    beta["beta_tilde"] = self._ascended(beta["beta_tilde"], k_adv, cfg.xi_adv,
-                                                        cfg.lr_beta_tilde, cfg.beta_tilde_max)
-                loss = loss + float(beta["beta_tilde"]) * k_adv
-                terms["kl_adv"] = k_adv
+                terms["kl_adv"] = self._adversarial_kl(ref, new_adv)
         if cfg.adversarial_mle:
-            mle_adv = self._adversarial_mle(old, new_adv, actions, weights)
-            loss = loss - mle_adv
-            terms["mle_adv"] = mle_adv
-        return loss, terms, beta
+            terms["mle_adv"] = self._adversarial_mle(old, new_adv, actions, weights)
+        return terms
 
     def update(self, actor: nn.Module, actor_old: nn.Module, optimizer: torch.optim.Optimizer,
                states: Tensor, actions: Tensor, weights: Tensor,
@@ -721,26 +696,34 @@ class MStep:
         params = [p for p in actor.parameters() if p.requires_grad]
         nan = float("nan")
         loss_value = mle_value = mle_adv_value = nan
-        if cfg.loss_impl != "terms":
-            loss_value, mle_value, mle_adv_value = self._fused_iterations(
-                cfg, actor, optimizer, params, old, inputs, actions, weights)
-        else:   # term by term (networks.kl_* and weighted_log_likelihood), the default
-            for it in range(cfg.iterations):
+        if cfg.loss_impl == "terms":   # term by term (networks.kl_* and weighted_log_likelihood)
+            def iteration_terms() -> tuple[dict[str, Tensor], CholeskyGaussian]:
                 new, new_adv = forward()
-                loss, terms, beta = self._loss(cfg, old, new, new_adv, actions, weights)
-                for name, value in beta.items():
-                    setattr(self, name, value)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                optimizer.step()
-                if it == cfg.iterations - 1:   # diagnostics of the last iteration only
-                    loss_value = float(loss.detach())
-                    if cfg.adversarial_mle:
-                        mle_adv_value = float(terms["mle_adv"].detach())
-                    with torch.no_grad():
-                        mle_value = float(weighted_log_likelihood(new, actions, weights))
+                return self._terms(cfg, old, new, new_adv, actions, weights), new
+        else:                          # "fused" / "compiled": from the particles' moments
+            n = actions.shape[0]
+            moments = _Moments(old, actions, weights, 2 if cfg.robust else 1).tensors
+            fused_terms = self._terms_fn(cfg, actor)
+
+            def iteration_terms() -> tuple[dict[str, Tensor], CholeskyGaussian]:
+                terms, mean, L = fused_terms(n, inputs, **moments)
+                return terms, CholeskyGaussian(mean[:n], L[:n])
+        for it in range(cfg.iterations):
+            terms, new = iteration_terms()
+            loss, beta = _assemble(cfg, terms, self._multipliers())
+            for name, value in beta.items():
+                setattr(self, name, value)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            if it == cfg.iterations - 1:   # diagnostics of the last iteration only
+                loss_value = float(loss.detach())
+                if cfg.adversarial_mle:
+                    mle_adv_value = float(terms["mle_adv"].detach())
+                with torch.no_grad():
+                    mle_value = float(weighted_log_likelihood(new, actions, weights))
 
         with torch.no_grad():
             new, new_adv = forward()
@@ -784,7 +767,8 @@ class MStep:
         nan = float("nan")
         with torch.no_grad():
             new, new_adv = forward()
-            loss, _, beta = self._loss(cfg, old, new, new_adv, actions, weights)
+            loss, beta = _assemble(cfg, self._terms(cfg, old, new, new_adv, actions, weights),
+                                   self._multipliers())
             out = {"loss": float(loss),
                    "mle": float(weighted_log_likelihood(new, actions, weights)),
                    "mle_mean": float(weighted_log_likelihood(
