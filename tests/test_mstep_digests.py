@@ -24,8 +24,17 @@ import hashlib
 import pytest
 import torch
 
+from safer_lit import machine
 from safer_lit.mstep import MStep, MStepConfig
 from safer_lit.networks import GaussianActor, make_target
+
+PINNED_ON = {"cpu_capability": "AVX2", "torch_blas": "mkl 2024.2-Product", "torch": "2.13.0+cpu"}
+"""The kernels the digests were taken with (:func:`safer_lit.machine.machine_info`); on
+other kernels the bits may differ while the code is right, so the digest tests skip there."""
+_HERE = {k: machine.machine_info()[k] for k in PINNED_ON}
+pytestmark = pytest.mark.skipif(
+    _HERE != PINNED_ON, reason=f"digests pinned on kernels {PINNED_ON}; this machine has {_HERE} "
+                               "(regenerate them here from cfa97fe's src/, see the docstring)")
 
 torch.set_num_threads(1)
 N, K, D_S, D_A = 32, 8, 3, 2
@@ -34,24 +43,28 @@ CASES = {
     "cvpo-decoupled": MStepConfig.cvpo(),
     "cvpo-full": MStepConfig.cvpo(vanilla_kl="full"),
     "cvpo-clipped": MStepConfig.cvpo(max_grad_norm=0.05),
-    "safer": MStepConfig.safer(),
-    "safer-full-vanilla": MStepConfig.safer(vanilla_kl="full"),
+    "safer": MStepConfig.safer(beta_tilde_schedule="dual"),
+    "safer-full-vanilla": MStepConfig.safer(vanilla_kl="full", beta_tilde_schedule="dual"),
     "safer-decoupled": MStepConfig.safer(adversarial_kl_form="decoupled",
-                                         adversarial_mle_form="decoupled"),
-    "safer-separate": MStepConfig.safer(adversarial_kl_form="separate", adversarial_mle_form="mean"),
+                                         adversarial_mle_form="decoupled",
+                                         beta_tilde_schedule="dual"),
+    "safer-separate": MStepConfig.safer(adversarial_kl_form="separate", adversarial_mle_form="mean",
+                                        beta_tilde_schedule="dual"),
     "safer-separate-fixed": MStepConfig.safer(adversarial_kl_form="separate",
                                               beta_tilde_schedule="fixed"),
     "safer-fixed": MStepConfig.safer(beta_tilde_schedule="fixed"),
     "safer-step": MStepConfig.safer(beta_tilde_schedule="step", beta_tilde_every=2),
-    "safer-stop-gradient": MStepConfig.safer(stop_gradient=True),
-    "without_vm": MStepConfig.ablation("without_vm"),
-    "without_kl": MStepConfig.ablation("without_kl"),
-    "without_mle": MStepConfig.ablation("without_mle"),
-    "without_mle-separate": MStepConfig.ablation("without_mle", adversarial_kl_form="separate"),
+    "safer-stop-gradient": MStepConfig.safer(stop_gradient=True, beta_tilde_schedule="dual"),
+    "without_vm": MStepConfig.ablation("without_vm", beta_tilde_schedule="dual"),
+    "without_kl": MStepConfig.ablation("without_kl", beta_tilde_schedule="dual"),
+    "without_mle": MStepConfig.ablation("without_mle", beta_tilde_schedule="dual"),
+    "without_mle-separate": MStepConfig.ablation("without_mle", adversarial_kl_form="separate",
+                                                 beta_tilde_schedule="dual"),
 }
 """Every branch of the assembly: vanilla KL decoupled / full, adversarial KL full / decoupled /
 separate, beta-tilde dual / scheduled, with and without the adversarial MLE and the vanilla
-step, gradient clipping."""
+step, gradient clipping. Every field a case relies on is spelled out (``beta_tilde_schedule``
+among them), so that a change of a default does not move a pinned case."""
 
 IMPLS = ("terms", "fused")
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
