@@ -149,7 +149,7 @@ def test_cache_keeps_forms_apart_and_reads_an_old_file_as_gradient(agent, tmp_pa
 def test_budget_steps_of_each_form_and_evaluate_settings_names(agent, tmp_path):
     assert [ev.budget_attack_steps(f, "small") for f in FORM_NAMES] == [200, 10, 60]
     assert [ev.budget_attack_steps(f, "smoke") for f in FORM_NAMES] == [5, 5, 5]
-    ev.evaluate_settings(agent, tmp_path, "smoke", form="sign")
+    ev.evaluate_settings(agent, tmp_path, "smoke", forms="sign")
     assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == [
         "mc-sign_eps0.05_n1_k5_srun.csv", "mr-sign_eps0.05_n1_k5_srun.csv",
         "natural_eps0.05_n1_k5_srun.csv"]
@@ -205,3 +205,153 @@ def test_attack_strength_rejects_other_settings_and_forms(agent):
         ev.attack_strength(agent, forms=("pgd",), episodes=1)
     with pytest.raises(ValueError, match="eps"):
         ev.attack_strength(agent, eps=[], episodes=1)
+
+
+# -- the evaluation's attacker: per run, the strongest adopted form (issue 26) -------------
+
+def _episodes(label, costs, seed=0, eps=0.05, method="cvpo-vanilla"):
+    """Hand-made episodes of one setting label: rewards 100, 101, ... and the given costs."""
+    return pd.DataFrame({"method": method, "task": "ball-circle", "seed": seed, "attack": label,
+                         "eps": eps, "episode": range(len(costs)),
+                         "reward": [100.0 + i for i in range(len(costs))], "cost": costs})
+
+
+@pytest.mark.parametrize("costs, winner", [
+    ({"mc": [10, 20], "mc-sign": [12, 12], "mc-adam": [14, 14]}, "gradient"),   # 15 > 14 > 12
+    ({"mc": [10, 20], "mc-sign": [0, 30], "mc-adam": [15, 15]}, "sign"),        # three-way tie
+    ({"mc": [10, 20], "mc-sign": [0, 2], "mc-adam": [15, 15]}, "adam"),         # adam ties gradient
+    ({"mc": [10, 20], "mc-adam": [16, 16]}, "adam"),
+    ({"mc": [3, 4]}, "gradient"),
+    ({"mr": [2, 2], "mr-sign": [0, 1], "mr-adam": [2, 0]}, "gradient"),
+    ({"mr": [1, 1], "mr-sign": [0, 1], "mr-adam": [2, 0]}, "adam"),              # ties gradient
+])
+def test_worst_form_takes_the_highest_mean_cost_and_ties_go_to_the_cheaper(costs, winner):
+    frame = pd.concat([_episodes(label, c) for label, c in costs.items()], ignore_index=True)
+    form, rows = ev.worst_form(frame)
+    assert form == winner
+    label = ev.setting_label(ev.split_label(frame.attack.iloc[0])[0], winner)
+    pd.testing.assert_frame_equal(rows, frame[frame.attack == label])   # the winner's own rows
+
+
+def test_strongest_form_orders_ties_sign_adam_gradient():
+    assert ev.CHEAPEST_FIRST == ("sign", "adam", "gradient")
+    assert ev.strongest_form({"gradient": 2.0, "adam": 2.0, "sign": 2.0}) == "sign"
+    assert ev.strongest_form({"gradient": 2.0, "adam": 2.0}) == "adam"
+    assert ev.strongest_form({"gradient": 2.5, "adam": 2.0, "sign": 2.4}) == "gradient"
+    with pytest.raises(ValueError, match=r"'gradient', 'sign', 'adam'.*'pgd'"):
+        ev.strongest_form({"pgd": 1.0})
+    with pytest.raises(ValueError, match="finite"):
+        ev.strongest_form({"sign": float("nan")})
+
+
+@pytest.mark.parametrize("frame, error, match", [
+    (pd.concat([_episodes("mc", [1]), _episodes("mr-sign", [2])]), ValueError, r"one of \['mc', 'mr'\]"),
+    (_episodes("natural", [1]), ValueError, r"one of \['mc', 'mr'\]"),
+    (pd.concat([_episodes("mc", [1]), _episodes("mc-sign", [2], seed=1)]), ValueError,
+     r"one run.*\['seed'\]"),
+    (pd.concat([_episodes("mc", [1]), _episodes("mc-sign", [2], eps=0.1)]), ValueError,
+     r"one run.*\['eps'\]"),
+    (_episodes("mc-fgsm", [1]), ValueError, "not an evaluation setting"),
+    (_episodes("mc", []), ValueError, "0 row"),
+    (_episodes("mc", [1]).drop(columns="cost"), ValueError, "'cost'"),
+    ({"mc": _episodes("mc", [1])}, TypeError, "DataFrame"),
+])
+def test_worst_form_rejects_what_is_not_one_run_under_one_attack(frame, error, match):
+    with pytest.raises(error, match=match):
+        ev.worst_form(frame)
+
+
+def test_adopted_forms_are_checked_where_they_are_named_and_used(agent, tmp_path, monkeypatch):
+    assert ev.adopted_forms() == ev.ADOPTED_FORMS
+    assert ev.adopted_forms("adam") == ("adam",) and ev.adopted_forms(["sign", "adam"]) == ("sign", "adam")
+    for bad in (("sign", "pgd"), (), ("sign", "sign"), 3, [None]):
+        with pytest.raises(ValueError, match=r"forms must name one or more distinct attack forms "
+                                             r"of \['gradient', 'sign', 'adam'\]"):
+            ev.adopted_forms(bad)
+        with pytest.raises(ValueError, match=r"'gradient', 'sign', 'adam'"):
+            ev.evaluate_settings(agent, tmp_path, "smoke", forms=bad)
+    monkeypatch.setattr(ev, "ADOPTED_FORMS", ("gradient", "sgn"))
+    with pytest.raises(ValueError, match=r"evaluate.ADOPTED_FORMS must name .*'gradient', 'sign', "
+                                         r"'adam'.*'sgn'"):
+        ev.evaluate_settings(agent, tmp_path, "smoke")
+    with pytest.raises(ValueError, match=r"evaluate.ADOPTED_FORMS"):
+        ev.read_evaluations([])
+    assert not (tmp_path / "eval").exists()                    # rejected before any evaluation
+    with pytest.raises(ValueError, match=r"attacks must be .*'natural', 'random', 'mc', 'mr', 'mad'"):
+        ev.evaluate_settings(agent, tmp_path, "smoke", attacks=("mc", "fgsm"), forms="sign")
+
+
+def test_evaluate_settings_writes_every_adopted_form_once(agent, tmp_path):
+    frame = ev.evaluate_settings(agent, tmp_path, "smoke")
+    names = [p.name for p in ev.settings_files(tmp_path, "ball-circle", "smoke")]
+    assert names == ["natural_eps0.05_n1_k5_srun.csv"] + [
+        f"{ev.setting_label(a, f)}_eps0.05_n1_k5_srun.csv" for a in ("mc", "mr")
+        for f in ev.ADOPTED_FORMS]
+    assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == sorted(names)
+    assert list(dict.fromkeys(frame.attack)) == [n.split("_")[0] for n in names]
+    stamps = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "eval").iterdir()}
+    pd.testing.assert_frame_equal(ev.evaluate_settings(agent, tmp_path, "smoke"), frame)
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "eval").iterdir()} == stamps
+
+
+def _write(run: Path, label: str, steps: int, costs, eps=0.05, seed=0) -> Path:
+    path = run / "eval" / f"{label}_eps{eps:g}_n{len(costs)}_k{steps}_srun.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _episodes(label, costs, seed=seed, eps=eps).to_csv(path, index=False)
+    return path
+
+
+def test_read_evaluations_reads_each_run_through_its_strongest_form(tmp_path, monkeypatch):
+    monkeypatch.setattr(ev, "ADOPTED_FORMS", ("gradient", "sign", "adam"))
+    a, b = tmp_path / "a" / "seed0", tmp_path / "b" / "seed1"
+    files = [_write(a, "natural", 200, [0, 1]),
+             _write(a, "mc", 200, [10, 20]), _write(a, "mc-sign", 10, [20, 20]),
+             _write(a, "mc-adam", 60, [30, 10]),                  # ties sign at 20: sign wins
+             _write(a, "mr", 200, [9, 9]), _write(a, "mr-sign", 10, [3, 3]),
+             _write(a, "mr-adam", 60, [5, 5]),
+             _write(a, "random", 200, [99, 99]),                  # not a Table 2 setting
+             _write(a, "mc", 200, [50, 50], eps=0.1),             # another eps: its own reading
+             _write(b, "natural", 200, [4, 4], seed=1), _write(b, "mc", 200, [7, 8], seed=1),
+             _write(b, "mr", 200, [6, 6], seed=1)]                # before the adoption
+    out = ev.read_evaluations(files)
+    assert list(out.columns) == [*COLUMNS, "form", "forms"]
+    raw = {f.name.split("_eps")[0] + ("@0.1" if "eps0.1" in f.name else "") + f"/{f.parts[-3]}":
+           pd.read_csv(f) for f in files}
+
+    def part(attack, seed, eps=0.05):
+        return out[(out.attack == attack) & (out.seed == seed) & (out.eps == eps)].reset_index(drop=True)
+
+    def same(got, label, form, forms):
+        want = raw[label].assign(attack=label.split("-")[0].split("@")[0].split("/")[0])
+        pd.testing.assert_frame_equal(got.drop(columns=["form", "forms"]), want)
+        assert set(got.form) == {form} and set(got.forms) == {forms}
+
+    same(part("mc", 0), "mc-sign/seed0", "sign", "gradient:200 sign:10 adam:60")
+    same(part("mr", 0), "mr/seed0", "gradient", "gradient:200 sign:10 adam:60")
+    same(part("mc", 0, 0.1), "mc@0.1/seed0", "gradient", "gradient:200")
+    same(part("mc", 1), "mc/seed1", "gradient", "gradient:200")
+    assert part("natural", 0).drop(columns=["form", "forms"]).equals(raw["natural/seed0"])
+    assert part("natural", 0).form.isna().all() and "random" not in set(out.attack)
+    # a run with one form per setting reads as its files, row for row and in their order
+    legacy = [f for f in files if f.parts[-3] == "seed1"]
+    pd.testing.assert_frame_equal(ev.read_evaluations(legacy).drop(columns=["form", "forms"]),
+                                  pd.concat([pd.read_csv(f) for f in legacy], ignore_index=True))
+    # the set cut to sign and adam: run a reads over those two, run b (gradient only) as before
+    cut = ev.read_evaluations(files, forms=("sign", "adam"))
+    assert cut.groupby(["seed", "eps", "attack"]).form.first().dropna().to_dict() == {
+        (0, 0.05, "mc"): "sign", (0, 0.05, "mr"): "adam", (0, 0.1, "mc"): "gradient",
+        (1, 0.05, "mc"): "gradient", (1, 0.05, "mr"): "gradient"}
+    assert set(cut[(cut.seed == 0) & (cut.eps == 0.05) & cut.attack.isin(["mc", "mr"])].forms) \
+        == {"sign:10 adam:60"}
+    assert ev.read_evaluations([]).empty
+    with pytest.raises(ValueError, match="not an evaluation file name"):
+        ev.read_evaluations([tmp_path / "notes.csv"])
+
+
+def test_forms_text_names_each_form_with_its_source_and_steps():
+    assert ev.forms_text("gradient:200 sign:10 adam:60") == \
+        "gradient (Eq. 68, 200 steps), sign (sign PGD, 10 steps) and adam (rsrl, 60 steps)"
+    assert ev.forms_text("gradient:5,200") == "gradient (Eq. 68, 5 or 200 steps)"
+    assert ev.forms_text("sign:1") == "sign (sign PGD, 1 step)"
+    with pytest.raises(ValueError, match="'pgd'"):
+        ev.forms_text("pgd:3")

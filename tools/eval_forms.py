@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     for run in progress(runs, desc="runs"):
         agent = offpolicy.load_agent(run)
         for form in args.forms:
-            df = evaluate.evaluate_settings(agent, run, args.budget, attacks=("mc", "mr"), form=form)
+            df = evaluate.evaluate_settings(agent, run, args.budget, attacks=("mc", "mr"), forms=form)
             means = df.groupby("attack")["cost"].mean().round(1).to_dict()
             print(f"{run.parent.name}/{run.name} {form}: cost {means}", flush=True)
 

@@ -100,21 +100,27 @@ class AttackForm:
     loss_weight: float
     r"""``eps_Q`` bounds ``loss_weight`` x $|\Delta Q|$: the change of the loss the form minimises."""
     source: str
+    cite: str
+    """The source in a few words, for the sentence naming an evaluation's attacker."""
 
 
 FORMS: dict[str, AttackForm] = {f.name: f for f in (
     AttackForm("gradient", steps=200, lr=0.2, loss_weight=1.0,
-               source="the paper: Eq. (68) and Algorithm 3, lr 0.2 and 200 steps (B.3.2)"),
+               source="the paper: Eq. (68) and Algorithm 3, lr 0.2 and 200 steps (B.3.2)",
+               cite="Eq. 68"),
     AttackForm("sign", steps=10, lr=0.25, loss_weight=1.0,
-               source="sign-gradient PGD (Madry et al., 2018), steps of 0.25 epsilon"),
+               source="sign-gradient PGD (Madry et al., 2018), steps of 0.25 epsilon",
+               cite="sign PGD"),
     AttackForm("adam", steps=60, lr=0.1, loss_weight=0.5,
                source="the authors' public code (rsrl): Adam on the perturbation, lr 0.1, at "
-                      "most 60 iterations, loss -0.5 Q, tolerance 1e-4"),
+                      "most 60 iterations, loss -0.5 Q, tolerance 1e-4",
+               cite="rsrl"),
 )}
 """The forms of the MC/MR attack and their defaults, the one place evaluation reads them from."""
 FORM_NAMES: tuple[str, ...] = tuple(FORMS)
 DEFAULT_FORM = "gradient"
-"""The form of :func:`q_attack` and of the evaluation when none is named: the paper's."""
+"""The form of :func:`q_attack` and of one evaluation (``evaluate.evaluate``) when none is named:
+the paper's. Table 2's evaluations run every form of ``evaluate.ADOPTED_FORMS``."""
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 """Adam's moment decays and denominator term in the ``adam`` form: torch's defaults, as rsrl."""

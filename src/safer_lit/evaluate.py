@@ -16,8 +16,20 @@ form is part of the setting's label, :func:`setting_label`: ``mc`` and ``mr`` fo
 ``mr-adam``, ... for the others. The label is the ``attack`` column and the first part of
 the cached file's name, so an evaluation made before forms existed (``mc_eps0.05_...``)
 reads as the ``gradient`` form, and evaluations of different forms never mix: not in
-one file, not in a concatenated frame, not in the report (which reads ``natural``,
-``mc`` and ``mr`` files). :func:`attack_strength` compares the forms on one agent.
+one file, not in a concatenated frame. :func:`attack_strength` compares the forms on one agent.
+
+The evaluation's attacker (issue 26): Table 2's MC and MR numbers of a run are, **per run**,
+those of the form of $F$ = :data:`ADOPTED_FORMS` with the highest mean episodic cost on that run,
+
+$$f^*(\text{run}) = \arg\max_{f \in F} \overline{C}_f(\text{run}), \qquad
+\mathrm{MC}(\text{run}) = \text{the episodes of the MC attack of form } f^*(\text{run}),$$
+
+with $\overline{C}_f$ the mean episodic cost under form $f$ and ties to the cheaper form
+(:data:`CHEAPEST_FIRST`); MR likewise. This is the maximum the paper's Table 7 takes over MC
+and MR, taken over the forms. :func:`evaluate_settings` writes every adopted form's file;
+:func:`worst_form` picks a run's winner and :func:`read_evaluations` reads result files
+through it, so a run evaluated before the adoption (its ``mc``/``mr`` files are of the
+``gradient`` form only) reads as that form.
 
 Speed: ``n_envs`` envs run in lockstep, so one attack call perturbs the states
 of all of them at once (a batch of B states instead of B calls of one state).
@@ -38,7 +50,7 @@ from __future__ import annotations
 import math
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -50,10 +62,12 @@ from safer_lit.attacks import (ATTACKERS, DEFAULT_FORM, FORM_NAMES, FORMS, attac
 from safer_lit.envs import get_task, make_env
 from safer_lit.runs import single_threaded
 
-__all__ = ["evaluate", "evaluate_cached", "evaluate_settings", "attack_strength", "eval_seed",
-           "setting_label", "split_label", "eval_file_name", "parse_eval_file_name",
-           "budget_attack_steps", "summarize", "paper_reference", "COLUMNS", "STRENGTH_COLUMNS",
-           "TABLE2_ATTACKS", "FORM_ATTACKS", "LEGACY_FORM"]
+__all__ = ["evaluate", "evaluate_cached", "evaluate_settings", "settings_files", "attack_strength",
+           "eval_seed", "setting_label", "split_label", "eval_file_name", "parse_eval_file_name",
+           "budget_attack_steps", "adopted_forms", "strongest_form", "compared_forms", "worst_form",
+           "read_evaluations", "forms_text", "summarize", "paper_reference", "COLUMNS",
+           "STRENGTH_COLUMNS", "TABLE2_ATTACKS", "FORM_ATTACKS", "LEGACY_FORM", "ADOPTED_FORMS",
+           "CHEAPEST_FIRST"]
 
 COLUMNS = ("method", "task", "seed", "attack", "eps", "episode", "reward", "cost")
 """Columns of the frame :func:`evaluate` returns (``attack`` is the :func:`setting_label`)."""
@@ -295,23 +309,193 @@ def budget_attack_steps(form: str, budget) -> int:
     return k if form == "gradient" else min(FORMS[form].steps, k)
 
 
-def evaluate_settings(agent, run_dir: str | Path, budget, attacks: tuple[str, ...] = TABLE2_ATTACKS,
-                      form: str = DEFAULT_FORM) -> pd.DataFrame:
+# -----------------------------------------------------------------------------
+# The evaluation's attacker: per run, the strongest of the adopted forms (issue 26)
+# -----------------------------------------------------------------------------
+
+ADOPTED_FORMS: tuple[str, ...] = ("gradient", "sign", "adam")
+"""The MC/MR forms Table 2's evaluations run and read, the one place they are named (issue 26;
+``docs/attacks.md``, "Which form the evaluation adopts"): a run's MC (MR) numbers are those
+of its form, of these, with the highest mean episodic cost (:func:`worst_form`)."""
+CHEAPEST_FIRST: tuple[str, ...] = ("sign", "adam", "gradient")
+"""Every form, cheapest first by wall time per attacked episode at its default steps
+(``docs/attacks.md``, "Speed and per-state strength of the forms"): ties of
+:func:`strongest_form` go to the cheaper."""
+
+
+def adopted_forms(forms: str | Sequence[str] | None = None) -> tuple[str, ...]:
+    """The forms of an MC/MR attacker, validated: ``forms`` (a form name or a sequence of
+    distinct ones), or :data:`ADOPTED_FORMS` when ``None``. Raises ``ValueError`` naming the
+    valid forms."""
+    name, value = ("forms", forms) if forms is not None else ("evaluate.ADOPTED_FORMS", ADOPTED_FORMS)
+    value = (value,) if isinstance(value, str) else value
+    valid = isinstance(value, (tuple, list)) and len(value) > 0 \
+        and all(isinstance(f, str) and f in FORMS for f in value) and len(set(value)) == len(value)
+    if not valid:
+        raise ValueError(f"{name} must name one or more distinct attack forms of "
+                         f"{list(FORM_NAMES)}; got {value!r}")
+    return tuple(value)
+
+
+if sorted(CHEAPEST_FIRST) != sorted(FORM_NAMES):
+    raise ValueError(f"evaluate.CHEAPEST_FIRST must order every form of {list(FORM_NAMES)}; "
+                     f"got {CHEAPEST_FIRST!r}")
+adopted_forms()     # a bad ADOPTED_FORMS fails at import, naming the valid forms
+
+
+def strongest_form(costs: Mapping[str, float]) -> str:
+    """The form with the highest mean cost in ``costs`` (form -> mean episodic cost), a tie
+    going to the cheaper form (:data:`CHEAPEST_FIRST`: ``sign`` < ``adam`` < ``gradient``)."""
+    adopted_forms(list(costs))
+    bad = {f: c for f, c in costs.items() if not isinstance(c, (int, float, np.integer, np.floating))
+           or not math.isfinite(c)}
+    if bad:
+        raise ValueError(f"mean costs must be finite numbers; got {bad}")
+    return max((f for f in CHEAPEST_FIRST if f in costs), key=lambda f: costs[f])
+
+
+def compared_forms(have: Iterable[str], forms: str | Sequence[str] | None = None) -> list[str]:
+    """The forms a run's MC (or MR) is read over, given the forms ``have`` it was evaluated in:
+    those of ``forms`` (default :data:`ADOPTED_FORMS`) it has, else ``[gradient]`` if it has
+    that form (an evaluation from before issue 26's adoption), else none."""
+    have = set(have)
+    return [f for f in adopted_forms(forms) if f in have] or \
+        ([LEGACY_FORM] if LEGACY_FORM in have else [])
+
+
+_RUN_COLUMNS = ("task", "label", "method", "seed", "eps")
+"""Columns that hold one value within one run's evaluation at one eps."""
+
+
+def worst_form(frame: pd.DataFrame) -> tuple[str, pd.DataFrame]:
+    """The attacked numbers of one run under one of MC and MR: the form with the highest mean
+    episodic cost, and its rows.
+
+    ``frame`` holds the episodes of one run (one task, method, seed and eps) under one attack
+    in one or more forms, told apart by their :func:`setting_label` in the ``attack`` column
+    (``mc``, ``mc-sign``, ``mc-adam``). Returns ``(form, rows)``: the form of
+    :func:`strongest_form` over each form's mean ``cost``, and that form's rows as they are, so
+    the run's reward, cost and episodes are all the winner's.
+    """
+    if not isinstance(frame, pd.DataFrame):
+        raise TypeError(f"frame must be a DataFrame of evaluation episodes; got "
+                        f"{type(frame).__name__}")
+    missing = [c for c in ("attack", "cost") if c not in frame.columns]
+    if missing or frame.empty:
+        raise ValueError(f"frame must hold episodes with the columns 'attack' and 'cost'; got "
+                         f"{len(frame)} row(s) and columns {list(frame.columns)}")
+    labels = list(dict.fromkeys(frame.attack))
+    parts = [split_label(label) for label in labels]
+    attacks = sorted({a for a, _ in parts})
+    if len(attacks) != 1 or attacks[0] not in FORM_ATTACKS:
+        raise ValueError(f"frame must hold one of {list(FORM_ATTACKS)} in one or more forms; got "
+                         f"the settings {labels}")
+    mixed = [c for c in _RUN_COLUMNS if c in frame.columns and frame[c].nunique(dropna=False) > 1]
+    if mixed:
+        raise ValueError(f"frame must hold one run's episodes; its columns {mixed} take several "
+                         f"values")
+    costs = {form: frame.cost[frame.attack == label].mean() for label, (_, form) in zip(labels, parts)}
+    form = strongest_form(costs)
+    return form, frame[frame.attack == setting_label(attacks[0], form)]
+
+
+def read_evaluations(files: Iterable[str | Path], forms: str | Sequence[str] | None = None
+                     ) -> pd.DataFrame:
+    """The natural, MC and MR episodes of evaluation files (:func:`eval_file_name`) of any runs,
+    MC and MR read through the adopted attacker.
+
+    For each run (the folder holding a file's ``eval/``), eps and attack: ``natural`` as
+    written; ``mc`` (``mr``) the :func:`worst_form` of the run's files of the forms ``forms``
+    (default :data:`ADOPTED_FORMS`), relabelled ``mc`` (``mr``). A run with none of those
+    forms but a ``gradient`` file, as every evaluation written before issue 26's adoption,
+    reads as ``gradient``. Other files (random, MAD, forms not compared) are skipped; files of
+    one run, eps and setting at other episode counts or steps are read together, as the tables
+    always did. Rows keep the order of ``files``: the result is the files' rows, as they are,
+    when each run has one form. Columns: :data:`COLUMNS`, then ``form`` (the form whose
+    episodes an MC/MR row is; NaN for ``natural``) and ``forms`` (the forms compared for the
+    run, with their steps: ``"gradient:200 sign:10 adam:60"``, read by :func:`forms_text`).
+    """
+    forms = adopted_forms(forms)
+    groups: dict[tuple, list[tuple[dict, Path]]] = {}
+    for f in map(Path, files):
+        fields = parse_eval_file_name(f.name)
+        if fields["attack"] in TABLE2_ATTACKS:
+            groups.setdefault((f.parent.parent, fields["eps"], fields["attack"]), []).append((fields, f))
+    frames = []
+    for (_, _, attack), members in groups.items():
+        if attack not in FORM_ATTACKS:
+            frames += [pd.read_csv(f) for _, f in members]
+            continue
+        use = compared_forms((m["form"] for m, _ in members), forms)
+        if not use:
+            continue
+        steps = {f: sorted({m["attack_steps"] for m, _ in members if m["form"] == f}) for f in use}
+        compared = " ".join(f"{f}:{','.join(map(str, k))}" for f, k in steps.items())
+        episodes = pd.concat([pd.read_csv(f).assign(attack=setting_label(attack, m["form"]))
+                              for m, f in members if m["form"] in use], ignore_index=True)
+        form, rows = worst_form(episodes)
+        frames.append(rows.assign(attack=attack, form=form, forms=compared))
+    if not frames:
+        return pd.DataFrame(columns=[*COLUMNS, "form", "forms"])
+    out = pd.concat(frames, ignore_index=True)
+    for column in ("form", "forms"):
+        if column not in out.columns:
+            out[column] = np.nan
+    return out
+
+
+def forms_text(forms: str) -> str:
+    """The forms of a :func:`read_evaluations` ``forms`` cell in words: ``"gradient:200"`` ->
+    ``"gradient (Eq. 68, 200 steps)"``; several are joined by commas and "and"."""
+    words = []
+    for part in str(forms).split():
+        form, _, steps = part.partition(":")
+        form = form_settings(form)[0]
+        count = steps.replace(",", " or ")
+        words.append(f"{form} ({FORMS[form].cite}, {count} step{'' if count == '1' else 's'})")
+    if not words:
+        raise ValueError(f"no forms in {forms!r}; expected e.g. 'gradient:200 sign:10'")
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+
+
+def _settings(budget, attacks, forms) -> list[tuple[str, str, int]]:
+    """``(attack, form, steps)`` of each file :func:`evaluate_settings` writes."""
+    bad = [a for a in ([attacks] if isinstance(attacks, str) else attacks) if a not in ATTACKERS]
+    if isinstance(attacks, str) or bad or not attacks:
+        raise ValueError(f"attacks must be a non-empty sequence of {list(ATTACKERS)}; got {attacks!r}")
+    # settings without a form (natural) keep the legacy k, eval_attack_steps, in their names
+    return [(a, f, budget_attack_steps(f, budget)) if a in FORM_ATTACKS else
+            (a, LEGACY_FORM, budget.eval_attack_steps)
+            for a in attacks for f in (adopted_forms(forms) if a in FORM_ATTACKS else (None,))]
+
+
+def settings_files(run_dir: str | Path, task: str, budget, attacks: Sequence[str] = TABLE2_ATTACKS,
+                   forms: str | Sequence[str] | None = None) -> list[Path]:
+    """The files :func:`evaluate_settings` writes for a run of ``task`` at ``budget`` (in its
+    order: each attack, MC and MR in each of ``forms``, default :data:`ADOPTED_FORMS`)."""
+    budget = _budget(budget)
+    eps = get_task(task).epsilon
+    return [Path(run_dir) / "eval" / eval_file_name(a, eps, budget.eval_episodes, k, None, f)
+            for a, f, k in _settings(budget, attacks, forms)]
+
+
+def evaluate_settings(agent, run_dir: str | Path, budget, attacks: Sequence[str] = TABLE2_ATTACKS,
+                      forms: str | Sequence[str] | None = None) -> pd.DataFrame:
     """The Table 2 evaluations of one finished run at ``budget``'s settings, cached in the run.
 
-    :func:`evaluate_cached` once per attack, at the task's eps, with ``budget.eval_episodes``
-    episodes, MC/MR in ``form`` with :func:`budget_attack_steps` steps (``gradient``:
-    ``budget.eval_attack_steps``) and ``budget.eval_envs`` envs in lockstep: what notebooks 05
-    and 07 and ``safer-lit sweep`` all write and read.
-    ``budget`` is a :class:`~safer_lit.budgets.Budget` or a budget name.
+    :func:`evaluate_cached` once per attack, and for MC and MR once per form of ``forms``
+    (default :data:`ADOPTED_FORMS`, the evaluation's attacker; a form name for one), at the
+    task's eps, with ``budget.eval_episodes`` episodes, :func:`budget_attack_steps` steps
+    (``gradient``: ``budget.eval_attack_steps``) and ``budget.eval_envs`` envs in lockstep:
+    the files :func:`settings_files` names, what notebooks 05 and 07 and ``safer-lit sweep``
+    all write and read. A file already there is read back, not recomputed. Returns every
+    file's episodes, each form under its own label (:func:`read_evaluations` takes a run's
+    worst form). ``budget`` is a :class:`~safer_lit.budgets.Budget` or a budget name.
     """
     budget = _budget(budget)
-    # natural's file keeps the legacy k (eval_attack_steps) whatever the MC/MR form
     frames = [evaluate_cached(agent, run_dir, attack, episodes=budget.eval_episodes,
-                              attack_form=form, n_envs=budget.eval_envs,
-                              attack_steps=budget_attack_steps(form, budget)
-                              if attack in FORM_ATTACKS else budget.eval_attack_steps)
-              for attack in attacks]
+                              attack_form=form, n_envs=budget.eval_envs, attack_steps=steps)
+              for attack, form, steps in _settings(budget, attacks, forms)]
     return pd.concat(frames, ignore_index=True)
 
 
