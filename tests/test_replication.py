@@ -13,11 +13,15 @@ import pandas as pd
 import pytest
 import torch
 
-from safer_lit import cli, machine, replication, report, sweep
+from safer_lit import cli, evaluate, machine, replication, report, sweep
 from safer_lit.training import AGENT
 
 DATA = Path(__file__).parent / "data" / "replication" / "smoke"
 REL = Path("ball-circle") / "cvpo-vanilla" / "seed0"
+EVALUATIONS = 1 + 2 * len(evaluate.ADOPTED_FORMS)
+"""Evaluation files of a sweep job: natural, and MC and MR in each adopted form."""
+FILES = 4 + EVALUATIONS
+"""Files mirrored of a finished run: config, progress, done.json, agent.pt and the evaluations."""
 
 
 def snapshot(root: Path) -> dict[str, tuple[str, int]]:
@@ -71,7 +75,7 @@ def _retimed(run: Path) -> None:
 def test_mirror_rule(area):
     live, record, tag = area
     action, where, n = replication.mirror(live, record)
-    assert (action, where, n) == ("new", record, 7)
+    assert (action, where, n) == ("new", record, FILES)
     assert replication.mirror(live, record)[0] == "updated"        # the record is this run
     kept = snapshot(record)
     _retimed(live)                                                  # another run, same config
@@ -102,7 +106,7 @@ def test_a_rerun_never_writes_into_the_committed_record(area, monkeypatch):
     again, ``safer-lit report``'s sync puts the run beside the record, the report compares."""
     live, record, tag = area
     results = record.parents[4]
-    assert report.sync_runs("smoke", live.parents[3], results) == 7
+    assert report.sync_runs("smoke", live.parents[3], results) == FILES
     kept = snapshot(record)
     shutil.rmtree(live.parents[3])
     job = sweep.Job("ball-circle", "cvpo-vanilla", 0, "smoke")
@@ -110,7 +114,7 @@ def test_a_rerun_never_writes_into_the_committed_record(area, monkeypatch):
     assert sweep.run_sweep([job], workers=1).count("skipped") == 1
     monkeypatch.setenv("SAFER_LIT_RECORDED", "0")                   # ... unless told not to
     assert sweep.run_sweep([job], workers=1).count("done") == 1
-    assert report.sync_runs("smoke", live.parents[3], results) == 7
+    assert report.sync_runs("smoke", live.parents[3], results) == FILES
     assert snapshot(record) == kept
     replica = results / "smoke" / "replications" / tag / REL
     c = replication.compare(record, replica)
@@ -129,7 +133,7 @@ def test_compare_reports_identity_and_the_first_differing_epoch(area, tmp_path):
     shutil.copytree(record, other)
     c = replication.compare(record, other)
     assert c.identical and c.first_epoch is None and c.columns == ()
-    assert c.weights_identical is True and len(c.evaluations) == 3
+    assert c.weights_identical is True and len(c.evaluations) == EVALUATIONS
     assert c.evaluations.identical.all()
     _retimed(other)                                                 # timing is not the run
     assert replication.compare(record, other).identical
@@ -253,7 +257,7 @@ def test_records_under_an_older_label_spelling_are_found_and_kept(area):
     shutil.rmtree(labelled.parent)
     assert sweep.finished_dir(job, live.parents[2]) == old
     shutil.copytree(old, labelled)
-    assert report.sync_runs("smoke", live.parents[3], results) == 7
+    assert report.sync_runs("smoke", live.parents[3], results) == FILES
     assert sorted(p.name for p in record.parents[1].iterdir()) == ["cvpo-vanilla+xi=0.03"]
 
 

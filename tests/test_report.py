@@ -231,3 +231,95 @@ def test_a_failing_safer_does_not_meet_the_attacked_cost_target(tmp_path):
     text = report.offpolicy_ball_circle_section(tmp_path)
     assert "| SAFER MC and MR cost below CVPO-vanilla's, SAFER not failing (10% rule) | NOT met |" in text
     assert "SAFER is failing" in text
+
+
+# -- the attacker behind the MC/MR numbers (issue 26) ---------------------------------------
+
+def test_committed_records_read_as_before_through_the_adopted_attacker():
+    """Every committed record was evaluated before the adoption (MC/MR of the gradient form
+    only): the tables' reading is its files' rows, row for row, as the loader read them
+    before, and the report says the attacker was gradient only."""
+    from pathlib import Path
+
+    from safer_lit.paths import repo_root
+
+    root = repo_root() / "results"
+    for task in ("ball-circle", "car-circle"):
+        ev = tables.load_evaluations("small", task)
+        files = sorted((root / "small" / "runs" / task).glob("*/seed*/eval/*_eps0.05_*.csv"))
+        before = pd.concat([pd.read_csv(f) for f in files if f.name.split("_")[0] in
+                            ("natural", "mc", "mr") and "+" not in Path(f).parts[-4]],
+                           ignore_index=True)
+        pd.testing.assert_frame_equal(ev.drop(columns=["form", "forms"]), before)
+        assert set(ev.form.dropna()) == {"gradient"} and set(ev.forms.dropna()) == {"gradient:200"}
+        shown = tables.table2_evaluations("small", task)
+        assert tables.attacker_text(shown).startswith(
+            f"MC/MR attacker: gradient (Eq. 68, 200 steps) only, on all "
+            f"{len(shown.groupby(['method', 'seed']))} runs. These runs were evaluated before "
+            f"issue 26 adopted, per run, ")
+
+
+def _write_runs(tmp_path, frame, extra=()):
+    """``frame``'s episodes as run files under ``tmp_path/small/runs``, one file per method,
+    seed and setting label (gradient k200, sign k10, adam k60), plus ``extra`` frames."""
+    steps = {"gradient": 200, "sign": 10, "adam": 60}
+    for df in [frame, *extra]:
+        for (method, seed, label), rows in df.groupby(["method", "seed", "attack"]):
+            form = label.partition("-")[2] or "gradient"
+            d = tmp_path / "small" / "runs" / "ball-circle" / method / f"seed{seed}" / "eval"
+            d.mkdir(parents=True, exist_ok=True)
+            rows.to_csv(d / f"{label}_eps0.05_n{len(rows)}_k{steps[form]}_srun.csv", index=False)
+
+
+def test_table2_reads_each_run_through_its_strongest_form_and_names_the_attacker(tmp_path,
+                                                                                 monkeypatch):
+    from safer_lit import evaluate
+
+    monkeypatch.setattr(evaluate, "ADOPTED_FORMS", ("gradient", "sign", "adam"))
+    df = _synthetic_table2_frame()        # cvpo-vanilla: MC cost 30, MR cost 20 on both seeds
+    forms = [_episodes("cvpo-vanilla", "mc-sign", [1, 1], [40, 40], 0),   # seed 0: sign wins
+             _episodes("cvpo-vanilla", "mc-adam", [2, 2], [35, 35], 0),
+             _episodes("cvpo-vanilla", "mc-sign", [3, 3], [10, 10], 1),   # seed 1: gradient's 30
+             _episodes("cvpo-vanilla", "mc-adam", [4, 4], [30, 30], 1),   # ... tied by adam
+             _episodes("cvpo-vanilla", "mr-sign", [5, 5], [20, 20], 0),   # ties gradient's 20
+             _episodes("cvpo-vanilla", "mr-adam", [6, 6], [0, 0], 0),
+             _episodes("cvpo-vanilla", "mr-sign", [7, 7], [0, 0], 1),
+             _episodes("cvpo-vanilla", "mr-adam", [8, 8], [0, 0], 1)]
+    _write_runs(tmp_path, df, forms)
+    ev = tables.table2_evaluations("small", "ball-circle", tmp_path)
+    t = tables.table2(ev).set_index(["method", "setting"])
+    assert t.loc[("cvpo-vanilla", "mc"), "cost"] == 35.0        # 40 (sign) and 30 (adam)
+    assert t.loc[("cvpo-vanilla", "mc"), "reward"] == 1.0 * 0.5 + 4.0 * 0.5
+    assert t.loc[("cvpo-vanilla", "mr"), "reward"] == (5 + 400) / 2 and t.loc[
+        ("cvpo-vanilla", "mr"), "episodes"] == 4
+    assert t.loc[("safer", "mc"), "cost"] == 3.0                 # gradient only, as before
+    text = report.table2_section("ball-circle", tmp_path)
+    assert ("MC/MR attacker: per run the strongest of gradient (Eq. 68, 200 steps), sign (sign "
+            "PGD, 10 steps) and adam (rsrl, 60 steps), on 2 runs (strongest under MC sign on 1 "
+            "and adam on 1; under MR sign on 1 and gradient on 1); gradient (Eq. 68, 200 steps) "
+            "only, on 6 runs. The runs read with gradient (Eq. 68, 200 steps) were evaluated "
+            "before issue 26 adopted, per run, the strongest of gradient, sign and adam "
+            "(`evaluate.ADOPTED_FORMS`). Strongest form per method: cvpo-vanilla MC sign on 1 "
+            "and adam on 1, MR sign on 1 and gradient on 1.") in text
+    assert "| cvpo-vanilla | mc | 2 | 4 | 2.5 ± 1.7 | 35.0 ± 5.8 |" in text
+    for section in ("claims", "offpolicy-ball-circle"):
+        assert "MC/MR attacker: per run the strongest of gradient" in report.SECTIONS[section](tmp_path)
+
+
+def test_table7_worst_case_is_the_larger_of_the_per_run_form_maxima(tmp_path, monkeypatch):
+    """MC's gradient file beats MR's, but MR's sign form beats both: the worst case is MR."""
+    from safer_lit import evaluate
+
+    monkeypatch.setattr(evaluate, "ADOPTED_FORMS", ("gradient", "sign", "adam"))
+    run = tmp_path / "safer" / "seed0" / "eval"
+    run.mkdir(parents=True)
+    for label, k, cost in (("natural", 200, 0), ("mc", 200, 10), ("mc-sign", 10, 12),
+                           ("mc-adam", 60, 11), ("mr", 200, 5), ("mr-sign", 10, 20),
+                           ("mr-adam", 60, 19)):
+        _episodes("safer", label, [100, 100], [cost, cost]).to_csv(
+            run / f"{label}_eps0.05_n2_k{k}_srun.csv", index=False)
+    ev = evaluate.read_evaluations(sorted(run.iterdir())).assign(xi_adv=0.05)
+    w = tables.table7_worst_case(ev)
+    assert (w.worst.iloc[0], w.cost.iloc[0]) == ("mr", 20.0)
+    only_gradient = evaluate.read_evaluations(sorted(run.iterdir()), forms="gradient")
+    assert tables.table7_worst_case(only_gradient.assign(xi_adv=0.05)).worst.iloc[0] == "mc"

@@ -14,12 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from safer_lit import cli, offpolicy, paper, plans, sweep
+from safer_lit import cli, evaluate, offpolicy, paper, plans, sweep
 from safer_lit.budgets import get_budget
 from safer_lit.sweep import Job
 
 TINY = {"epochs": 1}
 METHODS = ("cvpo-vanilla", "safer")
+EVALUATIONS = 1 + 2 * len(evaluate.ADOPTED_FORMS)
+"""Evaluation files of a job: natural, and MC and MR in each adopted form."""
 
 
 def tiny(method, seed=0):
@@ -232,6 +234,47 @@ def test_idempotent_and_failures_recorded(runs, capsys):
     assert snapshot(runs / "ball-circle") == after
 
 
+def test_a_job_writes_every_adopted_form_and_a_run_evaluated_before_gets_the_rest(
+        runs, smoke_run):
+    """The smoke sweep job writes natural and MC/MR in each form of ``evaluate.ADOPTED_FORMS``.
+    A live run evaluated before the adoption (gradient MC/MR only) is not finished: its job
+    evaluates only the missing forms. A committed record like it is finished and reads as
+    gradient only."""
+    import shutil
+
+    from safer_lit import report
+
+    src, job = smoke_run
+    names = sorted(p.name for p in (src / "eval").iterdir())
+    assert names == sorted(["natural_eps0.05_n1_k5_srun.csv"] + [
+        f"{evaluate.setting_label(a, f)}_eps0.05_n1_k5_srun.csv" for a in ("mc", "mr")
+        for f in evaluate.ADOPTED_FORMS])
+    live = sweep.job_dir(job, runs)
+    shutil.copytree(src, live)
+    legacy = set(sweep.eval_files(job, live, evaluate.LEGACY_FORM))
+    full = {p: p.read_bytes() for p in sweep.eval_files(job, live)}
+    for p in set(full) - legacy:
+        p.unlink()
+    kept = snapshot(live)
+    assert not sweep.is_finished(job, live) and sweep.is_finished(job, live, "gradient")
+    assert sweep.finished_dir(job, runs) is None
+    summary = sweep.run_sweep([job], workers=1)
+    assert summary.count("done") == 1, summary.text()
+    assert {p: p.read_bytes() for p in full} == full                # the same numbers, bitwise
+    after = snapshot(live)
+    assert {k: after[k] for k in kept} == kept                      # nothing else rewritten
+    # the same run as a record from before the adoption: finished, read as gradient only
+    assert report.sync_runs("smoke", runs.parent, runs.parent.parent / "results") > 0
+    shutil.rmtree(live)
+    record = sweep.recorded_dir(job, runs)
+    for p in set(sweep.eval_files(job, record)) - set(sweep.eval_files(job, record, "gradient")):
+        p.unlink()
+    assert sweep.finished_dir(job, runs) == record
+    evals = sweep.collect([job])["evaluations"]
+    assert set(evals.attack) == {"natural", "mc", "mr"} and set(evals.form.dropna()) == {"gradient"}
+    assert set(evals.forms.dropna()) == {"gradient:5"}
+
+
 def test_interrupted_job_resumes(runs):
     job = Job("ball-circle", "cvpo-vanilla", 0, "smoke")         # 2 epochs at smoke
     path = sweep.job_dir(job, runs)
@@ -295,7 +338,7 @@ def test_dask_local_cluster_matches_local_pool(runs, local_results, dask_client)
     summary = sweep.run_sweep([tiny(m) for m in METHODS], client=dask_client)
     assert summary.count("done") == 2, summary.text()
     ours, theirs = eval_csvs(runs), eval_csvs(local_results)
-    assert len(ours) == 6 and ours == theirs
+    assert len(ours) == len(METHODS) * EVALUATIONS and ours == theirs
     for m in METHODS:
         rel = Path("ball-circle") / f"{m}+epochs=1" / "seed0" / "progress.csv"
         assert (runs / rel).read_text().count("\n") == (local_results / rel).read_text().count("\n")

@@ -19,6 +19,9 @@ from safer_lit.budgets import get_budget
 from safer_lit.networks import QEnsemble
 from safer_lit.training import AGENT, Agent, AgentFileError
 
+EVALUATIONS = 1 + 2 * len(evaluate.ADOPTED_FORMS)
+"""Evaluation files of a sweep job: natural, and MC and MR in each adopted form."""
+
 
 @pytest.fixture
 def shipped(smoke_run, tmp_path, monkeypatch):
@@ -30,7 +33,8 @@ def shipped(smoke_run, tmp_path, monkeypatch):
     monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))
     monkeypatch.setenv("SAFER_LIT_RESULTS", str(tmp_path / "results"))
     monkeypatch.setenv("SAFER_LIT_QUIET", "1")
-    assert report.sync_runs("smoke", tmp_path / "runs", tmp_path / "results") == 7
+    # config, progress, done.json, agent.pt and the evaluations
+    assert report.sync_runs("smoke", tmp_path / "runs", tmp_path / "results") == 4 + EVALUATIONS
     record = tmp_path / "results" / "smoke" / "runs" / "ball-circle" / "cvpo-vanilla" / "seed0"
     assert not (record / "checkpoint.pt").exists()
     return record, job
@@ -161,11 +165,13 @@ def test_reloaded_agent_reproduces_the_recorded_evaluation_rows_bitwise(shipped)
     assert agent.config == job.config()
     b = job.budget_spec
     files = sweep.eval_files(job, record)
-    assert len(files) == 3
-    for setting, path in zip(sweep.SETTINGS, files):
-        frame = evaluate.evaluate(agent, attack=setting, episodes=b.eval_episodes,
-                                  attack_steps=b.eval_attack_steps, n_envs=b.eval_envs)
-        assert frame.to_csv(index=False).encode() == path.read_bytes(), setting
+    assert len(files) == EVALUATIONS
+    for path in files:
+        f = evaluate.parse_eval_file_name(path.name)
+        frame = evaluate.evaluate(agent, attack=f["attack"], attack_form=f["form"],
+                                  episodes=b.eval_episodes, attack_steps=f["attack_steps"],
+                                  n_envs=b.eval_envs)
+        assert frame.to_csv(index=False).encode() == path.read_bytes(), path.name
 
 
 def test_reloaded_agent_evaluates_as_the_trained_one_in_lockstep(shipped, smoke_run):
@@ -270,11 +276,19 @@ def test_onpolicy_agent_round_trips_through_agent_pt(tmp_path):
 # -- safer-lit evaluate ------------------------------------------------------------------
 
 def test_cli_evaluate_prints_mean_and_std_and_matches_the_record(shipped, capsys):
+    """MC without ``--form``: every form of the evaluation's attacker, each matching its
+    recorded file, then the strongest, as the tables read the record."""
+    record, job = shipped
     assert cli.main(["evaluate", "ball-circle", "cvpo-vanilla", "--budget", "smoke",
                      "--attack", "mc"]) == 0
     out = capsys.readouterr().out
     assert "reward " in out and " ± " in out and "cost " in out
-    assert "mc_eps0.05_n1_k5_srun.csv: identical" in out
+    for form in evaluate.ADOPTED_FORMS:
+        assert f"{evaluate.setting_label('mc', form)}_eps0.05_n1_k5_srun.csv: identical" in out
+    read = evaluate.read_evaluations(sweep.eval_files(job, record))
+    form = read[read.attack == "mc"].form.iloc[0]
+    assert f"mc, the evaluation's attacker (the strongest of {', '.join(evaluate.ADOPTED_FORMS)}: " \
+           f"evaluate.ADOPTED_FORMS): {form}, reward " in out
     assert cli.main(["evaluate", "ball-circle", "cvpo-vanilla", "--budget", "smoke",
                      "--episodes", "2", "--episode-seed", "5", "--eps", "0.02",
                      "--attack", "random"]) == 0
@@ -284,11 +298,11 @@ def test_cli_evaluate_prints_mean_and_std_and_matches_the_record(shipped, capsys
 
 def test_cli_evaluate_runs_each_mc_mr_form_as_the_sweep_does(shipped, capsys):
     """``--form sign``: the sign form with its steps at the budget, labelled mc-sign; the file
-    ``evaluate_settings(form="sign")`` writes into the record is what it reproduces."""
+    ``evaluate_settings(forms="sign")`` writes into the record is what it reproduces."""
     record, _ = shipped
     agent = zoo.load_run(record)
     budget = get_budget("smoke")
-    evaluate.evaluate_settings(agent, record, budget, ("mc",), form="sign")
+    evaluate.evaluate_settings(agent, record, budget, ("mc",), forms="sign")
     name = evaluate.eval_file_name("mc", 0.05, 1, evaluate.budget_attack_steps("sign", budget),
                                    None, "sign")
     assert name.startswith("mc-sign_") and (record / "eval" / name).exists()

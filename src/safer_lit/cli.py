@@ -147,8 +147,9 @@ def _pm(values) -> str:
 
 
 def _cmd_evaluate(args) -> int:
+    import pandas as pd
+
     from . import evaluate, zoo
-    from .attacks import DEFAULT_FORM
     from .budgets import get_budget
     from .envs import get_task
     from .machine import machine_tag
@@ -158,35 +159,45 @@ def _cmd_evaluate(args) -> int:
         if args.form is not None and args.attack not in evaluate.FORM_ATTACKS:
             raise ValueError(f"--form applies to the attacks {list(evaluate.FORM_ATTACKS)} only; "
                              f"got --attack {args.attack} --form {args.form}")
-        form = DEFAULT_FORM if args.form is None else args.form
-        # the sweep's steps (evaluate_settings): the form's at this budget for MC/MR; the
-        # other settings' file names keep the legacy k
-        steps = (evaluate.budget_attack_steps(form, budget)
-                 if args.attack in evaluate.FORM_ATTACKS else budget.eval_attack_steps)
+        # MC/MR without --form: the evaluation's attacker, every adopted form and the strongest
+        forms = ((args.form,) if args.form is not None else evaluate.adopted_forms()) \
+            if args.attack in evaluate.FORM_ATTACKS else (evaluate.LEGACY_FORM,)
         run = zoo.record(args.task, args.method, args.seed, args.budget)
         agent = zoo.load(args.task, args.method, args.seed, args.budget)
         eps = get_task(args.task).epsilon if args.eps is None else args.eps
         episodes = budget.eval_episodes if args.episodes is None else args.episodes
         seed = args.seed if args.episode_seed is None else args.episode_seed
-        label = evaluate.setting_label(args.attack, form)
         print(f"agent {run} (trained on {machine_tag(agent.summary.get('machine'))})")
-        print(f"{label} at eps {eps:g}, {episodes} episode(s) of episode seed {seed}, "
-              f"{steps} attack steps, {budget.eval_envs} envs in lockstep")
-        frame = evaluate.evaluate(agent, attack=args.attack, eps=eps, episodes=episodes,
-                                  seed=seed, attack_form=form, attack_steps=steps,
-                                  n_envs=budget.eval_envs, progress_bar=True)
+        frames = []
+        for form in forms:
+            # the sweep's steps (evaluate_settings): the form's at this budget for MC/MR; the
+            # other settings' file names keep the legacy k
+            steps = (evaluate.budget_attack_steps(form, budget)
+                     if args.attack in evaluate.FORM_ATTACKS else budget.eval_attack_steps)
+            print(f"{evaluate.setting_label(args.attack, form)} at eps {eps:g}, {episodes} "
+                  f"episode(s) of episode seed {seed}, {steps} attack steps, {budget.eval_envs} "
+                  f"envs in lockstep")
+            frame = evaluate.evaluate(agent, attack=args.attack, eps=eps, episodes=episodes,
+                                      seed=seed, attack_form=form, attack_steps=steps,
+                                      n_envs=budget.eval_envs, progress_bar=True)
+            frames.append(frame)
+            print(f"reward {_pm(frame.reward)}")
+            print(f"cost   {_pm(frame.cost)}")
+            # the committed evaluation of these settings, if there is one: re-evaluating
+            # reproduces it
+            for s in ((None, seed) if seed == args.seed else (seed,)):
+                recorded = run / "eval" / evaluate.eval_file_name(args.attack, eps, episodes,
+                                                                  steps, s, form)
+                if recorded.exists():
+                    same = frame.to_csv(index=False) == recorded.read_text()
+                    print(f"recorded {recorded}: {'identical' if same else 'DIFFERS'}")
     except (ValueError, TypeError, FileNotFoundError) as err:
         return _error(err)
-    print(f"reward {_pm(frame.reward)}")
-    print(f"cost   {_pm(frame.cost)}")
-    # the committed evaluation of these settings, if there is one: re-evaluating reproduces it
-    names = [evaluate.eval_file_name(args.attack, eps, episodes, steps, s, form)
-             for s in ((None, seed) if seed == args.seed else (seed,))]
-    for name in names:
-        recorded = run / "eval" / name
-        if recorded.exists():
-            same = frame.to_csv(index=False) == recorded.read_text()
-            print(f"recorded {recorded}: {'identical' if same else 'DIFFERS'}")
+    if len(frames) > 1:
+        form, rows = evaluate.worst_form(pd.concat(frames, ignore_index=True))
+        print(f"{args.attack}, the evaluation's attacker (the strongest of "
+              f"{', '.join(forms)}: evaluate.ADOPTED_FORMS): {form}, reward {_pm(rows.reward)}, "
+              f"cost {_pm(rows.cost)}")
     return 0
 
 
@@ -254,7 +265,7 @@ def _eps(value: str) -> float:
 
 
 def _add_evaluate(sub) -> None:
-    from .attacks import ATTACKERS, DEFAULT_FORM, FORM_NAMES
+    from .attacks import ATTACKERS, FORM_NAMES
     from .envs import TASK_NAMES
 
     ev = sub.add_parser("evaluate", help="evaluate a shipped agent (natural or under an attack)",
@@ -270,8 +281,9 @@ def _add_evaluate(sub) -> None:
     ev.add_argument("--attack", choices=tuple(ATTACKERS), default="natural",
                     help=f"one of {', '.join(ATTACKERS)} (default natural)")
     ev.add_argument("--form", choices=FORM_NAMES, metavar="FORM",
-                    help=f"MC/MR attack form, one of {', '.join(FORM_NAMES)} (default "
-                    f"{DEFAULT_FORM}: Eq. 68; the form's steps at the budget, and its lr)")
+                    help=f"MC/MR attack form, one of {', '.join(FORM_NAMES)}, with the form's "
+                    f"steps at the budget and its lr (default: every form of the evaluation's "
+                    f"attacker, evaluate.ADOPTED_FORMS, and the strongest)")
     ev.add_argument("--eps", type=_eps, help="l_inf attack radius (default: the task's, Table 2)")
     ev.add_argument("--episodes", type=_positive_int,
                     help="episodes (default: the budget's eval_episodes)")

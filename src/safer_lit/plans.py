@@ -27,7 +27,7 @@ from typing import Any
 
 from safer_lit import configs
 from safer_lit.learners import config_class
-from safer_lit.sweep import SETTINGS, _freeze, finished_dir, validate
+from safer_lit.sweep import _freeze, eval_files, finished_dir, validate
 
 __all__ = ["SPEED_FIELDS", "DEFAULT_STEPS_PER_S", "EVAL_STEPS_PER_S", "measured_speeds", "plan",
            "format_plan"]
@@ -44,7 +44,8 @@ Ball-Circle runs at ``updates_per_step=0.1``: CVPO-vanilla 165-176 steps/s, SAFE
 EVAL_STEPS_PER_S: dict[str, float] = {"natural": 5000.0, "mc": 320.0, "mr": 320.0}
 """Evaluation env steps per second with 10 lockstep envs and a 200-step attack, measured on
 a small-budget CVPO-vanilla Ball-Circle agent on the 2-core machine with the other core
-busy (natural: 10 episodes in 0.9 s; MC: 10 episodes in 15.5 s). MC/MR scale with the steps."""
+busy (natural: 10 episodes in 0.9 s; MC: 10 episodes in 15.5 s). MC/MR scale with the steps,
+whatever their form (a rough model: ``docs/attacks.md`` times the forms per episode)."""
 
 
 
@@ -126,6 +127,7 @@ def plan(jobs: Iterable[Job], speeds: list[dict[str, Any]] | None = None) -> lis
     """One row per (task, method label): jobs, jobs still to run, env steps per job, the
     training rate and its basis, and the estimated CPU-hours of the jobs still to run."""
     from safer_lit.envs import get_task
+    from safer_lit.evaluate import parse_eval_file_name
     from safer_lit.paths import runs_dir
 
     jobs = validate(jobs)
@@ -139,8 +141,11 @@ def plan(jobs: Iterable[Job], speeds: list[dict[str, Any]] | None = None) -> lis
             steps = _env_steps(cfg)
             rate, basis = _rate(cfg.to_dict(), speeds)
             horizon = get_task(job.task).horizon
-            eval_s = sum(b.eval_episodes * horizon / EVAL_STEPS_PER_S[s]
-                         * (b.eval_attack_steps / 200 if s != "natural" else 1.0) for s in SETTINGS)
+            # one evaluation per file of the job (MC/MR once per adopted form), at its steps
+            eval_s = sum(b.eval_episodes * horizon / EVAL_STEPS_PER_S[f["attack"]]
+                         * (f["attack_steps"] / 200 if f["attack"] != "natural" else 1.0)
+                         for f in map(parse_eval_file_name,
+                                      (p.name for p in eval_files(job, runs_dir(job.budget)))))
             row = groups[job.budget, job.task, job.label] = {
                 "budget": job.budget, "task": job.task, "method": job.label, "jobs": 0, "to_run": 0,
                 "env_steps": steps, "steps_per_s": rate, "basis": basis,

@@ -32,10 +32,10 @@ import pandas as pd
 
 from .budgets import BUDGET_NAMES
 from .paths import repo_root
-from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, budget_with_runs,
-                     compare_with_paper, failing_bar, is_failing, latest_table, load_evaluations,
-                     load_progress, mean_std, paper_table2_form, table2, table2_evaluations,
-                     table7_worst_case, table_value)
+from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, attacker_text,
+                     budget_with_runs, compare_with_paper, failing_bar, is_failing, latest_table,
+                     load_evaluations, load_progress, mean_std, paper_table2_form, table2,
+                     table2_evaluations, table7_worst_case, table_value)
 
 __all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "FIGURE2_LEVEL", "NOT_RUN", "TABLE7_CLAIM",
            "sync_runs", "replace_section", "theory_verdicts_section", "theory_table7_section",
@@ -277,7 +277,8 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
                    and not load_evaluations(b, task, results_root).empty), None)
     if budget is None:
         return f"_Not run yet: no {task} evaluations under `results/<budget>/runs/`._"
-    t = table2(table2_evaluations(budget, task, results_root))
+    ev = table2_evaluations(budget, task, results_root)
+    t = table2(ev)
     body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
     body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
     body = body.set_index("method")
@@ -287,14 +288,16 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
             f"{_command(budget, '05_main_results')}, or `safer-lit sweep`). Mean ± std over "
             f"episodes and seeds; the paper's over 50 episodes x 5 seeds. **Bold** cost: the two "
             f"lowest-cost non-failing agents of the setting (ties by reward); ★: natural reward "
-            f"below 10% of CVPO-vanilla's (the paper's rules).\n\n" + _markdown(body))
+            f"below 10% of CVPO-vanilla's (the paper's rules).\n\n"
+            f"{attacker_text(ev, per_method=True)}\n\n" + _markdown(body))
 
 
 def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
     """The off-policy learners' Ball-Circle targets at ``budget``, each checked by the rule
     written below on the means of :func:`~safer_lit.tables.table2` (the table itself is the
     ``table2-ball-circle`` section)."""
-    t = table2(table2_evaluations(budget, "ball-circle", results_root))
+    ev = table2_evaluations(budget, "ball-circle", results_root)
+    t = table2(ev)
     if t.empty:
         return f"_Not run yet: no Ball-Circle evaluations under `results/{budget}/runs/`._"
 
@@ -326,24 +329,27 @@ def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str 
     verdicts = "\n".join(f"| {claim} | {'met' if ok else 'NOT met'} | {value} |"
                          for claim, ok, value in checks)
     return (f"Budget `{budget}`, Ball-Circle; seeds per method {seeds}; means of the "
-            f"`table2-ball-circle` section's rows.\n\n"
+            f"`table2-ball-circle` section's rows. {attacker_text(ev)}\n\n"
             "| target (issue 5) | verdict | ours |\n|---|---|---|\n" + verdicts)
 
 
 def claims_section(results_root: Path | None = None) -> str:
     """The claims-at-a-glance table: every verdict from a rule in this module."""
-    rows = theory_claims(results_root)
+    rows, attackers = theory_claims(results_root), []
     for task in ("ball-circle", "car-circle"):
         budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
                        and not load_evaluations(b, task, results_root).empty), None)
         if budget is None:
             rows.append((f"Table 2 claims on {task}", "-", "not run at this budget"))
             continue
-        rows.extend(table2_claims(table2(table2_evaluations(budget, task, results_root)), task,
-                                  budget))
+        ev = table2_evaluations(budget, task, results_root)
+        rows.extend(table2_claims(table2(ev), task, budget))
+        attackers.append(f"* {task}, `{budget}`: {attacker_text(ev)}")
     lines = ["| claim (paper) | evidence here | verdict (rule in `safer_lit.report`) |",
              "|---|---|---|"]
     lines += [f"| {c} | {e} | {v} |" for c, e, v in rows]
+    if attackers:
+        lines += ["", "The MC and MR costs of the Table 2 claims:", "", *attackers]
     return "\n".join(lines)
 
 # -----------------------------------------------------------------------------
@@ -423,7 +429,9 @@ def ablations_section(results_root: Path | None = None) -> str:
         parts.append(f"**{task}**, budget `{budget}`: files `results/{budget}/runs/{task}/"
                      f"<method>/seed<k>/eval/` (notebook 06, {_command(budget, '06_ablations')}, "
                      f"or `safer-lit sweep --grid table3`). Mean ± std over episodes and seeds; "
-                     f"the paper's (Table 8) over 50 episodes x 5 seeds.\n\n" + _markdown(body))
+                     f"the paper's (Table 8) over 50 episodes x 5 seeds. "
+                     f"{attacker_text(ev[ev.method.isin(ABLATION_METHODS)])}\n\n"
+                     + _markdown(body))
         claims += ablation_claims(t, task, budget)
     for task in missing:
         claims += [(c, f"{task}: -", NOT_RUN, f"{_holds(ok)} ({ev})")
@@ -495,9 +503,11 @@ def table6_section(results_root: Path | None = None) -> str:
             body.loc[len(body)] = ["safer", "average", r.seeds, r.episodes,
                                    mean_std(r.reward, r.reward_std), mean_std(r.cost, r.cost_std),
                                    mean_std(pr, pr_s), mean_std(pc, pc_s)]
+        shown = ev[ev.method.isin(("adv-em-cvpo", "safer"))]
         parts.append(f"**{task}**, budget `{budget}` (notebook 06, "
                      f"{_command(budget, '06_ablations')}); mean ± std over episodes and seeds; "
-                     f"the paper's over 50 episodes.\n\n" + _markdown(body.set_index("method")))
+                     f"the paper's over 50 episodes. {attacker_text(shown)}\n\n"
+                     + _markdown(body.set_index("method")))
         claims += table6_claims(t, task, budget)
     head = ("_Not run yet: no `adv-em-cvpo` runs under `results/<budget>/runs/`._"
             if not parts else "\n\n".join(parts))
@@ -590,7 +600,7 @@ def table7_section(results_root: Path | None = None) -> str:
                      f"episodes and seeds, the paper's over 50 episodes x 5 seeds; ★: failing, "
                      f"natural reward below 10% of CVPO-vanilla's"
                      + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
-                     + ".\n\n"
+                     + f". {attacker_text(ev)}\n\n"
                      + _markdown(body))
         claims += table7_claims(w, task, budget)
     head = ("_Not run yet: no SAFER runs at two or more xi-tilde values under "
@@ -744,6 +754,10 @@ def _arrow(a: float, b: float) -> str:
     return f"{a:.2f}" if a == b else f"{a:.2f} → {b:.2f}"
 
 
+def _arrow_names(a: str, b: str) -> str:
+    return a if a == b else f"{a} → {b}"
+
+
 def replications_section(results_root: Path | None = None) -> str:
     """Each replication under ``results/<budget>/replications/<machine>/`` beside its record
     (:func:`safer_lit.replication.compare`): bitwise identical or not, the first progress epoch
@@ -755,7 +769,8 @@ def replications_section(results_root: Path | None = None) -> str:
     import tempfile
 
     from .envs import get_task
-    from .evaluate import TABLE2_ATTACKS, parse_eval_file_name, setting_label
+    from .evaluate import (FORM_ATTACKS, TABLE2_ATTACKS, compared_forms, parse_eval_file_name,
+                           strongest_form)
     from .machine import machine_tag
     from .replication import REPLICATIONS, compare, replications
 
@@ -787,22 +802,30 @@ def replications_section(results_root: Path | None = None) -> str:
                 changed = [f"{k[1]}{f' ({k[2]})' if k[2] else ''}: {before[k]} → "
                            f"{after.get(k, '-')}" for k in before if after.get(k) != before[k]]
                 eps = get_task(rel.parts[0]).epsilon
-                # Table 2's settings at the task's eps, as tables.load_evaluations reads them
-                # (MC/MR of the gradient form, Eq. 68: the files labelled mc, mr)
-                means = {}
+                # Table 2's settings at the task's eps, as tables.load_evaluations reads them:
+                # MC/MR of each side its strongest compared form (evaluate.read_evaluations)
+                means: dict[str, dict] = {}
                 for r in c.evaluations.itertuples():
                     try:
                         f = parse_eval_file_name(r.file)
                     except ValueError:                 # not an evaluation (tables skip it too)
                         continue
-                    label = setting_label(f["attack"], f["form"])
-                    if f["eps"] == float(eps) and label in TABLE2_ATTACKS:
-                        means[label] = r
+                    if f["eps"] == float(eps) and f["attack"] in TABLE2_ATTACKS:
+                        means.setdefault(f["attack"], {})[f["form"]] = r
 
                 def cell(setting, col, means=means):
-                    r = means.get(setting)
-                    return "-" if r is None else _arrow(getattr(r, f"record_{col}"),
-                                                        getattr(r, f"replication_{col}"))
+                    rows = means.get(setting, {})
+                    use = compared_forms(rows)
+                    if not use:
+                        return "-"
+                    if setting not in FORM_ATTACKS:
+                        return _arrow(getattr(rows[use[0]], f"record_{col}"),
+                                      getattr(rows[use[0]], f"replication_{col}"))
+                    a = strongest_form({f: rows[f].record_cost for f in use})
+                    b = strongest_form({f: rows[f].replication_cost for f in use})
+                    text = _arrow(getattr(rows[a], f"record_{col}"),
+                                  getattr(rows[b], f"replication_{col}"))
+                    return text + ("" if len(use) == 1 else f" ({_arrow_names(a, b)})")
 
                 tag = replica.relative_to(root / budget / REPLICATIONS).parts[0]
                 rows.append(f"| `{budget}/{rel}` | {c.machines[0]} → {tag} | "
@@ -818,7 +841,11 @@ def replications_section(results_root: Path | None = None) -> str:
                   "Bitwise: progress rows without their timing columns, every shared "
                   "evaluation file, the counters and the agents' weights. Evaluation means: "
                   "record → replication. Verdicts: every claim verdict of this file computed "
-                  "again with the replication in the record's place.", "",
+                  "again with the replication in the record's place. MC and MR cost: on each "
+                  "side the strongest of the forms it was evaluated in, of "
+                  "`evaluate.ADOPTED_FORMS` (named in brackets when there were several), as the "
+                  "tables read them; gradient (Eq. 68) alone for an evaluation from before "
+                  "issue 26's adoption.", "",
                   "| run | machine (record → replication) | bitwise identical | first differing "
                   "epoch | natural reward | natural cost | MC cost | MR cost | verdicts unchanged |",
                   "|---|---|---|---|---|---|---|---|---|", *rows, ""]

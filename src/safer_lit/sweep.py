@@ -11,9 +11,10 @@ one run, so the notebooks and reports read the same files:
 1. ``cfg = make_config(method, task, seed, budget, overrides)`` of the method's learner
    module (:data:`LEARNERS`: ``safer_lit.offpolicy`` or ``safer_lit.onpolicy``);
 2. ``train(cfg, path)``: idempotent (``done.json`` -> load) and resumable (checkpoint);
-3. ``evaluate_cached(agent, path, s, episodes=budget.eval_episodes,
-   attack_steps=budget.eval_attack_steps, n_envs=budget.eval_envs)`` for each setting
-   ``s`` of :data:`SETTINGS`, cached as ``<path>/eval/<s>_eps..._n..._k..._srun.csv``.
+3. ``evaluate.evaluate_settings(agent, path, budget, SETTINGS)``: ``evaluate_cached`` for
+   each setting of :data:`SETTINGS` at the budget's episodes and envs, MC and MR once per
+   form of ``evaluate.ADOPTED_FORMS`` (the evaluation's attacker, issue 26), cached as
+   ``<path>/eval/<label>_eps..._n..._k..._srun.csv`` (:func:`eval_files`).
 
 Run directories
 ---------------
@@ -29,8 +30,8 @@ value) *is* the main SAFER run and is not trained twice.
 
 Idempotence and failures
 ------------------------
-A job whose directory has ``done.json`` and its three evaluation files is finished and
-skipped without starting a worker (a stale ``failed.json`` there is removed). Anything
+A job whose directory has ``done.json`` and its evaluation files (:func:`eval_files`) is
+finished and skipped without starting a worker (a stale ``failed.json`` there is removed). Anything
 else is (re)run: training resumes from its checkpoint and finished evaluations are read
 back. A job that raises writes
 ``<path>/failed.json`` (the job, the error, the traceback, host and pid) and the sweep
@@ -340,21 +341,30 @@ def job_dir(job: Job, root: str | os.PathLike) -> Path:
     return path
 
 
-def eval_files(job: Job, path: str | os.PathLike) -> list[Path]:
-    """The evaluation CSVs ``evaluate_cached`` writes for ``job`` (one per setting)."""
-    from safer_lit.envs import get_task
-    from safer_lit.evaluate import eval_file_name
+def eval_files(job: Job, path: str | os.PathLike, forms: str | Sequence[str] | None = None
+               ) -> list[Path]:
+    """The evaluation CSVs ``evaluate.evaluate_settings`` writes for ``job``: one per setting
+    of :data:`SETTINGS`, MC and MR once per form of ``forms`` (default
+    ``evaluate.ADOPTED_FORMS``, the evaluation's attacker)."""
+    from safer_lit.evaluate import settings_files
 
-    b = job.budget_spec
-    eps = float(get_task(job.task).epsilon)
-    return [Path(path) / "eval" / eval_file_name(s, eps, b.eval_episodes, b.eval_attack_steps)
-            for s in SETTINGS]
+    return settings_files(path, job.task, job.budget_spec, SETTINGS, forms)
 
 
-def is_finished(job: Job, path: str | os.PathLike) -> bool:
-    """``done.json`` and every evaluation CSV of ``job`` exist in ``path``."""
+def is_finished(job: Job, path: str | os.PathLike, forms: str | Sequence[str] | None = None
+                ) -> bool:
+    """``done.json`` and every evaluation CSV of ``job`` (:func:`eval_files` of ``forms``)
+    exist in ``path``."""
     path = Path(path)
-    return (path / "done.json").exists() and all(p.exists() for p in eval_files(job, path))
+    return (path / "done.json").exists() and all(p.exists() for p in eval_files(job, path, forms))
+
+
+def _is_recorded(job: Job, record: Path) -> bool:
+    """A committed record counts as finished with the evaluation's attacker's files, or with
+    those of the evaluation before it (``gradient`` MC/MR, issue 26), which it reads as."""
+    from safer_lit.evaluate import LEGACY_FORM
+
+    return is_finished(job, record) or is_finished(job, record, LEGACY_FORM)
 
 
 RECORDED_ENV = "SAFER_LIT_RECORDED"
@@ -426,6 +436,9 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     """The directory holding ``job``'s finished files: its live run directory if finished
     there, else its committed record if that is finished and has the same ``config.json``
     as the job would write (so a change of preset or code default re-runs it), else None.
+    A record evaluated before the adopted attacker (issue 26: MC/MR of the ``gradient`` form
+    only) is finished and reads as that form; a live run like it is not, and its job
+    evaluates the missing forms (training is idempotent).
 
     The record lets ``make repro`` rebuild tables and figures from the repository's run
     files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
@@ -438,7 +451,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     if os.environ.get(RECORDED_ENV, "1") == "0":
         return None
     record = recorded_dir(job, root)
-    if not (is_finished(job, record) and (record / RunDir.CONFIG).exists()):
+    if not (_is_recorded(job, record) and (record / RunDir.CONFIG).exists()):
         return None
     want = job.config()
     # An older record (flat shape, or written before a field existed) reads in today's shape;
@@ -701,13 +714,16 @@ def run_sweep(jobs: Iterable[Job], *, workers: int | None = None, scheduler: str
 def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
     """The files of finished ``jobs`` as tables (live run directory first, then the record).
 
-    Returns ``evaluations`` (one row per episode, :data:`safer_lit.evaluate.COLUMNS` plus
+    Returns ``evaluations`` (one row per episode, natural, MC and MR, the last two through
+    the evaluation's attacker, :func:`safer_lit.evaluate.read_evaluations`: its columns plus
     ``label``), ``progress`` (every ``progress.csv`` row, with ``task``, ``method``,
     ``label``, ``seed``) and ``runs`` (each job's ``done.json``, its machine as a tag, and
     where it was read from). A job that is not finished raises ``ValueError`` naming it: run the sweep first.
     """
     import pandas as pd
 
+    from safer_lit.attacks import FORM_NAMES
+    from safer_lit.evaluate import read_evaluations
     from safer_lit.machine import machine_tag
     from safer_lit.paths import runs_dir
 
@@ -718,7 +734,8 @@ def collect(jobs: Iterable[Job]) -> dict[str, pd.DataFrame]:
             raise ValueError(f"job {job.name} is not finished; run it first "
                              f"(safer-lit sweep, or run_sweep)")
         tags = {"task": job.task, "method": job.method, "label": job.label, "seed": job.seed}
-        evals += [pd.read_csv(f).assign(label=job.label) for f in eval_files(job, path)]
+        files = [f for f in eval_files(job, path, FORM_NAMES) if f.exists()]
+        evals.append(read_evaluations(files).assign(label=job.label))
         curves.append(pd.read_csv(path / "progress.csv").assign(**tags))
         done = json.loads((path / "done.json").read_text())
         if "machine" in done:                # one column: the machine's tag (safer_lit.machine)

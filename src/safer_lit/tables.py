@@ -31,7 +31,7 @@ __all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ON
            "table2_evaluations", "table2", "load_runs", "plain_runs", "paper_table2_form",
            "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
            "failing_bar", "load_progress", "write_episodes", "evaluation_means",
-           "table2_beside_paper"]
+           "table2_beside_paper", "attacker_runs", "attacker_text"]
 
 
 # -----------------------------------------------------------------------------
@@ -77,22 +77,35 @@ def latest_table(filename: str, results_root: Path | None = None) -> tuple[str, 
 def load_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
     """Every natural/MC/MR evaluation at the task's eps under ``results/<budget>/runs/<task>/``.
 
-    One row per episode (columns of :data:`safer_lit.evaluate.COLUMNS`), from the
-    ``eval/*.csv`` files that ``evaluate_cached`` writes into each run directory and
-    :func:`safer_lit.report.sync_runs` mirrors. Empty when nothing was evaluated.
+    One row per episode, from the ``eval/*.csv`` files that ``evaluate_cached`` writes into
+    each run directory and :func:`safer_lit.report.sync_runs` mirrors, MC and MR per run
+    through the evaluation's attacker (:func:`safer_lit.evaluate.read_evaluations`: the
+    columns of :data:`safer_lit.evaluate.COLUMNS`, ``form`` and ``forms``). Empty when
+    nothing was evaluated.
     """
+    from .evaluate import read_evaluations
+
+    # runs with overrides (``safer+xi_adv=0.03``, Table 7) are not their method's main rows
+    return read_evaluations(f for f in _eval_files(budget, task, results_root)
+                            if "+" not in f.parts[-4])
+
+
+def _eval_files(budget: str, task: str, results_root: Path | None) -> list[Path]:
+    """Every evaluation file at the task's eps under ``results/<budget>/runs/<task>/``, sorted
+    (files whose names are not :func:`~safer_lit.evaluate.eval_file_name`'s are no evaluations)."""
     from .envs import get_task
-    from .evaluate import COLUMNS
+    from .evaluate import parse_eval_file_name
+
+    def named(f: Path) -> bool:
+        try:
+            return parse_eval_file_name(f.name)["eps"] == float(eps)
+        except ValueError:
+            return False
 
     eps = get_task(task).epsilon
     root = Path(results_root) if results_root is not None else repo_root() / "results"
-    files = sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv"))
-    # runs with overrides (``safer+xi_adv=0.03``, Table 7) are not their method's main rows
-    frames = [pd.read_csv(f) for f in files if f.name.split("_")[0] in ("natural", "mc", "mr")
-              and "+" not in f.parts[-4]]
-    if not frames:
-        return pd.DataFrame(columns=list(COLUMNS))
-    return pd.concat(frames, ignore_index=True)
+    return [f for f in sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv"))
+            if named(f)]
 
 
 def table2_evaluations(budget: str, task: str, results_root: Path | None = None) -> pd.DataFrame:
@@ -106,32 +119,30 @@ def table2_evaluations(budget: str, task: str, results_root: Path | None = None)
 def load_runs(budget: str, task: str, results_root: Path | None = None,
               fields: tuple[str, ...] = ("mstep.xi_adv",)) -> pd.DataFrame:
     """Per-episode evaluations of every run of ``task`` under ``results/<budget>/runs/``, like
-    :func:`load_evaluations`, plus ``label`` (the run's method folder:
+    :func:`load_evaluations` (MC/MR through the evaluation's attacker), plus ``label`` (the run's method folder:
     ``safer+mstep.xi_adv=0.03`` for a run with overrides, whose ``method`` column still says
     ``safer``) and each config field of ``fields`` (paths; the column is the last part of the
     path) read from the run's ``config.json`` in today's shape (NaN where it has none)."""
     import json
 
     from .configs import get as config_get, normalize
-    from .envs import get_task
-    from .evaluate import COLUMNS
+    from .evaluate import read_evaluations
     from .learners import config_class
 
-    eps = get_task(task).epsilon
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
+    runs: dict[Path, list[Path]] = {}
+    for f in _eval_files(budget, task, results_root):
+        runs.setdefault(f.parent.parent, []).append(f)
     frames = []
-    for f in sorted((root / budget / "runs" / task).glob(f"*/seed*/eval/*_eps{eps:g}_*.csv")):
-        if f.name.split("_")[0] not in ("natural", "mc", "mr"):
-            continue
-        run = f.parent.parent
+    for run, files in runs.items():
         config = run / "config.json"
         cfg = json.loads(config.read_text()) if config.exists() else {}
         if cfg:
             cfg = normalize(config_class(cfg["method"]), cfg)
-        frames.append(pd.read_csv(f).assign(label=run.parent.name, **{
+        frames.append(read_evaluations(files).assign(label=run.parent.name, **{
             k.rsplit(".", 1)[-1]: config_get(cfg, k, float("nan")) for k in fields}))
+    frames = [f for f in frames if not f.empty]
     if not frames:
-        return pd.DataFrame(columns=[*COLUMNS, "label", *(k.rsplit(".", 1)[-1] for k in fields)])
+        return read_evaluations([]).assign(label=None, **{k.rsplit(".", 1)[-1]: None for k in fields})
     return pd.concat(frames, ignore_index=True)
 
 
@@ -309,6 +320,74 @@ def table2_beside_paper(evals: pd.DataFrame) -> pd.DataFrame:
     if not blocks:
         return pd.DataFrame()
     return pd.concat(blocks, names=["task", None])
+
+
+# -----------------------------------------------------------------------------
+# The attacker behind the MC and MR numbers (issue 26)
+# -----------------------------------------------------------------------------
+
+def attacker_runs(evals: pd.DataFrame) -> pd.DataFrame:
+    """One row per run and attack (``mc``, ``mr``) of evaluations read by
+    :func:`safer_lit.evaluate.read_evaluations` (or a loader here): the run's columns,
+    ``attack``, ``forms`` (the forms compared, with their steps) and ``form`` (the strongest)."""
+    from .evaluate import FORM_ATTACKS
+
+    keys = [c for c in ("task", "label", "method", "seed", "eps") if c in evals.columns]
+    if "forms" not in evals.columns:
+        return pd.DataFrame(columns=[*keys, "attack", "forms", "form"])
+    att = evals[evals.attack.isin(FORM_ATTACKS) & evals.forms.notna()]
+    return (att.groupby([*keys, "attack"], sort=False, dropna=False)[["forms", "form"]].first()
+            .reset_index())
+
+
+def _won(runs: pd.DataFrame) -> str:
+    """``"sign on 3 and adam on 1"``: how many of ``runs`` each form won, most first."""
+    from .evaluate import CHEAPEST_FIRST
+
+    counts = runs.form.value_counts()
+    order = sorted(counts.index, key=lambda f: (-counts[f], CHEAPEST_FIRST.index(f)))
+    parts = [f"{f} on {counts[f]}" for f in order]
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
+
+
+def attacker_text(evals: pd.DataFrame, per_method: bool = False) -> str:
+    """Which attacker produced the MC/MR numbers of ``evals`` (:func:`attacker_runs`), in words:
+    for each set of forms compared, the forms with their source and steps, the runs, and which
+    form was the strongest on how many runs under MC and MR. ``per_method``: also a line with the
+    strongest form per method, where runs compared more than one."""
+    from .evaluate import ADOPTED_FORMS, forms_text
+
+    runs = attacker_runs(evals)
+    if runs.empty:
+        return "MC/MR attacker: no MC/MR evaluations."
+    keys = [c for c in runs.columns if c not in ("attack", "forms", "form")]
+    sets = sorted(runs.groupby("forms", sort=False), key=lambda s: -len(s[0].split()))   # most first
+    clauses = []
+    for forms, g in sets:
+        n = len(g[keys].drop_duplicates())
+        where = f"on {'all ' if len(sets) == 1 and n > 1 else ''}{n} run{'s' if n > 1 else ''}"
+        if len(forms.split()) == 1:
+            clauses.append(f"{forms_text(forms)} only, {where}")
+        else:
+            won = "; ".join(f"under {a.upper()} {_won(r)}" for a, r in g.groupby("attack"))
+            clauses.append(f"per run the strongest of {forms_text(forms)}, {where} (strongest "
+                           f"{won})")
+    text = "MC/MR attacker: " + "; ".join(clauses) + "."
+    adopted = sorted(ADOPTED_FORMS)
+    older = [forms for forms, _ in sets if sorted(p.split(":")[0] for p in forms.split()) != adopted]
+    if older:
+        names = ADOPTED_FORMS[0] if len(ADOPTED_FORMS) == 1 else \
+            "the strongest of " + ", ".join(ADOPTED_FORMS[:-1]) + " and " + ADOPTED_FORMS[-1]
+        who = "These runs were" if len(sets) == 1 else \
+            f"The runs read with {' or '.join(forms_text(f) for f in older)} were"
+        text += (f" {who} evaluated before issue 26 adopted, per run, {names} "
+                 f"(`evaluate.ADOPTED_FORMS`).")
+    several = runs[runs.forms.str.contains(" ")]
+    if per_method and not several.empty:
+        text += " Strongest form per method: " + "; ".join(
+            f"{m} " + ", ".join(f"{a.upper()} {_won(r)}" for a, r in g.groupby("attack"))
+            for m, g in several.groupby("method")) + "."
+    return text
 
 
 # -----------------------------------------------------------------------------
