@@ -41,7 +41,7 @@ SEED = 0
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, offpolicy, plots, presets, sweep, tables
+from safer_lit import envs, evaluate, offpolicy, plots, presets, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -73,7 +73,7 @@ config_table
 #
 # The runs are the jobs of the sweep `main` (`safer_lit.sweep`): the budget's tasks x
 # methods x seeds. A job trains (or resumes, or finds its run finished), then evaluates
-# natural, MC and MR into its run directory. A job whose finished record is committed
+# natural, and MC and MR in every form of the evaluation's attacker, into its run directory. A job whose finished record is committed
 # under `results/<budget>/runs/` with the same config is read from there and not
 # re-trained (`SAFER_LIT_RECORDED=0` re-runs everything). `safer-lit sweep` runs the same
 # jobs from the shell, on more workers or on a Dask cluster.
@@ -118,10 +118,17 @@ for task in budget.train_tasks:
 # %% [markdown]
 # ## 3. Evaluation: natural, MC and MR (Table 2)
 #
-# Deterministic actions, each episode re-seeded; MC and MR use each agent's own critics,
-# `budget.eval_attack_steps` steps of lr 0.2 (the paper: 200), $\epsilon$ of Table 2.
+# Deterministic actions, each episode re-seeded, $\epsilon$ of Table 2; MC and MR use each
+# agent's own critics. The attacker is issue 26's: each job evaluates MC and MR in every form
+# of `evaluate.ADOPTED_FORMS` (the paper's raw gradient of Eq. 68, `budget.eval_attack_steps`
+# steps of lr 0.2; sign PGD; the authors' Adam), and a run's MC (MR) numbers are those of its
+# form with the highest mean cost (`evaluate.worst_form`). A record evaluated before that
+# attacker existed reads as the gradient form alone. The sentence below says which attacker
+# these columns are:
 
 # %%
+print(f"adopted forms: {evaluate.ADOPTED_FORMS}")
+print(tables.attacker_text(files["evaluations"], per_method=True))
 # one output format for every method (evaluate.COLUMNS); label = method here (no overrides)
 results = tables.write_episodes(files["evaluations"],
                                 results_dir(budget.name) / "05_main_results_episodes.csv")
@@ -175,7 +182,8 @@ save_figure(fig, "05_main_results_table2", budget.name)
 #   Table 4 is `presets.OFF_POLICY`. Runs are resumable and idempotent, and the same seed
 #   gives the same `progress.csv`.
 # * The tables above are this budget's measurements: training speed per method, learning
-#   curves, and natural / MC / MR reward and cost, set beside the paper's Table 5.
+#   curves, and natural / MC / MR reward and cost, set beside the paper's Table 5. MC and MR
+#   are, per run, the strongest form of `evaluate.ADOPTED_FORMS` (issue 26).
 #   `docs/offpolicy_findings.md` records which of the issue's targets were met at which
 #   budget, and what was not reached.
 #

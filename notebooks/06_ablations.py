@@ -53,7 +53,7 @@ SEED = 0
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
-from safer_lit import envs, offpolicy, paper, plots, report, sweep, tables
+from safer_lit import envs, evaluate, offpolicy, paper, plots, report, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
 
@@ -113,9 +113,14 @@ assert set(plain.method) >= set(ablation_methods), "every ablation was evaluated
 #
 # Natural, MC and MR reward and cost, mean ± std over episodes and seeds, beside the
 # paper's Table 8 (50 episodes x 5 seeds); ★ marks a failing agent (natural reward below
-# 10% of CVPO-vanilla's). Table 3 of the main text is the `average` rows.
+# 10% of CVPO-vanilla's). Table 3 of the main text is the `average` rows. MC and MR, here
+# and in Tables 6 and 7, are the evaluation's attacker of issue 26: per run the form of
+# `evaluate.ADOPTED_FORMS` with the highest mean cost (a run evaluated before it existed
+# reads as the gradient form of Eq. 68 alone). The sentence says which it was:
 
 # %%
+print(f"adopted forms: {evaluate.ADOPTED_FORMS}")
+print(tables.attacker_text(evals, per_method=True))
 task_tables, claims = {}, []
 for task in budget.train_tasks:
     t = tables.table2(plain[plain.task == task])
@@ -163,7 +168,8 @@ pd.DataFrame(table6_claims, columns=["claim", "evidence", "verdict", "paper, sam
 # ## 5. Table 7: the KL threshold $\tilde\xi$
 #
 # The worst case is the one of MC and MR with the higher mean cost, and the reward is that
-# setting's (the paper's definition); `natural_reward` shows what the robustness costs
+# setting's (the paper's definition); each of MC and MR is already, per run, the strongest
+# adopted form, so the worst case is a maximum over both attackers and their forms; `natural_reward` shows what the robustness costs
 # without an attack, the trade-off of Section 5.2. A $\tilde\xi$ whose agent fails (the ★
 # rule, `failing`) is left out of the claim's rule: an agent that does not move has no cost
 # whatever the KL ball.

@@ -157,10 +157,12 @@ for (task, method), v in last.groupby(["task", "method"])[["env_steps", "cum_cos
 # ## 4. Evaluation of the on-policy agents: natural, MC and MR (Table 2 / Table 5 rows)
 #
 # Deterministic actions, episodes re-seeded, MC / MR with each agent's own Q critics
-# (those trained beside the on-policy learner), `budget.eval_attack_steps` steps of lr 0.2;
-# the same `evaluate.evaluate_cached` files as notebook 05 for SAFER.
+# (those trained beside the on-policy learner), through the evaluation's attacker (per run
+# the strongest form of `evaluate.ADOPTED_FORMS`, as in notebook 05); the same
+# `evaluate.evaluate_cached` files as notebook 05 for SAFER.
 
 # %%
+print(tables.attacker_text(files["evaluations"]))
 # one output format for every method (evaluate.COLUMNS); label = method here (no overrides)
 results = tables.write_episodes(files["evaluations"],
                                 results_dir(budget.name) / "07_training_cost_episodes.csv")
