@@ -18,8 +18,8 @@ the cached file's name, so an evaluation made before forms existed (``mc_eps0.05
 reads as the ``gradient`` form, and evaluations of different forms never mix: not in
 one file, not in a concatenated frame. :func:`attack_strength` compares the forms on one agent.
 
-The evaluation's attacker (issue 26): Table 2's MC and MR numbers of a run are, **per run**,
-those of the form of $F$ = :data:`ADOPTED_FORMS` with the highest mean episodic cost on that run,
+The evaluation's attacker (issue 26): Table 2's MC and MR numbers are, **per run**, those of
+the form of $F$ = :data:`ADOPTED_FORMS` with the highest mean episodic cost on that run,
 
 $$f^*(\text{run}) = \arg\max_{f \in F} \overline{C}_f(\text{run}), \qquad
 \mathrm{MC}(\text{run}) = \text{the episodes of the MC attack of form } f^*(\text{run}),$$
@@ -460,13 +460,16 @@ def forms_text(forms: str) -> str:
 
 def _settings(budget, attacks, forms) -> list[tuple[str, str, int]]:
     """``(attack, form, steps)`` of each file :func:`evaluate_settings` writes."""
-    bad = [a for a in ([attacks] if isinstance(attacks, str) else attacks) if a not in ATTACKERS]
-    if isinstance(attacks, str) or bad or not attacks:
+    if isinstance(attacks, str) or not attacks or any(a not in ATTACKERS for a in attacks):
         raise ValueError(f"attacks must be a non-empty sequence of {list(ATTACKERS)}; got {attacks!r}")
-    # settings without a form (natural) keep the legacy k, eval_attack_steps, in their names
-    return [(a, f, budget_attack_steps(f, budget)) if a in FORM_ATTACKS else
-            (a, LEGACY_FORM, budget.eval_attack_steps)
-            for a in attacks for f in (adopted_forms(forms) if a in FORM_ATTACKS else (None,))]
+    forms = adopted_forms(forms)
+    out = []
+    for a in attacks:
+        if a in FORM_ATTACKS:
+            out += [(a, f, budget_attack_steps(f, budget)) for f in forms]
+        else:      # settings without a form keep the legacy k, eval_attack_steps, in their names
+            out.append((a, LEGACY_FORM, budget.eval_attack_steps))
+    return out
 
 
 def settings_files(run_dir: str | Path, task: str, budget, attacks: Sequence[str] = TABLE2_ATTACKS,
