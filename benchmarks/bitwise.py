@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bitwise.py --baseline HEAD                 # the working tree vs HEAD
     .venv/bin/python benchmarks/bitwise.py --baseline aea888c --epochs 4
+    .venv/bin/python benchmarks/bitwise.py --baseline 1422b45 --set anchor=update \
+        --set mstep.beta_tilde_schedule=dual --set mstep.loss_impl=terms --set fused_adam=false
 
 Issue 8's acceptance: an optimisation keeps training results bitwise identical for a
 fixed seed, or its change in numbers is explained. For each learner this trains the
@@ -17,6 +19,12 @@ Runs: ``smoke``-budget CVPO-vanilla, SAFER, PPOL and SA-PPOL(MC) on Ball-Circle,
 CVPO-vanilla and SAFER at the peer's matched settings (``_common.MATCHED``) for
 ``--epochs`` epochs of 1000 env steps. Prints one line per run and exits 1 on any
 difference. Not a timing benchmark (``make bench`` skips it: it takes minutes).
+
+``--set PATH=VALUE`` (repeatable) sets a config field on both sides, in every run whose config
+class has it (``anchor`` only in the off-policy runs). A baseline from before a change of
+defaults (``safer_lit.configs.ADOPTED``) trains other numbers by design; the runs agree again
+with the old values set (``safer_lit.configs.PREDATED``), as in the third line above, for
+the commit that adopted issue 20's and 24's defaults against its parent 1422b45.
 """
 
 from __future__ import annotations
@@ -61,8 +69,25 @@ def _digest_tree(obj, prefix: str, out: dict[str, str]) -> None:
         out[prefix] = repr(obj)
 
 
-def one(run: str, epochs: int, out_dir: Path) -> dict:
-    """Train ``run`` into ``out_dir`` in this process; return its digests."""
+def _for(cls, overrides: dict) -> dict:
+    """The ``overrides`` whose paths ``cls`` has (``configs.resolve``)."""
+    if not overrides:
+        return {}
+    from safer_lit import configs
+
+    out = {}
+    for key, value in overrides.items():
+        try:
+            configs.resolve(cls, key)
+        except ValueError:
+            continue
+        out[key] = value
+    return out
+
+
+def one(run: str, epochs: int, out_dir: Path, overrides: dict | None = None) -> dict:
+    """Train ``run`` into ``out_dir`` in this process, with the ``overrides`` its config class
+    has; return its digests."""
     import torch
 
     from safer_lit import offpolicy
@@ -75,14 +100,22 @@ def one(run: str, epochs: int, out_dir: Path) -> dict:
 
     budget_name, method = run.split(":")
     task = _common.TASK
+    overrides = overrides or {}
+
+    def kw(cls) -> dict:    # no keyword without overrides: an old baseline may not take it
+        mine = _for(cls, overrides)
+        return {"overrides": mine} if mine else {}
+
     if method in onpolicy.METHODS:
-        config = onpolicy.make_config(method, task, 0, get_budget("smoke"))
+        config = onpolicy.make_config(method, task, 0, get_budget("smoke"),
+                                      **kw(onpolicy.OnPolicyConfig))
         onpolicy.train(config, out_dir)
     elif budget_name == "smoke":
-        offpolicy.train(offpolicy.make_config(method, task, 0, get_budget("smoke")), out_dir)
+        offpolicy.train(offpolicy.make_config(method, task, 0, get_budget("smoke"),
+                                              **kw(offpolicy.OffPolicyConfig)), out_dir)
     else:
         config = offpolicy.make_config(method, task, 0, get_budget("small"), epochs=epochs,
-                                       **_common.MATCHED)
+                                       **_common.MATCHED, **kw(offpolicy.OffPolicyConfig))
         offpolicy.train(config, out_dir)
     with open(out_dir / "progress.csv", newline="") as f:
         rows = [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in csv.DictReader(f)]
@@ -93,15 +126,35 @@ def one(run: str, epochs: int, out_dir: Path) -> dict:
             "epochs": len(rows), "tensors": tensors}
 
 
-def run_subprocess(run: str, epochs: int, src: Path, tmp: Path) -> dict:
+def run_subprocess(run: str, epochs: int, src: Path, tmp: Path, overrides: dict) -> dict:
     env = {**os.environ, "PYTHONPATH": str(src)}
     out_dir = tmp / f"{src.parent.name}-{run.replace(':', '-')}"
     cmd = [sys.executable, str(Path(__file__).resolve()), "--one", run, "--epochs", str(epochs),
-           "--out", str(out_dir)]
+           "--out", str(out_dir), "--overrides", json.dumps(overrides)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise RuntimeError(f"{run} with {src} failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _parse_set(items: list[str]) -> dict:
+    """``--set`` items as ``{path: value}`` (``notebooks.parse_parameter``); a path that neither
+    learner's config has is refused, naming the config classes."""
+    from safer_lit import configs, offpolicy, onpolicy
+    from safer_lit.notebooks import parse_parameter
+
+    out = {}
+    for item in items:
+        try:
+            key, value = parse_parameter(item)
+        except ValueError as err:
+            raise SystemExit(f"--set {item!r}: {err}") from None
+        classes = (offpolicy.OffPolicyConfig, onpolicy.OnPolicyConfig)
+        if not any(_for(cls, {key: value}) for cls in classes):
+            raise SystemExit(f"--set {item!r}: {key!r} is a field of neither OffPolicyConfig nor "
+                             f"OnPolicyConfig")
+        out[key] = value
+    return out
 
 
 def main() -> None:
@@ -109,29 +162,34 @@ def main() -> None:
     parser.add_argument("--baseline", default="HEAD", help="git revision to compare against")
     parser.add_argument("--epochs", type=int, default=4, help="epochs of the matched runs")
     parser.add_argument("--only", default=None, help="comma-separated subset of " + ",".join(RUNS))
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                        help="a config field set on both sides (repeatable), e.g. anchor=update")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--overrides", default="{}", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(one(args.one, args.epochs, Path(args.out))))
+        print(json.dumps(one(args.one, args.epochs, Path(args.out), json.loads(args.overrides))))
         return
     runs = RUNS if args.only is None else tuple(args.only.split(","))
     unknown = sorted(set(runs) - set(RUNS))
     if unknown:
         raise SystemExit(f"unknown runs {unknown}; choose from {list(RUNS)}")
+    overrides = _parse_set(args.set)
     root = Path(__file__).resolve().parents[1]
     rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", args.baseline],
                          capture_output=True, text=True, check=True).stdout.strip()
     dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "src"],
                            capture_output=True, text=True, check=True).stdout.strip()
-    print(f"this tree ({'uncommitted changes in src/' if dirty else 'clean src/'}) vs {rev}")
+    print(f"this tree ({'uncommitted changes in src/' if dirty else 'clean src/'}) vs {rev}"
+          + (f", both with {overrides}" if overrides else ""))
     failed = False
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         base_src = export_src(rev, tmp / f"rev-{rev}")
         for run in runs:
-            now = run_subprocess(run, args.epochs, root / "src", tmp)
-            base = run_subprocess(run, args.epochs, base_src, tmp)
+            now = run_subprocess(run, args.epochs, root / "src", tmp, overrides)
+            base = run_subprocess(run, args.epochs, base_src, tmp, overrides)
             differ = sorted(k for k in set(now["tensors"]) | set(base["tensors"])
                             if now["tensors"].get(k) != base["tensors"].get(k))
             same = now["progress"] == base["progress"] and not differ

@@ -103,8 +103,6 @@ def test_policy_step_is_the_gradient_of_eq_62(name, impl):
     """One SGD step moves theta by exactly -lr * grad of the hand-written Lagrangian, whichever
     way the terms are computed (term by term, or from the particles' moments)."""
     base = CONFIGS[name]
-    if impl == "fused" and base.stop_gradient:
-        pytest.skip("loss_impl='fused' rejects stop_gradient (test_fused_loss_is_validated)")
     cfg = MStepConfig(**{**base.to_dict(), "loss_impl": impl, "iterations": 1, "lr_beta": 1e-12,
                          "lr_beta_mean": 1e-12, "lr_beta_cov": 1e-12, "lr_beta_tilde": 1e-12})
     actor, old, states, actions, weights, perturbed = problem(dtype=torch.float64, shift_old=0.05)
@@ -185,8 +183,9 @@ def test_beta_tilde_moves_with_the_adversarial_constraint_violation(stop_gradien
     with torch.no_grad():
         ref = actor.distribution(states) if stop_gradient else old.distribution(states)
         kl0 = float(kl_full(ref, actor.distribution(far)).mean())
-    # violated (xi_adv below the KL): beta_tilde rises by lr * (KL - xi_adv)
-    cfg = MStepConfig.safer(iterations=1, xi_adv=1e-4, stop_gradient=stop_gradient)
+    # violated (xi_adv below the KL): beta_tilde rises by lr * (KL - xi_adv), Eq. (65)
+    cfg = MStepConfig.safer(iterations=1, xi_adv=1e-4, stop_gradient=stop_gradient,
+                            beta_tilde_schedule="dual")
     m = MStep(cfg)
     frozen = copy.deepcopy(actor)
     out = m.update(frozen, old, torch.optim.SGD(frozen.parameters(), lr=0.0), states, actions,
@@ -195,7 +194,8 @@ def test_beta_tilde_moves_with_the_adversarial_constraint_violation(stop_gradien
     assert out["beta_tilde"] == pytest.approx(min(cfg.beta_tilde_max,
                                                   cfg.lr_beta_tilde * (kl0 - 1e-4)), rel=1e-5)
     # satisfied (xi_adv far above the KL): beta_tilde falls, here to its floor 0
-    m2 = MStep(MStepConfig.safer(iterations=1, xi_adv=10.0, stop_gradient=stop_gradient))
+    m2 = MStep(MStepConfig.safer(iterations=1, xi_adv=10.0, stop_gradient=stop_gradient,
+                                 beta_tilde_schedule="dual"))
     m2.load_state_dict({**m2.state_dict(), "beta_tilde": torch.tensor(5.0)})
     out = m2.update(actor, old, torch.optim.SGD(actor.parameters(), lr=1e-4), states, actions,
                     weights, far)
@@ -213,7 +213,8 @@ def test_separate_adversarial_kl_bounds_each_part_with_its_own_multiplier():
         ref, adv = old.distribution(states), actor.distribution(far)
         k_mean, k_cov = float(kl_mean(ref, adv).mean()), float(kl_cov(ref, adv).mean())
     cfg = MStepConfig.safer(iterations=1, adversarial_kl_form="separate", xi_adv=1e-4,
-                            xi_cov=1e-6, beta_tilde_max=math.inf, beta_cov_max=math.inf)
+                            xi_cov=1e-6, beta_tilde_max=math.inf, beta_cov_max=math.inf,
+                            beta_tilde_schedule="dual")
     assert k_mean > cfg.xi_adv and k_cov > cfg.xi_cov
     m = MStep(cfg)
     out = m.update(actor, old, torch.optim.SGD(actor.parameters(), lr=0.0), states, actions,
@@ -275,16 +276,17 @@ def test_adversarial_kl_term_pulls_the_corrupted_policy_toward_the_benign_one():
 def test_robust_m_step_gives_a_smoother_policy_than_the_vanilla_one():
     results = {}
     for name, cfg in (("cvpo", MStepConfig(iterations=20)),
-                      # a strong multiplier (the full-KL settings) shows the mechanism
+                      # a strong multiplier (the full-KL settings, Eq. 65) shows the mechanism
                       ("safer-strong", MStepConfig.safer(iterations=20, xi_adv=1e-4,
-                                                         lr_beta_tilde=320.0, beta_tilde_max=32.0)),
+                                                         lr_beta_tilde=320.0, beta_tilde_max=32.0,
+                                                         beta_tilde_schedule="dual")),
                       ("safer", MStepConfig.safer(iterations=20, xi_adv=1e-4))):
         actor, old, states, actions, weights, perturbed = problem()
         MStep(cfg).update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-3), states,
                           actions, weights, perturbed if cfg.robust else None)
         results[name] = smoothness(actor, states, perturbed)
     assert results["safer-strong"] < 0.8 * results["cvpo"]
-    assert results["safer"] < results["cvpo"]        # the default multiplier is gentler
+    assert results["safer"] < results["cvpo"]        # the default, fixed 0.64, is gentler
 
 
 def test_gradient_clipping_bounds_the_step():
@@ -310,8 +312,11 @@ def test_multipliers_round_trip_through_torch_weights_only():
     # a checkpoint written before beta_tilde_cov existed reads it as 0
     assert {k: float(v) for k, v in m2.state_dict().items()} == \
         {"beta": 1.5, "beta_mean": 0.25, "beta_cov": 7.0, "beta_tilde": 2.0, "beta_tilde_cov": 0.0}
-    m2.reset()
-    assert all(float(v) == 0 for v in m2.state_dict().values())
+    m2.reset()      # 0, but a fixed beta-tilde (the default) holds its value from the start
+    assert {k: float(v) for k, v in m2.state_dict().items()} == \
+        {"beta": 0.0, "beta_mean": 0.0, "beta_cov": 0.0, "beta_tilde": 0.64, "beta_tilde_cov": 0.0}
+    dual = MStep(MStepConfig.safer(beta_tilde_schedule="dual"))
+    assert all(float(v) == 0 for v in dual.state_dict().values())
     with pytest.raises(ValueError, match="beta_tilde"):
         m2.load_state_dict({"beta": torch.tensor(1.0)})
 
@@ -466,9 +471,13 @@ def test_beta_tilde_schedules_give_their_values():
                                    beta_tilde_every=25, beta_tilde_max=3.2))
     got = [step.beta_tilde_at(k) for k in (-3, 0, 24, 25, 49, 50, 99, 100, 1000)]
     assert got == pytest.approx([0.64, 0.64, 0.64, 1.28, 1.28, 1.92, 2.56, 3.2, 3.2])
+    assert float(fixed.beta_tilde) == 0.64 and float(step.beta_tilde) == 0.64   # from the start
     step.schedule_beta_tilde(30)
     assert float(step.beta_tilde) == pytest.approx(1.28)
-    dual = MStep(MStepConfig.safer())
+    cvpo = MStep(MStepConfig.cvpo(beta_tilde_schedule="fixed"))
+    cvpo.schedule_beta_tilde(30)                    # a no-op: no adversarial KL to weigh
+    assert float(cvpo.beta_tilde) == 0.0
+    dual = MStep(MStepConfig.safer(beta_tilde_schedule="dual"))
     dual.schedule_beta_tilde(30)                    # a no-op: Eq. (65) sets it
     assert float(dual.beta_tilde) == 0.0
     with pytest.raises(ValueError, match="dual"):
@@ -490,17 +499,20 @@ def test_a_scheduled_beta_tilde_is_held_over_the_m_step(form):
     assert out["beta_tilde"] == pytest.approx(0.7)   # not moved by Eq. (65)
 
 
-def test_without_the_adversarial_terms_the_robust_m_step_is_the_vanilla_one_bitwise():
+@pytest.mark.parametrize("impl", ["terms", "fused"])
+def test_without_the_adversarial_terms_the_robust_m_step_is_the_vanilla_one_bitwise(impl):
     actor, old, states, actions, weights, perturbed = problem(shift_old=0.3)
     a2 = copy.deepcopy(actor)
-    robust, vanilla = MStep(MStepConfig.safer(iterations=3)), MStep(MStepConfig.cvpo(iterations=3))
+    robust = MStep(MStepConfig.safer(iterations=3, loss_impl=impl))
+    vanilla = MStep(MStepConfig.cvpo(iterations=3, loss_impl=impl))
+    beta_tilde = float(robust.beta_tilde)
     o1 = robust.update(actor, old, torch.optim.Adam(actor.parameters(), lr=1e-2), states, actions,
                        weights, adversarial=False)
     o2 = vanilla.update(a2, old, torch.optim.Adam(a2.parameters(), lr=1e-2), states, actions,
                         weights)
     for p, q in zip(actor.parameters(), a2.parameters()):
         assert torch.equal(p, q)
-    assert math.isnan(o1["kl_adv"]) and o1["beta_tilde"] == 0.0 and o1["loss"] == o2["loss"]
+    assert math.isnan(o1["kl_adv"]) and o1["beta_tilde"] == beta_tilde and o1["loss"] == o2["loss"]
     with pytest.raises(ValueError, match="without an adversarial term"):
         robust.update(actor, old, torch.optim.Adam(actor.parameters()), states, actions, weights,
                       perturbed_states=perturbed, adversarial=False)
@@ -515,9 +527,11 @@ STARTING_MULTIPLIERS = {"beta": torch.tensor(2.0), "beta_mean": torch.tensor(0.7
 
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_terms_loss_is_the_loss_update_minimises(name):
-    """terms() reports, bit for bit, the loss and multiplier step of update's first iteration,
-    and changes neither the policy nor the multipliers."""
-    cfg = MStepConfig(**{**CONFIGS[name].to_dict(), "iterations": 1})
+    """terms() reports, bit for bit, the loss and multiplier step of update's first iteration
+    under loss_impl="terms" (its code path), with beta-tilde by Eq. (65), and changes neither
+    the policy nor the multipliers."""
+    cfg = MStepConfig(**{**CONFIGS[name].to_dict(), "iterations": 1, "loss_impl": "terms",
+                         "beta_tilde_schedule": "dual"})
     actor, old, states, actions, weights, perturbed = problem(shift_old=0.05)
     nu = perturbed if cfg.robust else None
     m = MStep(cfg)
@@ -584,7 +598,7 @@ def test_terms_are_the_terms_of_eq_62(name):
 
 def test_terms_at_the_anchor_have_zero_vanilla_kl_and_rejects_what_update_rejects():
     actor, old, states, actions, weights, perturbed = problem()   # pi_theta = pi_theta_i
-    m = MStep(MStepConfig.safer())
+    m = MStep(MStepConfig.safer(beta_tilde_schedule="dual"))
     t = m.terms(actor, old, states, actions, weights, perturbed)
     assert t["kl"] == t["kl_mean"] == t["kl_cov"] == 0.0
     assert t["mle"] == t["mle_mean"] == t["mle_cov"]
@@ -602,11 +616,10 @@ def test_terms_at_the_anchor_have_zero_vanilla_kl_and_rejects_what_update_reject
     vanilla = m.terms(actor, old, states, actions, weights, adversarial=False)
     assert math.isnan(vanilla["kl_adv"]) and vanilla["beta_tilde_next"] == 0.0
 
-def test_fused_loss_is_validated():
-    with pytest.raises(ValueError, match="loss_impl must be one of"):
+def test_fused_loss_is_validated_and_the_default():
+    with pytest.raises(ValueError, match=r"loss_impl must be one of \['terms', 'fused', 'compiled'\]"):
         MStepConfig(loss_impl="fast")
-    with pytest.raises(ValueError, match="does not implement stop_gradient"):
-        MStepConfig.safer(loss_impl="fused", stop_gradient=True)
+    assert MStepConfig().loss_impl == MStepConfig.safer(stop_gradient=True).loss_impl == "fused"
 
 
 def _run(cfg, iterations=6, updates=3, dtype=torch.float64):
@@ -618,13 +631,13 @@ def _run(cfg, iterations=6, updates=3, dtype=torch.float64):
     return actor, m, outs
 
 
-@pytest.mark.parametrize("name", [n for n, c in CONFIGS.items() if not c.stop_gradient])
+@pytest.mark.parametrize("name", list(CONFIGS))
 def test_fused_m_step_follows_the_term_by_term_one(name):
-    """Several M-steps (Adam, multipliers moving) of loss_impl='fused' follow the default's
-    path in float64: parameters, multipliers and diagnostics agree to rounding."""
-    base = CONFIGS[name].to_dict()
-    a_terms, m_terms, o_terms = _run(MStepConfig(**{**base, "iterations": 6}))
-    a_fused, m_fused, o_fused = _run(MStepConfig(**{**base, "iterations": 6, "loss_impl": "fused"}))
+    """Several M-steps (Adam, multipliers moving by Eqs. 64-65) of loss_impl='fused' follow
+    loss_impl='terms' in float64: parameters, multipliers and diagnostics agree to rounding."""
+    base = {**CONFIGS[name].to_dict(), "iterations": 6, "beta_tilde_schedule": "dual"}
+    a_terms, m_terms, o_terms = _run(MStepConfig(**{**base, "loss_impl": "terms"}))
+    a_fused, m_fused, o_fused = _run(MStepConfig(**{**base, "loss_impl": "fused"}))
     for p, q in zip(a_terms.parameters(), a_fused.parameters()):
         torch.testing.assert_close(q, p, rtol=1e-9, atol=1e-11)
     for name_ in MStep.MULTIPLIERS:

@@ -309,10 +309,8 @@ def test_polyak_anchor_averages_pi_old_after_each_update():
         learner.close()
 
 
-def test_update_anchor_is_the_default_and_copies_before_every_update():
-    cfg = tiny("cvpo-vanilla")
-    assert cfg.anchor == "update" and cfg.mstep.beta_tilde_schedule == "dual"
-    assert cfg.adversarial_before_attack is True
+def test_update_anchor_copies_before_every_update():
+    cfg = tiny("cvpo-vanilla", anchor="update")
     learner = offpolicy.OffPolicyLearner(cfg)
     try:
         learner.collect(0.0)
@@ -363,19 +361,54 @@ def test_scheduled_beta_tilde_reaches_the_learner_per_epoch():
     assert got == pytest.approx([0.5, 1.0, 1.2])
 
 
+OLD_VALUES = {"anchor": "update", "mstep.beta_tilde_schedule": "dual",
+              "mstep.loss_impl": "terms", "fused_adam": False}
+"""What every off-policy run meant before issues 20 and 24's defaults (configs.PREDATED)."""
+
+
+def test_adopted_defaults_reach_every_off_policy_method_and_budget():
+    """Issue 20's anchor and beta-tilde and issue 24's levers are the defaults of every
+    off-policy method (SAFER, its Table 3 ablations and every CVPO control) at every budget."""
+    from safer_lit import onpolicy
+    from safer_lit.budgets import BUDGET_NAMES
+    from safer_lit.configs import field_paths
+    from safer_lit.mstep import ABLATIONS, MStepConfig
+
+    for budget in BUDGET_NAMES:
+        for method in METHODS:
+            c = make_config(method, "ball-circle", 0, get_budget(budget))
+            assert (c.anchor, c.fused_adam, c.mstep.loss_impl, c.mstep.beta_tilde_schedule,
+                    c.mstep.beta_tilde_value) == ("epoch", True, "fused", "fixed", 0.64), \
+                (budget, method)
+    for m in (MStepConfig(), MStepConfig.cvpo(), MStepConfig.safer(),
+              *(MStepConfig.ablation(a) for a in ABLATIONS)):
+        assert (m.loss_impl, m.beta_tilde_schedule, m.beta_tilde_value) == ("fused", "fixed", 0.64)
+    on = set(field_paths(onpolicy.OnPolicyConfig))  # the on-policy learner has none of them
+    assert not on & {"anchor", "fused_adam", "mstep.loss_impl", "mstep.beta_tilde_schedule"}
+
+
 def test_records_without_the_new_fields_load_at_their_old_values(tmp_path):
-    cfg = tiny("safer", epochs=1)
+    """A record written before anchor, the beta-tilde schedule, loss_impl and fused_adam existed
+    (a config.json without them) is the run of their old values, not of today's defaults."""
+    from safer_lit.runs import ConfigMismatch
+
+    old = tiny("safer", epochs=1, overrides=OLD_VALUES)
     run = tmp_path / "run"
-    train(cfg, run)
+    train(old, run)
+    (run / "agent.pt").unlink()                     # an old record: config.json and checkpoint
     values = json.loads((run / "config.json").read_text())
-    for name in ("anchor", "anchor_tau", "adversarial_before_attack"):
+    for name in ("anchor", "anchor_tau", "adversarial_before_attack", "fused_adam"):
         values.pop(name)
-    for name in ("beta_tilde_schedule", "beta_tilde_value", "beta_tilde_every"):
+    for name in ("beta_tilde_schedule", "beta_tilde_value", "beta_tilde_every", "loss_impl"):
         values["mstep"].pop(name)
     (run / "config.json").write_text(json.dumps(values))
     agent = offpolicy.load_agent(run)
-    assert agent.config.anchor == "update" and agent.config.mstep.beta_tilde_schedule == "dual"
-    assert train(cfg, run) is not None              # the old record is the same run
+    assert agent.config == old
+    with pytest.raises(ConfigMismatch) as err:      # today's defaults are another run
+        train(tiny("safer", epochs=1), run)
+    for key in ("anchor", "fused_adam", "mstep.beta_tilde_schedule", "mstep.loss_impl"):
+        assert key in str(err.value)
+    assert train(old, run) is not None              # the old record is the run of its old values
 
 
 @pytest.mark.parametrize("kwargs,match", [
@@ -391,20 +424,22 @@ def test_new_fields_reject_bad_values(kwargs, match):
         tiny("safer", **kwargs)
 
 
-def test_levers_are_config_fields_off_by_default():
-    """Issue 24's levers that change numbers are config data, off unless set."""
+def test_levers_are_config_fields_on_by_default():
+    """Issue 24's levers that change numbers are config data, on unless set off."""
     from safer_lit.budgets import get_budget
 
-    c = offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"))
-    assert c.fused_adam is False and c.mstep.loss_impl == "terms"
-    fast = offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"),
-                                 overrides={"fused_adam": True, "mstep.loss_impl": "fused"})
-    learner = offpolicy.OffPolicyLearner(fast)
-    try:
-        assert all(opt.param_groups[0]["fused"]
-                   for opt in (learner.opt_actor, learner.opt_q_r, learner.opt_q_c))
-        assert learner.mstep.config.loss_impl == "fused"
-    finally:
-        learner.close()
+    fast = offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"))
+    assert fast.fused_adam is True and fast.mstep.loss_impl == "fused"
+    slow = offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"),
+                                 overrides={"fused_adam": False, "mstep.loss_impl": "terms"})
+    for cfg, fused in ((fast, True), (slow, False)):
+        learner = offpolicy.OffPolicyLearner(cfg)
+        try:
+            for opt in (learner.opt_actor, learner.opt_q_r, learner.opt_q_c):
+                group = opt.param_groups[0]
+                assert bool(group["fused"]) is fused and bool(group["foreach"]) is not fused
+            assert learner.mstep.config.loss_impl == cfg.mstep.loss_impl
+        finally:
+            learner.close()
     with pytest.raises(TypeError, match="fused_adam must be a bool"):
         offpolicy.make_config("safer", "ball-circle", 0, get_budget("smoke"), fused_adam="yes")

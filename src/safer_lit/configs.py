@@ -18,7 +18,9 @@ ambiguous one is rejected with the paths it could mean.
 ``config.json`` holds the nested dict (``dataclasses.asdict``). Records written when the
 configs were flat still load: :func:`normalize` turns an old flat dict into today's nested one
 (:data:`FLAT_FIELDS` maps the old names to their paths) and fills the fields a record predates
-with their defaults, which are the old behaviour by rule.
+with what the code did before the field existed: :data:`PREDATED` where a default has changed
+since (the off-policy defaults :data:`ADOPTED` after issues 20 and 24), else the default, which
+a new field takes from the behaviour before it, by rule.
 
 The validators every config uses are here too (:func:`check_int`, :func:`check_positive`,
 :func:`check_choice`, :func:`check_bool`), so an error reads the same wherever it is raised.
@@ -36,7 +38,7 @@ import numpy as np
 __all__ = ["check_int", "check_positive", "check_fraction", "check_choice", "check_bool",
            "check_fields", "check_nested",
            "field_paths", "resolve", "flatten", "get", "merge", "build", "override", "normalize",
-           "FLAT_FIELDS"]
+           "FLAT_FIELDS", "ADOPTED", "PREDATED"]
 
 
 # -----------------------------------------------------------------------------
@@ -300,6 +302,53 @@ FLAT_FIELDS: dict[str, dict[str, str]] = {
 """Old flat field -> its path today, per config class (the fields that moved into ``mstep``
 and ``attack``)."""
 
+# -----------------------------------------------------------------------------
+# Defaults adopted after measurement, and what a record meant before a field existed
+# -----------------------------------------------------------------------------
+
+ADOPTED: dict[str, Any] = {
+    # issue 20's SAFER diagnosis (docs/offpolicy_findings.md, "SAFER diagnosis (issue 20)"):
+    # pi_theta_i held for an epoch, for every off-policy method (the controls share it) ...
+    "anchor": "epoch",
+    # ... and beta-tilde of Eq. (62) a fixed weight, not the dual variable of Eq. (65)
+    "mstep.beta_tilde_schedule": "fixed",
+    "mstep.beta_tilde_value": 0.64,
+    # issue 24's levers (BENCHMARKS.md): the M-step from the particles' moments, fused Adam
+    "mstep.loss_impl": "fused",
+    "fused_adam": True,
+}
+"""The off-policy defaults chosen by measurement rather than read from the paper, by
+:class:`~safer_lit.offpolicy.OffPolicyConfig` path. The dataclasses take these fields' defaults
+from here, so a change of choice is one line; a record written before a change keeps its
+meaning through :data:`PREDATED`."""
+
+PREDATED: dict[str, dict[str, Any]] = {
+    "OffPolicyConfig": {
+        "anchor": "update",                     # pi_theta_i <- pi_theta before every update
+        "mstep.beta_tilde_schedule": "dual",    # Eq. (65)
+        "mstep.beta_tilde_value": 0.64,         # unused under "dual"; the value it came with
+        "mstep.loss_impl": "terms",             # term by term (safer_lit.networks)
+        "fused_adam": False,                    # the foreach Adam
+        # defaults that changed before records recorded them (the git history of mstep.py):
+        # the literal Eq. (8) likelihood and KL, against pi_theta_i
+        "mstep.adversarial_mle_form": "full",
+        "mstep.adversarial_kl_form": "full",
+        "mstep.stop_gradient": False,
+    },
+    "OnPolicyConfig": {},
+}
+"""What a record that lacks a field meant by it: the code's behaviour before the field existed,
+per config class and path, for every field whose default has differed from that behaviour.
+:func:`normalize` fills a missing field from here before the defaults. The rule: a new field
+gets the old behaviour as its default; when a default later changes (:data:`ADOPTED`), the
+old behaviour is entered here in the same commit, so no record is re-read as the new one.
+
+Two readings the table cannot make: a record without ``lr_beta_tilde`` / ``beta_tilde_max``
+meant 320 / 32 or 32 / 3.2 depending on the day it was trained (session 2 used 32 / 3.2), so
+the archived runs of those days carry the values in their ``config.json``
+(``results/archive/README.md``); and a behaviour that changed without a field (the critics at
+clipped actions) is in no record."""
+
 _OLD_MSTEP = {"vanilla": {}, "full": {"adversarial_mle": True, "adversarial_kl": True},
               "without_vm": {"vanilla_step": False, "adversarial_mle": True, "adversarial_kl": True},
               "without_kl": {"adversarial_mle": True}, "without_mle": {"adversarial_kl": True}}
@@ -334,7 +383,10 @@ def normalize(cls, values: Mapping[str, Any]) -> dict[str, Any]:
     An old flat dict is migrated: the fields of :data:`FLAT_FIELDS` move to their paths;
     the off-policy ``mstep`` variant name (``"vanilla"``, ``"full"``, ``"without_vm"``, ...)
     becomes the M-step's switches; ``multiplier_caps="none"`` becomes infinite caps.
-    A field the record lacks reads as its default (by rule, the old behaviour).
+    A field the record lacks reads as what the code did before the field existed: its
+    :data:`PREDATED` value if it has one (a default that changed since), else its default
+    (which by rule was the old behaviour when the field came). A record with every field is
+    returned as it is.
     """
     values = dict(values)
     moved = FLAT_FIELDS.get(cls.__name__, {})
@@ -348,4 +400,7 @@ def normalize(cls, values: Mapping[str, Any]) -> dict[str, Any]:
             nested.setdefault(group, {})[leaf] = flat.pop(old)
     if flat.pop("multiplier_caps", "public") == "none":          # after the moves: it wins
         nested.setdefault("mstep", {}).update({k: math.inf for k in _UNCAPPED})
-    return _fill({**flat, **nested}, _defaults(cls))
+    before = {}
+    for path, value in PREDATED.get(cls.__name__, {}).items():
+        _put(before, path.split("."), value)
+    return _fill(_fill({**flat, **nested}, before), _defaults(cls))

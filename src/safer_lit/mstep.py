@@ -64,8 +64,8 @@ readings (what each did in training is in ``docs/offpolicy_findings.md``):
 * ``stop_gradient``: the reference of the adversarial KL is $\mathrm{sg}[\pi_\theta(\cdot|s)]$
   (Appendix B.1) instead of $\pi_{\theta_i}(\cdot|s)$.
 * ``beta_tilde_schedule``: $\tilde\beta$ by the dual ascent of Eq. (65) (``"dual"``),
-  ``"fixed"``, or stepped up per epoch of the attack (``"step"``); the paper gives no rate,
-  cap or schedule.
+  ``"fixed"`` (the default, issue 20's choice), or stepped up per epoch of the attack
+  (``"step"``); the paper gives no rate, cap or schedule.
 
 The likelihood is the paper's expectation $\sum_k q^*_k \log\pi_\theta(a_k|s)$ (rows of
 $q^*$ sum to 1). The public code takes the *mean* over the K particles, which is
@@ -87,15 +87,17 @@ They are fields of :class:`MStepConfig`, see :meth:`MStepConfig.ablation`:
 
 Two ways to compute the terms
 -----------------------------
-``loss_impl="terms"`` (the default) computes each KL and likelihood above on its own, with
-the closed forms of ``safer_lit.networks``: two or three triangular solves per term and
-iteration. ``loss_impl="fused"`` computes the same quantities from the weighted moments of
+``loss_impl="terms"`` computes each KL and likelihood above on its own, with the closed forms
+of ``safer_lit.networks``: two or three triangular solves per term and iteration.
+``loss_impl="fused"`` (the default) computes the same quantities from the weighted moments of
 the particles about the old mean (:class:`_Moments`): a Gaussian's weighted log-likelihood
 depends on the particles only through $\sum_k q_k$, $\sum_k q_k (a_k - \mu_o)$ and
 $\sum_k q_k (a_k-\mu_o)(a_k-\mu_o)^\top$, so an iteration needs one solve of the new
 Cholesky factors against the identity, and the old policy's solves are made once per M-step.
-The two agree to rounding (``tests/test_mstep.py``); they are different sums, so a run's
-numbers change with the choice.
+The stop-gradient reference $\mathrm{sg}[\pi_\theta(\cdot|s)]$ uses the same inverse factor
+of the clean half. The two agree to rounding (``tests/test_mstep.py``); they are different
+sums, so a run's numbers change with the choice. :meth:`MStep.terms` always evaluates term by
+term.
 """
 
 from __future__ import annotations
@@ -110,6 +112,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from safer_lit.configs import ADOPTED
 from safer_lit.networks import CholeskyGaussian, kl_cov, kl_full, kl_mean
 
 __all__ = ["MStepConfig", "MStep", "ABLATIONS", "VANILLA_KL", "BETA_TILDE_SCHEDULES", "LOSS_IMPLS",
@@ -200,24 +203,26 @@ class MStepConfig:
     max_grad_norm: float | None = None
     """Clip the actor's gradient norm before each step; ``None`` = no clipping (the paper
     states none; the public code clips at 0.01, i.e. 0.32 in this loss's scale at K = 32)."""
-    beta_tilde_schedule: str = "dual"
-    r"""One of :data:`BETA_TILDE_SCHEDULES`. ``dual`` is Eq. (65) as written; the paper gives
-    no rate or cap for it. ``fixed`` and ``step`` follow the public precursor's small,
-    scheduled adversarial weight (``docs/public_code.md``); :meth:`MStep.schedule_beta_tilde`
-    sets the value once per epoch."""
-    beta_tilde_value: float = 0.64
-    r"""$\tilde\beta$ under ``fixed``, and the increment under ``step`` (the public precursor's
-    0.02 per mean-over-K loss, times K = 32)."""
+    beta_tilde_schedule: str = ADOPTED["mstep.beta_tilde_schedule"]
+    r"""One of :data:`BETA_TILDE_SCHEDULES`; default ``"fixed"``. ``dual`` is Eq. (65) as
+    written, for which the paper gives no rate or cap; ``fixed`` and ``step`` follow the public
+    precursor's small, scheduled adversarial weight (rsrl's ``RobustCVPO``,
+    ``docs/public_code.md``). The default is the reading issue 20's diagnosis chose
+    (:data:`safer_lit.configs.ADOPTED`): as a dual variable $\tilde\beta$ went to its cap and
+    the agent stopped learning. :meth:`MStep.schedule_beta_tilde` sets the value per epoch."""
+    beta_tilde_value: float = ADOPTED["mstep.beta_tilde_value"]
+    r"""$\tilde\beta$ under ``fixed``, and the increment under ``step``; default 0.64, the public
+    precursor's 0.02 per mean-over-K loss times K = 32 (issue 20's choice)."""
     beta_tilde_every: int = 25
     """Epochs of the attack between two increments of the ``step`` schedule."""
-    loss_impl: str = "terms"
-    """:data:`LOSS_IMPLS`, how an iteration's KLs and likelihoods are computed. ``"terms"``
-    (default): each by its own triangular solves (``safer_lit.networks``), the code every
-    committed run used. ``"fused"``: the same quantities from the particles' weighted moments
-    (:class:`_Moments`), one triangular solve per iteration, fewer tensor ops; equal up to
-    rounding, so the numbers change. ``"compiled"``: ``"fused"`` under ``torch.compile``
-    (inductor, a C++ compiler; compiled once per process and shape). Not with
-    ``stop_gradient``."""
+    loss_impl: str = ADOPTED["mstep.loss_impl"]
+    """:data:`LOSS_IMPLS`, how an iteration's KLs and likelihoods are computed; default
+    ``"fused"`` (issue 24's lever, :data:`safer_lit.configs.ADOPTED`). ``"terms"``: each by its
+    own triangular solves (``safer_lit.networks``), the code of the runs before issue 24.
+    ``"fused"``: the same quantities from the particles' weighted moments (:class:`_Moments`),
+    one triangular solve per iteration and fewer tensor ops, so a faster M-step; equal up to
+    rounding, so the numbers differ from ``"terms"``. ``"compiled"``: ``"fused"`` under
+    ``torch.compile`` (inductor, a C++ compiler; compiled once per process and shape)."""
 
     def __post_init__(self):
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) \
@@ -255,9 +260,6 @@ class MStepConfig:
             raise ValueError(f"beta_tilde_every must be a positive int; got {self.beta_tilde_every!r}")
         if self.loss_impl not in LOSS_IMPLS:
             raise ValueError(f"loss_impl must be one of {list(LOSS_IMPLS)}; got {self.loss_impl!r}")
-        if self.loss_impl != "terms" and self.stop_gradient:
-            raise ValueError(f"loss_impl={self.loss_impl!r} does not implement stop_gradient=True "
-                             "(its moments are taken about the old policy); use loss_impl='terms'")
         if not (self.vanilla_step or self.adversarial_mle or self.adversarial_kl):
             raise ValueError("an M-step needs at least one of vanilla_step, adversarial_mle, "
                              "adversarial_kl")
@@ -394,7 +396,9 @@ def _fused_terms(cfg: MStepConfig, actor: nn.Module, n: int, inputs: Tensor, mu_
             out["mle"] = at(wll_mean_s + wll_cov_s, 0)
         else:
             out["k_full"], out["mle"] = at(kl_cov_s + 0.5 * q_ee, 0), at(wll_full_s, 0)
-    if cfg.adversarial_kl:
+    if cfg.adversarial_kl and cfg.stop_gradient:
+        out.update(_stop_gradient_kl(cfg.adversarial_kl_form, mean, L, L_inv, h, n))
+    elif cfg.adversarial_kl:
         if cfg.adversarial_kl_form == "full":
             out["k_adv"] = at(kl_cov_s + 0.5 * q_ee, 1)
         elif cfg.adversarial_kl_form == "decoupled":
@@ -408,14 +412,36 @@ def _fused_terms(cfg: MStepConfig, actor: nn.Module, n: int, inputs: Tensor, mu_
     return out, mean, L
 
 
+def _stop_gradient_kl(form: str, mean: Tensor, L: Tensor, L_inv: Tensor, h: Tensor, n: int
+                      ) -> dict[str, Tensor]:
+    r"""The adversarial KL of Eq. (8) against $\mathrm{sg}[\pi_\theta(\cdot|s)]$ (Appendix B.1)
+    in ``form`` (``adversarial_kl_form``), mean over states, for :func:`_fused_terms`: rows
+    ``:n`` of the actor's ``mean``, Cholesky factor ``L``, its inverse and ``log |L|`` are the
+    clean states (detached: the reference), rows ``n:`` the perturbed ones. With
+    $e = \mu(\nu(s)) - \mu(s)$, $D^{cov} = \tfrac12[\|L_\nu^{-1}L_s\|_F^2 - d
+    + 2(\log|L_\nu| - \log|L_s|)]$, the full KL adds $\tfrac12\|L_\nu^{-1}e\|^2$ and the
+    mean part is $\tfrac12\|L_s^{-1}e\|^2$ (:func:`kl_cov`, :func:`kl_full`, :func:`kl_mean`)."""
+    d = mean.shape[-1]
+    m_s, L_s, Li_s, h_s = mean[:n].detach(), L[:n].detach(), L_inv[:n].detach(), h[:n].detach()
+    e = (mean[n:] - m_s).unsqueeze(-1)
+    cov = 0.5 * ((L_inv[n:] @ L_s).square().sum((-1, -2)) - d + 2.0 * (h[n:] - h_s))
+    if form == "full":
+        return {"k_adv": (cov + 0.5 * (L_inv[n:] @ e).square().sum((-1, -2))).mean()}
+    mean_part = 0.5 * (Li_s @ e).square().sum((-1, -2))
+    if form == "decoupled":
+        return {"k_adv": (mean_part + cov).mean()}
+    return {"k_adv_mean": mean_part.mean(), "k_adv_cov": cov.mean()}
+
+
 class MStep:
     """Runs M-steps with persistent Lagrange multipliers (``beta*``), Eqs. (62)-(66).
 
     Multipliers: ``beta`` (full vanilla KL), ``beta_mean`` and ``beta_cov``
     (decoupled vanilla KL), ``beta_tilde`` (adversarial KL, or its mean part under
     ``adversarial_kl_form="separate"``) and ``beta_tilde_cov`` (its covariance part
-    under ``"separate"``). All start at 0 and
-    are 0-dimensional tensors; :meth:`state_dict` / :meth:`load_state_dict`
+    under ``"separate"``). They are 0-dimensional tensors and start at 0, except a
+    scheduled $\tilde\beta$ (``beta_tilde_schedule`` ``"fixed"`` or ``"step"``), which starts at
+    its value in the attack's first epoch; :meth:`state_dict` / :meth:`load_state_dict`
     checkpoint them.
     """
 
@@ -432,9 +458,11 @@ class MStep:
         self.reset()
 
     def reset(self) -> None:
-        """Set every multiplier to 0."""
+        """Set every multiplier to 0, and a scheduled $\tilde\beta$ to its value in the attack's
+        first epoch (:meth:`schedule_beta_tilde`), so that ``fixed`` holds from the first update."""
         for name in self.MULTIPLIERS:
             setattr(self, name, torch.zeros((), dtype=torch.float64))
+        self.schedule_beta_tilde(0)
 
     def state_dict(self) -> dict[str, Tensor]:
         return {name: getattr(self, name).clone() for name in self.MULTIPLIERS}
@@ -460,8 +488,9 @@ class MStep:
         return float(min(steps * cfg.beta_tilde_value, cfg.beta_tilde_max))
 
     def schedule_beta_tilde(self, epochs_of_attack: int) -> None:
-        r"""Set $\tilde\beta$ for the coming epoch (:meth:`beta_tilde_at`); a no-op under ``dual``."""
-        if self.config.beta_tilde_schedule != "dual":
+        r"""Set $\tilde\beta$ for the coming epoch (:meth:`beta_tilde_at`); a no-op under ``dual``
+        and without the adversarial KL of Eq. (8) (CVPO's $\tilde\beta$ stays 0)."""
+        if self.config.beta_tilde_schedule != "dual" and self.config.adversarial_kl:
             self.beta_tilde = torch.tensor(self.beta_tilde_at(epochs_of_attack), dtype=torch.float64)
 
     @staticmethod

@@ -27,7 +27,8 @@ One **update** (the body of Algorithm 2's loop, lines 4-22):
    particles (under ``torch.inference_mode``), one :func:`safer_lit.estep.solve_dual`
    warm-started from the previous update's (eta, lam), q* of Eq. (5);
 4. M-step: :class:`safer_lit.mstep.MStep` (M iterations), with nu_MC(s_n) for SAFER;
-5. Polyak averaging of the target critics, Eq. (61); pi_theta_i <- pi_theta (line 22).
+5. Polyak averaging of the target critics, Eq. (61); pi_theta_i <- pi_theta (line 22) when
+   ``anchor`` says so (by default at the end of the epoch, below).
 
 One **epoch** collects ``episodes_per_epoch`` episodes (line 3) and then runs
 ``floor(env_steps * updates_per_step)`` minus the updates done so far.
@@ -41,8 +42,8 @@ public code in ``docs/public_code.md``.
 * **Updates per env step** is an explicit field, ``updates_per_step`` (FSRL: 0.2; rsrl's
   off-policy base implies about 0.03). The E-step's particle evaluation and the training
   attack dominate an update, so this ratio sets the wall time; budgets may lower it.
-* **pi_theta_i** follows the actor as ``anchor`` says: before every update (the default),
-  once per epoch, or by Polyak averaging.
+* **pi_theta_i** follows the actor as ``anchor`` says: once per epoch (the default, for every
+  method, so the CVPO controls share SAFER's), before every update, or by Polyak averaging.
 * **The actor's Adam lives for the whole run** (``actor_optimizer="persistent"``;
   ``"per_update"`` gives each M-step a fresh Adam, which blew the policy's std up when
   trained from scratch).
@@ -80,7 +81,7 @@ import torch
 
 from safer_lit import configs, presets, training
 from safer_lit.attacks import AttackConfig, mc_attack, random_attack
-from safer_lit.configs import check_fields, check_nested
+from safer_lit.configs import ADOPTED, check_fields, check_nested
 from safer_lit.envs import cost_threshold, get_task, make_env, TASK_NAMES
 from safer_lit.estep import solve_dual
 from safer_lit.mstep import MStep, MStepConfig
@@ -155,12 +156,15 @@ class OffPolicyConfig:
     # -- E-step -------------------------------------------------------------------
     delta: float = 0.05
     """E-step KL bound delta of Eq. (4) (Table 4)."""
-    anchor: str = "update"
-    r""":data:`ANCHORS`, the life of $\pi_{\theta_i}$. ``"update"``: copied from the actor before
-    each update (Algorithm 2 line 22 read per update; FSRL). ``"epoch"``: copied at the end of
-    each epoch, so the E-step samples from the epoch's snapshot and the trust regions hold for
-    the epoch (rsrl's ``RobustCVPO``; Algorithm 2's loop read as one epoch). ``"polyak"``:
-    averaged after each update with rate ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``."""
+    anchor: str = ADOPTED["anchor"]
+    r""":data:`ANCHORS`, the life of $\pi_{\theta_i}$; default ``"epoch"``. ``"epoch"``: copied
+    at the end of each epoch, so the E-step samples from the epoch's snapshot and the trust
+    regions hold for the epoch (rsrl's ``RobustCVPO``; Algorithm 2's loop, which rolls out and
+    advances eps_t, read as one epoch). ``"update"``: copied from the actor before each update
+    (line 22 read per update; FSRL). ``"polyak"``: averaged after each update with rate
+    ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``. The default is issue 20's choice
+    (:data:`safer_lit.configs.ADOPTED`): under a per-update anchor the adversarial terms widened
+    SAFER's policy update by update; it applies to every method, so each CVPO control shares it."""
     anchor_tau: float = 0.005
     r"""Polyak rate of $\pi_{\theta_i}$ under ``anchor="polyak"`` (the critics' rate, as in the
     public code)."""
@@ -199,9 +203,11 @@ class OffPolicyConfig:
     # -- engineering ----------------------------------------------------------------
     torch_threads: int = 1
     """torch threads during training (fixed, for determinism and a fair share of the cores)."""
-    fused_adam: bool = False
+    fused_adam: bool = ADOPTED["fused_adam"]
     """The actor's and critics' Adam as ``fused`` kernels (``networks.adam``) instead of the
-    ``foreach`` step: faster, rounds differently, so off by default (``BENCHMARKS.md``)."""
+    ``foreach`` step; default ``True`` (issue 24's lever, :data:`safer_lit.configs.ADOPTED`):
+    faster, and it rounds differently, so ``False`` is what the runs before it used
+    (``BENCHMARKS.md``)."""
 
     def __post_init__(self):
         if self.method not in METHODS:

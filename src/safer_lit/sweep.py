@@ -393,22 +393,42 @@ def canonical_label(task: str, label: str, seed: int, budget: str) -> str:
 def record_folder(records: str | os.PathLike, task: str, label: str, seed: int,
                   budget: str) -> Path:
     """``<records>/<task>/<folder>/seed<k>``: the record of the run ``label`` (a
-    :attr:`Job.label`), in the folder of that name, or in one that names the same job another
-    way (``safer+xi_adv=0.03``: written before overrides were named by their field path);
-    where a new record goes when there is neither."""
+    :attr:`Job.label`), in the folder of that name; else in one that names the same job another
+    way (``safer+xi_adv=0.03``: written before overrides were named by their field path); else
+    in one whose ``config.json`` reads as the job's config (:func:`safer_lit.configs.normalize`):
+    a folder is named against the defaults of its day, so after a default changes the old
+    ``cvpo-vanilla`` record is the job ``cvpo-vanilla+anchor=update+...``. Where a new record
+    goes when there is none of these."""
+    from safer_lit.runs import RunDir, _jsonable
+
     task_dir = Path(records) / task
     exact = task_dir / label / f"seed{seed}"
     if exact.exists() or not task_dir.is_dir():
         return exact
-    want = canonical_label(task, label, seed, budget)
-    for folder in sorted(p for p in task_dir.iterdir() if p.is_dir() and p.name != label):
+    method, overrides = parse_label(label)
+    job = Job(task, method, seed, budget, overrides).canonical()
+    folders = sorted(p for p in task_dir.iterdir() if p.is_dir() and p.name != label
+                     and (p / f"seed{seed}").exists())
+    for folder in folders:
         try:
-            same = canonical_label(task, folder.name, seed, budget) == want
+            same = canonical_label(task, folder.name, seed, budget) == job.label
         except (ValueError, TypeError):     # not a run label
             same = False
-        if same and (folder / f"seed{seed}").exists():
+        if same:
             return folder / f"seed{seed}"
-    return task_dir / want / f"seed{seed}"
+    want = None
+    for folder in folders:
+        config = folder / f"seed{seed}" / RunDir.CONFIG
+        if not config.exists():
+            continue
+        values = json.loads(config.read_text())
+        if values.get("method") != job.method:
+            continue
+        if want is None:
+            want = _jsonable(job.config().to_dict())
+        if _jsonable(configs.normalize(config_class(job.method), values)) == want:
+            return folder / f"seed{seed}"
+    return task_dir / job.label / f"seed{seed}"
 
 
 def recorded_dir(job: Job, root: str | os.PathLike) -> Path:
