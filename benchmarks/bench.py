@@ -8,15 +8,16 @@ Three measurements, each within this one run:
 
 1. **Phases.** CVPO-vanilla and SAFER learners at the peer's matched settings (``_common``:
    K = 32, N = 256, (128, 128), M = 6) are updated alternately, ``--updates`` times each, phase
-   by phase (``update.timed_update``), with the default config and with the candidate levers
-   (``mstep.loss_impl="fused"``, ``fused_adam``; ``benchmarks/mstep_levers.py``). Times are the
+   by phase (``update.timed_update``), with the default config (issue 24's levers,
+   ``mstep.loss_impl="fused"`` and ``fused_adam``) and without the levers (``"terms"``,
+   ``foreach`` Adam, the path before they were adopted; ``benchmarks/mstep_levers.py``). Times are the
    thread's CPU time (``time.thread_time``), which preemption on a loaded machine does not
    inflate. Each phase's FLOPs are counted by ``torch.utils.flop_counter`` on one more update
    (the matrix products, forward and backward; the dual solve's numpy work is not counted:
    a few multiply-adds per particle per Newton step). Its floor is FLOPs / the GFLOP/s that
    one ``F.linear`` at the E-step's hidden-layer shape reaches here (CPU time too).
 2. **End to end** (only with ``.venv-peer``, ``make peer-venv``): ``benchmarks/training.py``'s
-   subprocess runs of CVPO-vanilla at M = 6 and M = 1 (default, and with the levers) and the
+   subprocess runs of CVPO-vanilla at M = 6 and M = 1 (default, and without the levers) and the
    FSRL peer, ``--rounds`` rounds of ``--steps`` env steps, medians of env steps per CPU second
    of each process (``--clock cpu``: one thread each, so on a quiet machine this is wall time).
 3. **Threads**: ``benchmarks/blas_threads.py``, ``solve_dual`` at N = 1024, K = 32 in fresh
@@ -44,10 +45,10 @@ from safer_lit.runs import single_threaded  # noqa: E402
 from safer_lit.training import keep_heap  # noqa: E402
 
 METHODS = ("cvpo-vanilla", "safer")
-SETTINGS = {"default": ("terms", False),
-            "levers": (training.LEVERS["mstep.loss_impl"], training.LEVERS["fused_adam"])}
-"""Config columns: the default, and the candidate levers of ``training.LEVERS`` (fused loss +
-fused Adam), as (``mstep.loss_impl``, ``fused_adam``)."""
+SETTINGS = {"default": (training.LEVERS["mstep.loss_impl"], training.LEVERS["fused_adam"]),
+            "no levers": (training.NO_LEVERS["mstep.loss_impl"], training.NO_LEVERS["fused_adam"])}
+"""Config columns, as (``mstep.loss_impl``, ``fused_adam``): the default (issue 24's levers,
+fused loss + fused Adam, ``training.LEVERS``) and the path before them (``training.NO_LEVERS``)."""
 TARGETS = (("cvpo-vanilla / FSRL peer at M = 1, matched settings", ">=", 1.5),
            ("cvpo-vanilla / FSRL peer at Table 4's M = 6", ">=", 1.0),
            ("safer update time / cvpo-vanilla update time", "<=", 1.3),
@@ -131,8 +132,8 @@ def end_to_end(rounds: int, steps: int) -> dict[str, float] | None:
     if not training.PEER_PYTHON.exists():
         return None
     names = {"cvpo-vanilla": "cvpo-vanilla", "cvpo-vanilla-m1": "cvpo-vanilla-m1",
-             "cvpo-vanilla+levers": "cvpo-vanilla+levers",
-             "cvpo-vanilla-m1+levers": "cvpo-vanilla-m1+levers", "peer": "peer"}
+             "cvpo-vanilla+nolevers": "cvpo-vanilla+nolevers",
+             "cvpo-vanilla-m1+nolevers": "cvpo-vanilla-m1+nolevers", "peer": "peer"}
     rates: dict[str, list[float]] = {k: [] for k in names}
     for r in range(rounds):
         for key, name in names.items():
@@ -164,7 +165,7 @@ def main() -> None:
     print(_common.machine_line(f"{args.updates} updates per method and setting (CPU time)", t0))
     print(f"\nfloor = FLOPs / {gflops:.0f} GFLOP/s (F.linear at the E-step's hidden layer, "
           "this thread); ratio = CPU time / floor\n")
-    print("| phase | " + " | ".join(f"{m} ms | {m} MFLOP | {m} / floor | {m} +levers ms"
+    print("| phase | " + " | ".join(f"{m} ms | {m} MFLOP | {m} / floor | {m} no levers ms"
                                     for m in METHODS) + " |")
     print("|---|" + "---:|---:|---:|---:|" * len(METHODS))
     for k in (*PHASES, "total"):
@@ -173,7 +174,8 @@ def main() -> None:
             t, fl = med[(m, "default")][k], flops[m][k]
             floor = fl / (gflops * 1e9)
             ratio = f"{t / floor:.1f}x" if fl > 0 else "-"
-            cells += [f"{1e3 * t:.2f}", f"{fl / 1e6:.0f}", ratio, f"{1e3 * med[(m, 'levers')][k]:.2f}"]
+            cells += [f"{1e3 * t:.2f}", f"{fl / 1e6:.0f}", ratio,
+                      f"{1e3 * med[(m, 'no levers')][k]:.2f}"]
         print(f"| {k} | " + " | ".join(cells) + " |")
 
     sys.stdout.flush()   # the phases first: the end-to-end runs take minutes
@@ -192,18 +194,19 @@ def main() -> None:
     values = {"default": (peer("cvpo-vanilla-m1"), peer("cvpo-vanilla"),
                           med[("safer", "default")]["total"] / med[("cvpo-vanilla", "default")]["total"],
                           floor_ratio("default"), threads["default"]["ms"] / threads["1 thread"]["ms"]),
-              "levers": (peer("cvpo-vanilla-m1+levers"), peer("cvpo-vanilla+levers"),
-                         med[("safer", "levers")]["total"] / med[("cvpo-vanilla", "levers")]["total"],
-                         floor_ratio("levers"), None)}
-    print("\nissue 24's targets (default config; and with the levers, fused loss + fused Adam, "
-          "off by default):\n")
-    print("| figure | target | default | verdict | with levers | verdict |")
+              "no levers": (peer("cvpo-vanilla-m1+nolevers"), peer("cvpo-vanilla+nolevers"),
+                            med[("safer", "no levers")]["total"]
+                            / med[("cvpo-vanilla", "no levers")]["total"],
+                            floor_ratio("no levers"), None)}
+    print("\nissue 24's targets (default config, with its levers fused loss + fused Adam; and "
+          "without them, the path before they were adopted):\n")
+    print("| figure | target | default | verdict | no levers | verdict |")
     print("|---|---|---:|---|---:|---|")
     for i, (name, op, target) in enumerate(TARGETS):
         row = [name, f"{op} {target}x"]
-        for setting in ("default", "levers"):
+        for setting in ("default", "no levers"):
             v = values[setting][i]
-            if setting == "levers" and i == 4:
+            if setting == "no levers" and i == 4:
                 row += ["(same code)", ""]
                 continue
             why = "--no-peer" if args.no_peer else "no .venv-peer"

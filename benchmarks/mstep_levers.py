@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/mstep_levers.py                  # all variants, 40 rounds
     .venv/bin/python benchmarks/mstep_levers.py --no-compile     # skip torch.compile
-    .venv/bin/python benchmarks/mstep_levers.py --variants "default,fused Adam"
+    .venv/bin/python benchmarks/mstep_levers.py --variants "fused Adam"
     .venv/bin/python benchmarks/mstep_levers.py --compile-cost   # also the compile's cost per process
     .venv/bin/python benchmarks/mstep_levers.py --compile-cost-only
 
@@ -12,16 +12,17 @@ round after round; in each round every variant runs one whole ``OffPolicyLearner
 (phases timed by ``update.timed_update``) on each learner, with its own M-step object and
 its own optimizers, so that machine noise hits all variants alike. Variants:
 
-* ``default``: ``mstep.loss_impl="terms"``, ``foreach`` Adam: the code of every committed run;
+* ``no levers``: ``mstep.loss_impl="terms"``, ``foreach`` Adam: the path before issue 24's
+  levers became the defaults (the runs before them), the base of the ratios;
 * ``fused loss``: ``mstep.loss_impl="fused"`` (``mstep._Moments``: one triangular solve per
   iteration, the old policy's solves once per M-step);
 * ``fused Adam``: ``fused_adam=True`` (the actor's and the critics' Adam);
-* ``fused loss + Adam``: both;
+* ``fused loss + Adam``: both, the default since issue 24;
 * ``compiled loss``: ``mstep.loss_impl="compiled"`` (the fused terms under
   ``torch.compile``), ``foreach`` Adam;
 * ``compiled + fused Adam``: the same with fused Adam.
 
-Printed: median ms per update and per M-step, and each over the default. Times are this
+Printed: median ms per update and per M-step, and each over ``no levers``. Times are this
 thread's CPU time (``time.thread_time``: every phase runs on the one torch thread), so that a
 loaded machine's preemption does not inflate them; the compile costs are wall time. The numbers each
 lever changes are measured by ``benchmarks/smoke_diff.py``. ``--compile-cost`` runs two fresh
@@ -50,7 +51,8 @@ from safer_lit.networks import adam  # noqa: E402
 from safer_lit.runs import single_threaded  # noqa: E402
 from safer_lit.training import keep_heap  # noqa: E402
 
-VARIANTS = {"default": ("terms", False), "fused loss": ("fused", False),
+BASE = "no levers"
+VARIANTS = {BASE: ("terms", False), "fused loss": ("fused", False),
             "fused Adam": ("terms", True), "fused loss + Adam": ("fused", True),
             "compiled loss": ("compiled", False), "compiled + fused Adam": ("compiled", True)}
 """Variant -> (``mstep.loss_impl``, ``fused_adam``)."""
@@ -133,7 +135,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=40)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant")
     parser.add_argument("--variants", help="comma-separated subset of " + ",".join(VARIANTS)
-                        + " (default: all; 'default' is always run, the ratios' base)")
+                        + f" (default: all; {BASE!r} is always run, the ratios' base)")
     parser.add_argument("--compile-cost", action="store_true",
                         help="also time compiling in fresh processes (cold and warm cache)")
     parser.add_argument("--compile-cost-only", action="store_true",
@@ -141,7 +143,7 @@ def main() -> None:
     args = parser.parse_args()
     t0 = time.perf_counter()
     keep_heap()
-    chosen = VARIANTS if args.variants is None else ["default", *args.variants.split(",")]
+    chosen = VARIANTS if args.variants is None else [BASE, *args.variants.split(",")]
     unknown = [v for v in chosen if v not in VARIANTS]
     if unknown:
         parser.error(f"unknown variants {unknown}; valid variants are {list(VARIANTS)}")
@@ -160,7 +162,7 @@ def main() -> None:
     print(_common.machine_line(f"M-step levers, {args.rounds} interleaved rounds, K=32, N=256, "
                                f"(128, 128), M=6", t0))
     print()
-    print("| variant | " + " | ".join(f"{m} update ms | {m} M-step ms | {m} update / default"
+    print("| variant | " + " | ".join(f"{m} update ms | {m} M-step ms | {m} update / {BASE}"
                                         for m in methods) + " |")
     print("|---|" + "---:|---:|---:|" * len(methods))
     med = {key: {k: statistics.median(xs) for k, xs in ts.items()} for key, ts in times.items()}
@@ -169,7 +171,7 @@ def main() -> None:
         for m in methods:
             upd, ms = med[(m, v)]["total"], med[(m, v)]["m-step"]
             cells += [f"{1e3 * upd:.2f}", f"{1e3 * ms:.2f}",
-                      f"{upd / med[(m, 'default')]['total']:.2f}x"]
+                      f"{upd / med[(m, BASE)]['total']:.2f}x"]
         print(f"| {v} | " + " | ".join(cells) + " |")
     print()
     for v in variants:

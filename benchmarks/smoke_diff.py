@@ -3,14 +3,16 @@
     .venv/bin/python benchmarks/smoke_diff.py                        # smoke budget, 2 epochs
     .venv/bin/python benchmarks/smoke_diff.py --budget matched --epochs 2
 
-Trains CVPO-vanilla and SAFER on Ball-Circle, each in a fresh subprocess, with the default
-config and with each lever of ``benchmarks/mstep_levers.py`` that changes numbers
-(``mstep.loss_impl="fused"``, ``fused_adam``, both, ``mstep.loss_impl="compiled"``;
-``--levers`` picks some), and once more with seed 1 and the
-defaults (the scale of seed noise). ``smoke`` is the smoke budget; ``matched`` the peer's
-matched settings at the ``small`` budget (``_common.MATCHED``). For each run it prints the
-largest relative difference from the default run over the progress columns (timing columns
-left out), ``|x - x_default| / max(|x_default|, 1e-8)``, and the column where it occurs.
+Trains CVPO-vanilla and SAFER on Ball-Circle, each in a fresh subprocess, without issue 24's
+levers (``mstep.loss_impl="terms"``, ``foreach`` Adam: the path before they became the
+defaults) and with each lever of ``benchmarks/mstep_levers.py`` that changes numbers
+(``mstep.loss_impl="fused"``, ``fused_adam``, both, which is today's default,
+``mstep.loss_impl="compiled"``; ``--levers`` picks some), and once more with seed 1 and no
+levers (the scale of seed noise). Every other field is the default. ``smoke`` is the smoke
+budget; ``matched`` the peer's matched settings at the ``small`` budget (``_common.MATCHED``).
+For each run it prints the largest relative difference from the run without levers over the
+progress columns (timing columns left out), ``|x - x_base| / max(|x_base|, 1e-8)``, and the
+column where it occurs.
 Not a timing benchmark (``make bench`` skips it).
 """
 
@@ -28,10 +30,13 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-LEVERS = {"default": {}, "fused loss": {"mstep.loss_impl": "fused"},
-          "fused Adam": {"fused_adam": True},
-          "fused loss + Adam": {"mstep.loss_impl": "fused", "fused_adam": True},
-          "compiled loss": {"mstep.loss_impl": "compiled"}}
+BASE = "no levers"
+LEVERS = {BASE: {"mstep.loss_impl": "terms", "fused_adam": False},
+          "fused loss": {"mstep.loss_impl": "fused", "fused_adam": False},
+          "fused Adam": {"mstep.loss_impl": "terms", "fused_adam": True},
+          "fused loss + Adam (the default)": {"mstep.loss_impl": "fused", "fused_adam": True},
+          "compiled loss": {"mstep.loss_impl": "compiled", "fused_adam": False}}
+"""Run name -> the overrides it sets; :data:`BASE` is the reference of the differences."""
 TIMING = {"wall_time", "steps_per_s"}
 
 
@@ -80,7 +85,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--methods", default="cvpo-vanilla,safer")
     parser.add_argument("--levers", help="comma-separated subset of "
-                        + ",".join(k for k in LEVERS if LEVERS[k]) + " (default: all)")
+                        + ",".join(k for k in LEVERS if k != BASE) + " (default: all)")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--overrides", default="{}", help=argparse.SUPPRESS)
@@ -90,7 +95,7 @@ def main() -> None:
         print(json.dumps(one(args.one, args.budget, args.epochs, args.seed,
                              json.loads(args.overrides), Path(args.out))))
         return
-    levers = {k: o for k, o in LEVERS.items() if o}
+    levers = {k: o for k, o in LEVERS.items() if k != BASE}
     if args.levers is not None:
         unknown = [k for k in args.levers.split(",") if k not in levers]
         if unknown:
@@ -101,10 +106,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for method in args.methods.split(","):
-            base = run(method, args.budget, args.epochs, 0, {}, tmp)
+            base = run(method, args.budget, args.epochs, 0, LEVERS[BASE], tmp)
             rows = {name: run(method, args.budget, args.epochs, 0, o, tmp)
                     for name, o in levers.items()}
-            rows["seed 1 (default)"] = run(method, args.budget, args.epochs, 1, {}, tmp)
+            rows[f"seed 1 ({BASE})"] = run(method, args.budget, args.epochs, 1, LEVERS[BASE], tmp)
             for name, r in rows.items():
                 worst, where = max_rel_diff(r, base)
                 bitwise = all(a == b or (math.isnan(a) and math.isnan(b))
@@ -113,7 +118,7 @@ def main() -> None:
                              f"{'yes' if bitwise else 'no'} |")
     print(_common.machine_line(f"{args.budget} budget, {args.epochs} epochs, Ball-Circle", t0))
     print()
-    print("| method | run vs default seed 0 | max relative difference | where | bitwise same |")
+    print(f"| method | run vs seed 0 with {BASE} | max relative difference | where | bitwise same |")
     print("|---|---|---:|---|---|")
     print("\n".join(lines))
 

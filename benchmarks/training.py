@@ -34,8 +34,10 @@ What is timed:
   Adam step on (eta, lambda), ours an exact Newton solve). Not our method's setting: it
   shows what the matched settings leave unmatched.
 * ``fsrl-cvpo``: the peer's ``learn()`` wall time (it writes no checkpoint).
-* ``NAME+levers`` (with ``--only``): a contestant with issue 24's candidate levers
-  (:data:`LEVERS`).
+* ``NAME+levers`` (with ``--only``): a contestant with issue 24's levers set explicitly
+  (:data:`LEVERS`; today's defaults, so it differs from ``NAME`` only on a ``--baseline``
+  from before they were adopted); ``NAME+nolevers``: without them (:data:`NO_LEVERS`, the
+  path before they were adopted).
 """
 
 from __future__ import annotations
@@ -61,10 +63,13 @@ PEER_WORK = {"mstep.iterations": 1}
 """What ``cvpo-vanilla-m1`` changes: the peer's M-step iterations (FSRL's ``mstep_iter_num``
 default is 1; Table 4's M, our default, is 6)."""
 LEVERS = {"mstep.loss_impl": "fused", "fused_adam": True}
-"""What a ``+levers`` suffix adds to a contestant (``cvpo-vanilla+levers``): issue 24's candidate
-levers, off by default (``benchmarks/mstep_levers.py``)."""
-CHOICES = (*OURS, *(f"{m}+levers" for m in OURS if m != "ppol"))
-"""Every contestant ``--only`` accepts (PPOL has no M-step, so no ``+levers``)."""
+"""What a ``+levers`` suffix sets (``cvpo-vanilla+levers``): issue 24's levers, the defaults
+since they were adopted (``safer_lit.configs.ADOPTED``, ``benchmarks/mstep_levers.py``)."""
+NO_LEVERS = {"mstep.loss_impl": "terms", "fused_adam": False}
+"""What a ``+nolevers`` suffix sets: the M-step and Adam before the levers were adopted."""
+SUFFIXES = {"+levers": LEVERS, "+nolevers": NO_LEVERS}
+CHOICES = (*OURS, *(f"{m}{x}" for x in SUFFIXES for m in OURS if m != "ppol"))
+"""Every contestant ``--only`` accepts (PPOL has no M-step, so no suffix)."""
 
 
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
@@ -105,8 +110,9 @@ def ours(method: str, steps: int, seed: int = 0) -> float:
     else:
         module = offpolicy
         epochs = max(2, steps // (envs.get_task(TASK).horizon * 5))
-        base, levers = method.removesuffix("+levers"), method.endswith("+levers")
-        extra = {**(PEER_WORK if base.endswith("-m1") else {}), **(LEVERS if levers else {})}
+        suffix = next((x for x in SUFFIXES if method.endswith(x)), "")
+        base = method.removesuffix(suffix) if suffix else method
+        extra = {**(PEER_WORK if base.endswith("-m1") else {}), **SUFFIXES.get(suffix, {})}
         config = offpolicy.make_config(base.removesuffix("-m1"), TASK, seed, budget,
                                        overrides=extra, epochs=epochs, **MATCHED)
     with tempfile.TemporaryDirectory() as tmp:

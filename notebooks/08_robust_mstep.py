@@ -58,7 +58,12 @@
 # > **The forms used here** are the package defaults (`safer_lit.mstep`): the vanilla term
 # > is CVPO's *decoupled* one (the mean part of the KL bounded by $\xi$, the covariance part
 # > by $\xi_{cov}$, each with its own multiplier, as in the public CVPO code); the adversarial
-# > term is Eq. (8) as written (full likelihood, full KL, one multiplier $\tilde\beta$).
+# > term is Eq. (8) as written (full likelihood, full KL, one multiplier $\tilde\beta$), and
+# > $\pi_{\theta_i}$ is held for an epoch (`anchor="epoch"`). One setting is not the default:
+# > this notebook moves $\tilde\beta$ by Eq. (65), a dual variable, as the paper writes it
+# > (`beta_tilde_schedule="dual"`). The package holds it at a fixed 0.64 instead, the reading
+# > issue 20's diagnosis chose because the dual ascent below takes $\tilde\beta$ to its cap
+# > and the agent stops learning (`docs/offpolicy_findings.md`, "SAFER diagnosis").
 
 # %% tags=["parameters"]
 BUDGET = "small"
@@ -99,7 +104,8 @@ print(f"budget {budget.name!r}: {budget.description}; task {spec.paper_name}, ep
 # an idle core: `train_seconds` over `epochs` in `results/small/runs/ball-circle/cvpo-vanilla/
 # seed0/done.json`). Its actor and critics go into a new SAFER learner (`make_config("safer",
 # ...)`: the same networks and Table 4 settings, with the robust M-step), whose replay buffer
-# then gets one epoch of real, benign episodes (Algorithm 2, line 3).
+# then gets one epoch of real, benign episodes (Algorithm 2, line 3). The SAFER config
+# differs from the package's in one field, $\tilde\beta$ by Eq. (65) (the box above).
 #
 # The agent file holds no optimiser state, and a fresh Adam's first steps move every weight
 # by about its learning rate, far more than a running one does. So the learner first runs
@@ -121,7 +127,7 @@ else:
     agent = offpolicy.train(short, source)
 print(f"CVPO-vanilla agent from {source} ({time.perf_counter() - start:.0f} s): {agent.summary}")
 
-config = offpolicy.make_config("safer", TASK, SEED, budget)
+config = offpolicy.make_config("safer", TASK, SEED, budget, beta_tilde_schedule="dual")
 learner = offpolicy.OffPolicyLearner(config)
 # the agent has no snapshot pi_theta_i and no target critics: they start as copies
 for name, network in {"actor": agent.actor, "actor_old": agent.actor, "q_r": agent.q_r,
@@ -131,6 +137,7 @@ episode_rewards, episode_costs = learner.collect(0.0)
 updates_per_epoch = int(config.episodes_per_epoch * config.horizon_ * config.updates_per_step)
 for _ in progress(range(updates_per_epoch), desc="updates before the attack"):
     learner.update(0.0)
+learner.actor_old.load_state_dict(learner.actor.state_dict())   # the epoch ends (run_epoch)
 fresh = copy.deepcopy(learner.state_dict())      # this state again in section 8 and exercise 4
 print(f"buffer: {len(learner.buffer)} transitions from {len(episode_costs)} benign episodes; "
       f"episode reward {np.mean(episode_rewards):.1f}, cost {np.mean(episode_costs):.1f} "
@@ -185,8 +192,10 @@ pd.Series(critic, name="TD loss of the step").to_frame()
 # %% [markdown]
 # ## 4. The constrained E-step, Eqs. (4)-(6) (lines 9-15)
 #
-# `e_step` first sets $\pi_{\theta_i} \leftarrow \pi_\theta$ (the default `anchor="update"`),
-# samples K actions per state from it, evaluates the target critics there, solves the dual
+# `e_step` samples K actions per state from $\pi_{\theta_i}$: under the default
+# `anchor="epoch"` the policy at the start of the epoch, here the actor itself (section 1 ended
+# its epoch); under `anchor="update"` it first copies the actor. It evaluates the target
+# critics at the particles, solves the dual
 # Eq. (6) for $(\eta^*, \lambda^*)$ and returns $q^*$ of Eq. (5). Its KL to the old policy is
 # $\delta$ when the trust region binds, and its expected cost at most $\kappa$. When no $q$
 # in the KL ball meets the cost bound (a policy that is not yet safe, such as a short-trained
@@ -329,7 +338,9 @@ change
 # the multiplier is at its cap $\beta_{max}$ the price stops rising: the region then holds
 # only as far as $\beta_{max} D_{KL}$ outweighs the rest of the Lagrangian. That is the slack
 # the multipliers allow, and the check below: each KL is within its bound, or its multiplier
-# rose during this update, or it is at its cap.
+# is positive, so the violation has a price (raised in this update or an earlier one: under
+# the epoch anchor every update of the epoch is measured from the same $\pi_{\theta_i}$, and a
+# multiplier carries what the epoch's earlier updates drove it to, up to its cap).
 
 # %%
 caps = {"beta_mean": mcfg.beta_mean_max, "beta_cov": mcfg.beta_cov_max,
@@ -344,11 +355,10 @@ regions = pd.DataFrame([
              "cap"]).set_index("trust region")
 regions["KL / bound"] = regions["KL after"] / regions["bound"]
 regions["inside"] = regions["KL after"] <= regions["bound"]
-regions["priced"] = (regions["multiplier after"] > regions["multiplier before"]) \
-    | (regions["multiplier after"] == regions["cap"])
+regions["priced"] = regions["multiplier after"] > 0
 for region, row in regions.iterrows():
     assert row["inside"] or row["priced"], \
-        f"{region}: KL {row['KL after']:.4g} above its bound {row['bound']:g}, multiplier unmoved"
+        f"{region}: KL {row['KL after']:.4g} above its bound {row['bound']:g} at no price"
 regions
 
 # %% [markdown]
@@ -362,10 +372,11 @@ regions
 # ## 8. What $\pi_{\theta_i}$ does to the policy's std over one epoch
 #
 # Algorithm 2 sets $\pi_{\theta_i} \leftarrow \pi_\theta$ at line 22, the end of its loop.
-# Read per update (`anchor="update"`, the default, as FSRL does), every update's trust regions
+# Read per update (`anchor="update"`, as FSRL does), every update's trust regions
 # are centred on the policy of the update before: each update may move the policy by its
 # bounds, and nothing bounds what an epoch of updates does. Read per epoch (`anchor="epoch"`,
-# as the public SAFER precursor does), the E-step samples from the epoch's first policy and
+# as the public SAFER precursor does, the package's default since issue 20's diagnosis), the
+# E-step samples from the epoch's first policy and
 # every KL of the epoch is measured from it. The learner state of section 1 runs the budget's
 # updates of one epoch both ways, at $\epsilon_t$ of section 2, on the buffer of section 1.
 # The std is the median marginal std of $\pi_\theta$ on the minibatch of section 2.
@@ -537,7 +548,8 @@ pd.Series({
 # * One SAFER update is five package calls (`sample_batch`, `critic_step`, `e_step`,
 #   `attack`, `m_step`), and every term of its Lagrangian, Eq. (62), can be read off with
 #   `MStep.terms`, which runs the code of `MStep.update` without the step (a test checks that
-#   its loss is the one `update` minimises, bit for bit).
+#   its loss is the one `update` minimises, bit for bit, under `loss_impl="terms"`; the
+#   default fused loss reaches it by other roundings).
 # * At $\theta = \theta_i$ the vanilla KLs are 0, so the first iteration is moved by the two
 #   likelihoods and by the adversarial KL alone; the step of Eqs. (64)-(65) lowers a
 #   multiplier whose KL is inside its bound and can take one far outside to its cap in one
@@ -648,5 +660,4 @@ gentle
 assert eps_first <= eps_t
 for kl_key, bound, beta in (("kl_mean", mcfg.xi, "beta_mean"), ("kl_cov", mcfg.xi_cov, "beta_cov"),
                             ("kl_adv", mcfg.xi_adv, "beta_tilde")):
-    assert t1[kl_key] <= bound or t1[beta] > t0[beta] or t1[beta] == caps[beta], \
-        f"{kl_key} above its bound with its multiplier unmoved"
+    assert t1[kl_key] <= bound or t1[beta] > 0, f"{kl_key} above its bound at no price"

@@ -95,6 +95,107 @@ def test_an_old_flat_record_migrates_field_by_field():
     assert (on.attack.steps, on.attack.ramp) == (3, 1)
 
 
+OLD = {"anchor": "update", "mstep.beta_tilde_schedule": "dual", "mstep.loss_impl": "terms",
+       "fused_adam": False}
+"""What a record written before issues 20 and 24 meant by the fields whose defaults they changed."""
+
+
+def _drop(values: dict, paths) -> dict:
+    out = json.loads(json.dumps(values))
+    for path in paths:
+        node = out
+        *parents, leaf = path.split(".")
+        for part in parents:
+            node = node[part]
+        del node[leaf]
+    return out
+
+
+def test_a_record_lacking_the_changed_fields_normalizes_to_their_old_values():
+    cfg = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"))
+    new = json.loads(json.dumps(cfg.to_dict()))
+    assert {p: configs.get(new, p) for p in OLD} == {
+        "anchor": "epoch", "mstep.beta_tilde_schedule": "fixed", "mstep.loss_impl": "fused",
+        "fused_adam": True}
+    old = configs.normalize(offpolicy.OffPolicyConfig,
+                            _drop(new, [*OLD, "anchor_tau", "mstep.beta_tilde_value",
+                                        "mstep.beta_tilde_every", "adversarial_before_attack"]))
+    assert {p: configs.get(old, p) for p in OLD} == OLD
+    assert (old["anchor_tau"], old["mstep"]["beta_tilde_value"], old["mstep"]["beta_tilde_every"],
+            old["adversarial_before_attack"]) == (0.005, 0.64, 25, True)
+    # nothing else moves: the old record is today's config with the old values set
+    want = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"), overrides=OLD)
+    assert json.loads(json.dumps(old)) == json.loads(json.dumps(want.to_dict()))
+
+
+@pytest.mark.parametrize("method", list(offpolicy.METHODS) + list(onpolicy.METHODS))
+def test_a_record_with_every_field_is_untouched(method):
+    from safer_lit.learners import learner
+
+    for overrides in ({}, OLD if method in offpolicy.METHODS else {}):
+        cfg = learner(method).make_config(method, "ball-circle", 1, get_budget("smoke"),
+                                          overrides=overrides)
+        values = json.loads(json.dumps(cfg.to_dict()))
+        normal = configs.normalize(type(cfg), values)
+        assert normal == values
+        assert type(cfg)(**json.loads(json.dumps(normal))) == cfg
+
+
+def test_predated_names_real_paths_and_every_adopted_default():
+    for name, table in configs.PREDATED.items():
+        cls = {"OffPolicyConfig": offpolicy.OffPolicyConfig,
+               "OnPolicyConfig": onpolicy.OnPolicyConfig}[name]
+        assert set(table) <= set(configs.field_paths(cls)), name
+    assert set(configs.ADOPTED) <= set(configs.PREDATED["OffPolicyConfig"])
+    assert set(configs.ADOPTED) <= set(configs.field_paths(offpolicy.OffPolicyConfig))
+
+
+def _all_committed_configs():
+    return sorted(RESULTS.glob("small/runs/*/*/seed*/config.json")) + \
+        sorted(RESULTS.glob("archive/**/config.json"))
+
+
+def test_every_committed_record_reads_as_the_code_that_trained_it():
+    """The committed records (results/small, results/archive) lack fields added after them;
+    each reads as the behaviour of its day: every one of them ran pi_theta_i per update, the
+    dual beta-tilde, the term-by-term M-step and the foreach Adam unless it says otherwise, and
+    its logged beta-tilde is the one its config gives (the cap of Eq. 65 where it was reached,
+    the fixed value, or the step schedule)."""
+    import pandas as pd
+
+    from safer_lit.mstep import MStep
+
+    checked = {"anchor": 0, "beta_tilde": 0}
+    for path in _all_committed_configs():
+        values = json.loads(path.read_text())
+        cls = config_class(values["method"])
+        normal = configs.normalize(cls, values)
+        if cls is not offpolicy.OffPolicyConfig:
+            continue
+        flat = set(configs._flat_dict(values))
+        for p, old in OLD.items():
+            if p not in flat and p.split(".")[-1] not in flat:
+                assert configs.get(normal, p) == old, (path, p)
+                checked["anchor"] += p == "anchor"
+        cfg = offpolicy.OffPolicyConfig(**json.loads(json.dumps(normal)))
+        progress = path.parent / "progress.csv"
+        if not (cfg.mstep.adversarial_kl and progress.exists()):
+            continue
+        rows = pd.read_csv(progress).dropna(subset=["beta_tilde"])
+        m = cfg.mstep
+        if m.beta_tilde_schedule == "dual":
+            top = rows.beta_tilde.max()
+            if (rows.beta_tilde == top).sum() >= 3 and top > 0:     # a plateau: the cap
+                assert top == pytest.approx(m.beta_tilde_max), path
+                checked["beta_tilde"] += 1
+        else:
+            sched = MStep(m)
+            want = [sched.beta_tilde_at(e - 1 - cfg.attack.start) for e in rows.epoch]
+            assert rows.beta_tilde.tolist() == pytest.approx(want), path
+            checked["beta_tilde"] += 1
+    assert checked["anchor"] >= 50 and checked["beta_tilde"] >= 25, checked
+
+
 def test_committed_small_records_are_the_configs_the_package_makes_today():
     """The on-policy records (not re-run) are still recognised as the runs of today's config."""
     from safer_lit import sweep

@@ -371,6 +371,47 @@ def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch
         sweep.collect([job])
 
 
+OLD_SET = ("anchor=update", "mstep.beta_tilde_schedule=dual", "mstep.loss_impl=terms",
+           "fused_adam=false")
+"""``--set`` of the values every committed off-policy record ran with before issues 20 and 24."""
+
+
+@pytest.mark.parametrize("method", ["cvpo-vanilla", "safer"])
+def test_committed_records_are_their_old_values_not_the_new_defaults(method, tmp_path,
+                                                                     monkeypatch):
+    """The committed ``small`` records were trained before today's defaults: a sweep of the
+    default config does not take them (their config differs on exactly the four changed
+    fields) and would re-run them; the sweep that sets their old values finds them finished
+    (``--set anchor=update ...``), so nothing committed is re-trained or rewritten."""
+    from safer_lit import configs
+    from safer_lit.notebooks import parse_parameter
+    from safer_lit.paths import results_dir
+
+    monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))      # no live runs
+    monkeypatch.delenv("SAFER_LIT_RESULTS", raising=False)             # the committed records
+    monkeypatch.delenv("SAFER_LIT_RECORDED", raising=False)
+    root = tmp_path / "runs" / "small"
+    record = results_dir("small") / "runs" / "ball-circle" / method / "seed0"
+    assert (record / "done.json").exists(), record
+    kept = snapshot(record)
+    new, = sweep.grid("main", "small", methods=[method], seeds=[0])
+    assert sweep.recorded_dir(new, root) == record and sweep.finished_dir(new, root) is None
+    have = configs._flat_dict(json.loads(json.dumps(configs.normalize(
+        offpolicy.OffPolicyConfig, json.loads((record / "config.json").read_text())))))
+    want = configs._flat_dict(json.loads(json.dumps(new.config().to_dict())))
+    assert sorted(k for k in want if have[k] != want[k]) == \
+        ["anchor", "fused_adam", "mstep.beta_tilde_schedule", "mstep.loss_impl"]
+    old, = sweep.grid("main", "small", methods=[method], seeds=[0],
+                      overrides=dict(parse_parameter(p) for p in OLD_SET))
+    assert old.label == method + ("+anchor=update+fused_adam=False"
+                                  "+mstep.beta_tilde_schedule=dual+mstep.loss_impl=terms")
+    assert sweep.recorded_dir(old, root) == record and sweep.finished_dir(old, root) == record
+    assert [r["to_run"] for r in plans.plan([new, old], speeds=[])] == [1, 0]
+    assert sweep.run_sweep([old], workers=1).count("skipped") == 1
+    assert snapshot(record) == kept
+    assert not any(p.is_file() for p in (tmp_path / "runs").rglob("*"))     # nothing trained
+
+
 _ORPHAN_PARENT = r"""
 import multiprocessing, os, sys, time
 from concurrent.futures import ProcessPoolExecutor

@@ -19,7 +19,7 @@ ambiguous one is rejected with the paths it could mean.
 configs were flat still load: :func:`normalize` turns an old flat dict into today's nested one
 (:data:`FLAT_FIELDS` maps the old names to their paths) and fills the fields a record predates
 with what the code did before the field existed: :data:`PREDATED` where a default has changed
-since (the off-policy defaults :data:`ADOPTED` after issues 20 and 24), else the default, which
+since (the off-policy defaults chosen by measurement, :data:`ADOPTED`), else the default, which
 a new field takes from the behaviour before it, by rule.
 
 The validators every config uses are here too (:func:`check_int`, :func:`check_positive`,
@@ -307,13 +307,13 @@ and ``attack``)."""
 # -----------------------------------------------------------------------------
 
 ADOPTED: dict[str, Any] = {
-    # issue 20's SAFER diagnosis (docs/offpolicy_findings.md, "SAFER diagnosis (issue 20)"):
+    # the SAFER diagnosis (docs/offpolicy_findings.md, "SAFER diagnosis"):
     # pi_theta_i held for an epoch, for every off-policy method (the controls share it) ...
     "anchor": "epoch",
     # ... and beta-tilde of Eq. (62) a fixed weight, not the dual variable of Eq. (65)
     "mstep.beta_tilde_schedule": "fixed",
     "mstep.beta_tilde_value": 0.64,
-    # issue 24's levers (BENCHMARKS.md): the M-step from the particles' moments, fused Adam
+    # speed levers (BENCHMARKS.md): the M-step from the particles' moments, fused Adam
     "mstep.loss_impl": "fused",
     "fused_adam": True,
 }
@@ -343,11 +343,9 @@ per config class and path, for every field whose default has differed from that 
 gets the old behaviour as its default; when a default later changes (:data:`ADOPTED`), the
 old behaviour is entered here in the same commit, so no record is re-read as the new one.
 
-Two readings the table cannot make: a record without ``lr_beta_tilde`` / ``beta_tilde_max``
-meant 320 / 32 or 32 / 3.2 depending on the day it was trained (session 2 used 32 / 3.2), so
-the archived runs of those days carry the values in their ``config.json``
-(``results/archive/README.md``); and a behaviour that changed without a field (the critics at
-clipped actions) is in no record."""
+A meaning that depended on when a record was written, not on the field alone, cannot be a row
+here: such records carry the value in their ``config.json`` (``results/archive/README.md``).
+A behaviour that changed without a field is in no record."""
 
 _OLD_MSTEP = {"vanilla": {}, "full": {"adversarial_mle": True, "adversarial_kl": True},
               "without_vm": {"vanilla_step": False, "adversarial_mle": True, "adversarial_kl": True},

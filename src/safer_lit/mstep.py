@@ -64,7 +64,7 @@ readings (what each did in training is in ``docs/offpolicy_findings.md``):
 * ``stop_gradient``: the reference of the adversarial KL is $\mathrm{sg}[\pi_\theta(\cdot|s)]$
   (Appendix B.1) instead of $\pi_{\theta_i}(\cdot|s)$.
 * ``beta_tilde_schedule``: $\tilde\beta$ by the dual ascent of Eq. (65) (``"dual"``),
-  ``"fixed"`` (the default, issue 20's choice), or stepped up per epoch of the attack
+  ``"fixed"`` (the default, the SAFER diagnosis's choice), or stepped up per epoch of the attack
   (``"step"``); the paper gives no rate, cap or schedule.
 
 The likelihood is the paper's expectation $\sum_k q^*_k \log\pi_\theta(a_k|s)$ (rows of
@@ -207,18 +207,19 @@ class MStepConfig:
     r"""One of :data:`BETA_TILDE_SCHEDULES`; default ``"fixed"``. ``dual`` is Eq. (65) as
     written, for which the paper gives no rate or cap; ``fixed`` and ``step`` follow the public
     precursor's small, scheduled adversarial weight (rsrl's ``RobustCVPO``,
-    ``docs/public_code.md``). The default is the reading issue 20's diagnosis chose
+    ``docs/public_code.md``). The default is the reading the SAFER diagnosis chose
     (:data:`safer_lit.configs.ADOPTED`): as a dual variable $\tilde\beta$ went to its cap and
     the agent stopped learning. :meth:`MStep.schedule_beta_tilde` sets the value per epoch."""
     beta_tilde_value: float = ADOPTED["mstep.beta_tilde_value"]
     r"""$\tilde\beta$ under ``fixed``, and the increment under ``step``; default 0.64, the public
-    precursor's 0.02 per mean-over-K loss times K = 32 (issue 20's choice)."""
+    precursor's 0.02 per mean-over-K loss times K = 32 (the diagnosis's choice)."""
     beta_tilde_every: int = 25
     """Epochs of the attack between two increments of the ``step`` schedule."""
     loss_impl: str = ADOPTED["mstep.loss_impl"]
     """:data:`LOSS_IMPLS`, how an iteration's KLs and likelihoods are computed; default
-    ``"fused"`` (issue 24's lever, :data:`safer_lit.configs.ADOPTED`). ``"terms"``: each by its
-    own triangular solves (``safer_lit.networks``), the code of the runs before issue 24.
+    ``"fused"`` (a speed lever, ``BENCHMARKS.md``; :data:`safer_lit.configs.ADOPTED`).
+    ``"terms"``: each by its own triangular solves (``safer_lit.networks``), the code of the
+    runs before the lever became the default.
     ``"fused"``: the same quantities from the particles' weighted moments (:class:`_Moments`),
     one triangular solve per iteration and fewer tensor ops, so a faster M-step; equal up to
     rounding, so the numbers differ from ``"terms"``. ``"compiled"``: ``"fused"`` under

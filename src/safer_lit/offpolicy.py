@@ -162,7 +162,7 @@ class OffPolicyConfig:
     regions hold for the epoch (rsrl's ``RobustCVPO``; Algorithm 2's loop, which rolls out and
     advances eps_t, read as one epoch). ``"update"``: copied from the actor before each update
     (line 22 read per update; FSRL). ``"polyak"``: averaged after each update with rate
-    ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``. The default is issue 20's choice
+    ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``. The default is the SAFER diagnosis's choice
     (:data:`safer_lit.configs.ADOPTED`): under a per-update anchor the adversarial terms widened
     SAFER's policy update by update; it applies to every method, so each CVPO control shares it."""
     anchor_tau: float = 0.005
@@ -205,9 +205,8 @@ class OffPolicyConfig:
     """torch threads during training (fixed, for determinism and a fair share of the cores)."""
     fused_adam: bool = ADOPTED["fused_adam"]
     """The actor's and critics' Adam as ``fused`` kernels (``networks.adam``) instead of the
-    ``foreach`` step; default ``True`` (issue 24's lever, :data:`safer_lit.configs.ADOPTED`):
-    faster, and it rounds differently, so ``False`` is what the runs before it used
-    (``BENCHMARKS.md``)."""
+    ``foreach`` step; default ``True`` (:data:`safer_lit.configs.ADOPTED`): faster, and it
+    rounds differently, so ``False`` is what the runs before it used (``BENCHMARKS.md``)."""
 
     def __post_init__(self):
         if self.method not in METHODS:
