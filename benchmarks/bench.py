@@ -10,9 +10,9 @@ Three measurements, each within this one run:
    K = 32, N = 256, (128, 128), M = 6) are updated alternately, ``--updates`` times each, phase
    by phase (``update.timed_update``), with the default config (issue 24's levers,
    ``mstep.loss_impl="fused"`` and ``fused_adam``) and without the levers (``"terms"``,
-   ``foreach`` Adam, the path before they were adopted; ``benchmarks/mstep_levers.py``). Times are the
-   thread's CPU time (``time.thread_time``), which preemption on a loaded machine does not
-   inflate. Each phase's FLOPs are counted by ``torch.utils.flop_counter`` on one more update
+   ``foreach`` Adam, the path before they were adopted; ``benchmarks/mstep_levers.py``).
+   Times are the thread's CPU time (``time.thread_time``), which preemption on a loaded
+   machine does not inflate. Each phase's FLOPs are counted by ``torch.utils.flop_counter`` on one more update
    (the matrix products, forward and backward; the dual solve's numpy work is not counted:
    a few multiply-adds per particle per Newton step). Its floor is FLOPs / the GFLOP/s that
    one ``F.linear`` at the E-step's hidden-layer shape reaches here (CPU time too).

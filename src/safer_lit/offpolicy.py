@@ -162,9 +162,10 @@ class OffPolicyConfig:
     regions hold for the epoch (rsrl's ``RobustCVPO``; Algorithm 2's loop, which rolls out and
     advances eps_t, read as one epoch). ``"update"``: copied from the actor before each update
     (line 22 read per update; FSRL). ``"polyak"``: averaged after each update with rate
-    ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``. The default is the SAFER diagnosis's choice
-    (:data:`safer_lit.configs.ADOPTED`): under a per-update anchor the adversarial terms widened
-    SAFER's policy update by update; it applies to every method, so each CVPO control shares it."""
+    ``anchor_tau`` (cvpo-safe-rl). ``docs/public_code.md``. The default is the SAFER
+    diagnosis's choice (:data:`safer_lit.configs.ADOPTED`): under a per-update anchor the
+    adversarial terms widened SAFER's policy update by update; it applies to every method, so
+    each CVPO control shares it."""
     anchor_tau: float = 0.005
     r"""Polyak rate of $\pi_{\theta_i}$ under ``anchor="polyak"`` (the critics' rate, as in the
     public code)."""
