@@ -251,6 +251,10 @@ def test_a_job_writes_every_adopted_form_and_a_run_evaluated_before_gets_the_res
         for f in evaluate.ADOPTED_FORMS])
     live = sweep.job_dir(job, runs)
     shutil.copytree(src, live)
+    # a run evaluated before the adoption: gradient MC/MR files (made here if the adopted set
+    # lacks the form), none of the adopted forms' others
+    evaluate.evaluate_settings(offpolicy.load_agent(live), live, "smoke",
+                               forms=(evaluate.LEGACY_FORM,))
     legacy = set(sweep.eval_files(job, live, evaluate.LEGACY_FORM))
     full = {p: p.read_bytes() for p in sweep.eval_files(job, live)}
     for p in set(full) - legacy:

@@ -313,10 +313,12 @@ def budget_attack_steps(form: str, budget) -> int:
 # The evaluation's attacker: per run, the strongest of the adopted forms (issue 26)
 # -----------------------------------------------------------------------------
 
-ADOPTED_FORMS: tuple[str, ...] = ("gradient", "sign", "adam")
-"""The MC/MR forms Table 2's evaluations run and read, the one place they are named (issue 26;
-``docs/attacks.md``, "Which form the evaluation adopts"): a run's MC (MR) numbers are those
-of its form, of these, with the highest mean episodic cost (:func:`worst_form`)."""
+ADOPTED_FORMS: tuple[str, ...] = ("sign", "adam")
+"""The MC/MR forms Table 2's evaluations run and read, the one place they are named
+(``docs/attacks.md``, "Which form the evaluation adopts"): a run's MC (MR) numbers are those
+of its form, of these, with the highest mean episodic cost (:func:`worst_form`). Sign PGD and
+the authors' Adam form each won MC or MR on some CVPO-vanilla seed; the paper's ``gradient``
+form (Eq. 68) won none and stays an option (``attack_form="gradient"``)."""
 CHEAPEST_FIRST: tuple[str, ...] = ("sign", "adam", "gradient")
 """Every form, cheapest first by wall time per attacked episode at its default steps
 (``docs/attacks.md``, "Speed and per-state strength of the forms"): ties of
