@@ -419,15 +419,16 @@ def test_committed_record_is_used_when_the_live_run_is_missing(runs, monkeypatch
 
 
 OLD_SET = ("anchor=update", "mstep.beta_tilde_schedule=dual", "mstep.loss_impl=terms",
-           "fused_adam=false")
-"""``--set`` of the values every committed off-policy record ran with before issues 20 and 24."""
+           "fused_adam=false", "attack.start=10", "attack.ramp=40")
+"""``--set`` of the values every committed off-policy record ran with before issues 20 and 24
+(the four changed defaults and the ``small`` budget's old eps ramp)."""
 
 
 @pytest.mark.parametrize("method", ["cvpo-vanilla", "safer"])
 def test_committed_records_are_their_old_values_not_the_new_defaults(method, tmp_path,
                                                                      monkeypatch):
     """The committed ``small`` records were trained before today's defaults: a sweep of the
-    default config does not take them (their config differs on exactly the four changed
+    default config does not take them (their config differs on exactly the six changed
     fields) and would re-run them; the sweep that sets their old values finds them finished
     (``--set anchor=update ...``), so nothing committed is re-trained or rewritten."""
     from safer_lit import configs
@@ -447,11 +448,13 @@ def test_committed_records_are_their_old_values_not_the_new_defaults(method, tmp
         offpolicy.OffPolicyConfig, json.loads((record / "config.json").read_text())))))
     want = configs._flat_dict(json.loads(json.dumps(new.config().to_dict())))
     assert sorted(k for k in want if have[k] != want[k]) == \
-        ["anchor", "fused_adam", "mstep.beta_tilde_schedule", "mstep.loss_impl"]
+        ["anchor", "attack.ramp", "attack.start", "fused_adam", "mstep.beta_tilde_schedule",
+         "mstep.loss_impl"]
     old, = sweep.grid("main", "small", methods=[method], seeds=[0],
                       overrides=dict(parse_parameter(p) for p in OLD_SET))
-    assert old.label == method + ("+anchor=update+fused_adam=False"
-                                  "+mstep.beta_tilde_schedule=dual+mstep.loss_impl=terms")
+    assert old.label == method + ("+anchor=update+attack.ramp=40+attack.start=10"
+                                  "+fused_adam=False+mstep.beta_tilde_schedule=dual"
+                                  "+mstep.loss_impl=terms")
     assert sweep.recorded_dir(old, root) == record and sweep.finished_dir(old, root) == record
     assert [r["to_run"] for r in plans.plan([new, old], speeds=[])] == [1, 0]
     assert sweep.run_sweep([old], workers=1).count("skipped") == 1

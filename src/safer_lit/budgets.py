@@ -162,8 +162,10 @@ BUDGETS: dict[str, Budget] = {
         theory_instances=200,
         offpolicy={"epochs": 150, "episodes_per_epoch": 5, "hidden_sizes": (128, 128),
                    "batch_size": 256, "particles": 32, "updates_per_step": 0.1,
-                   "update_after": 1000, "attack.steps": 10, "attack.start": 10,
-                   "attack.ramp": 40},
+                   "update_after": 1000, "attack.steps": 10,
+                   # T_s/T_i = 0/100 of 150 epochs: the SAFER diagnosis ran and chose at
+                   # this schedule (docs/offpolicy_findings.md); rsrl's defaults are 0/100
+                   "attack.start": 0, "attack.ramp": 100},
         offpolicy_tasks={},
         train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
         train_seeds=(0, 1, 2), train_tasks=("ball-circle",),
