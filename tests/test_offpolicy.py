@@ -98,7 +98,9 @@ def test_one_config_shape_nested_by_concept():
     cfg = make_config("safer", "ball-circle", 0, get_budget("small"),
                       overrides={"mstep.xi_adv": 0.03}, steps=7)
     assert isinstance(cfg.mstep, MStepConfig) and isinstance(cfg.attack, AttackConfig)
-    assert (cfg.mstep.xi_adv, cfg.attack.steps, cfg.attack.start) == (0.03, 7, 10)
+    # the caller's override, the caller's steps, the budget's ramp (0/100 at small)
+    assert (cfg.mstep.xi_adv, cfg.attack.steps, cfg.attack.start, cfg.attack.ramp) == \
+        (0.03, 7, 0, 100)
     assert cfg.mstep.adversarial_mle and cfg.mstep.adversarial_kl          # METHODS["safer"]
     assert type(onpolicy.make_config("adv-ppol", "ball-circle").attack) is AttackConfig
     assert configs.resolve(offpolicy.OffPolicyConfig, "xi_adv") == "mstep.xi_adv"

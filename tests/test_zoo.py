@@ -106,7 +106,8 @@ def test_machine_tag_and_kernels_of_a_record_without_machine():
     assert machine.machine_tag(None) == machine.machine_tag({}) == machine.UNKNOWN_TAG
     assert machine.same_kernels(None, machine.machine_info()) is None
     here = machine.machine_info()
-    other = {**here, "cpu_capability": "AVX512"}
+    # another capability than this machine's, whichever that is (AVX2 or AVX512)
+    other = {**here, "cpu_capability": "AVX2" if here["cpu_capability"] != "AVX2" else "AVX512"}
     assert machine.same_kernels(here, other) is False
 
 
