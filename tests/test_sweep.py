@@ -427,19 +427,25 @@ OLD_SET = ("anchor=update", "mstep.beta_tilde_schedule=dual", "mstep.loss_impl=t
 @pytest.mark.parametrize("method", ["cvpo-vanilla", "safer"])
 def test_committed_records_are_their_old_values_not_the_new_defaults(method, tmp_path,
                                                                      monkeypatch):
-    """The committed ``small`` records were trained before today's defaults: a sweep of the
+    """The ``small`` records trained before today's defaults (committed, now archived in
+    ``results/archive/runs/before-adoption``, put back in a records folder here): a sweep of the
     default config does not take them (their config differs on exactly the six changed
     fields) and would re-run them; the sweep that sets their old values finds them finished
     (``--set anchor=update ...``), so nothing committed is re-trained or rewritten."""
+    import shutil
+
     from safer_lit import configs
     from safer_lit.notebooks import parse_parameter
-    from safer_lit.paths import results_dir
+    from safer_lit.paths import repo_root, results_dir
 
+    archived = (repo_root() / "results" / "archive" / "runs" / "before-adoption" / "small"
+                / "ball-circle" / method / "seed0")
     monkeypatch.setenv("SAFER_LIT_RUNS", str(tmp_path / "runs"))      # no live runs
-    monkeypatch.delenv("SAFER_LIT_RESULTS", raising=False)             # the committed records
+    monkeypatch.setenv("SAFER_LIT_RESULTS", str(tmp_path / "results"))
     monkeypatch.delenv("SAFER_LIT_RECORDED", raising=False)
     root = tmp_path / "runs" / "small"
     record = results_dir("small") / "runs" / "ball-circle" / method / "seed0"
+    shutil.copytree(archived, record)
     assert (record / "done.json").exists(), record
     kept = snapshot(record)
     new, = sweep.grid("main", "small", methods=[method], seeds=[0])
