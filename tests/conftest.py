@@ -1,8 +1,15 @@
 """Test-suite settings shared by every test file."""
 
 import os
+import sys
 
-import torch
+# Before torch and numpy load: the package's kernel pins (safer_lit.machine.PINS) in this
+# process too, as in the workers and kernels it starts (they inherit the environment).
+if "numpy" in sys.modules:                                           # pragma: no cover
+    raise RuntimeError("numpy was imported before tests/conftest.py: the kernel pins of "
+                       "safer_lit cannot apply to this process (see safer_lit/__init__.py)")
+import safer_lit  # noqa: E402,F401  (sets the pins)
+import torch  # noqa: E402
 from hypothesis import settings
 
 # CI runs the same examples every time (a failure there is reproducible, never a fluke);

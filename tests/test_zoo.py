@@ -412,3 +412,44 @@ def test_job_agent_loads_the_shipped_agent_and_trains_only_when_it_must(tmp_path
     assert sweep.finished_dir(smoke_job, tmp_path / "runs" / "smoke") == mirrored
     assert sweep.job_agent(smoke_job) == ("new", sweep.job_dir(smoke_job, tmp_path / "runs" / "smoke"))
     assert len(trained) == 4
+
+
+def _fresh(code: str, **env) -> str:
+    """Run ``code`` in a fresh interpreter (numpy not yet loaded) with ``env`` on top of a
+    copy of this one's environment without the pins; return its stdout."""
+    import os
+    import subprocess
+    import sys
+
+    base = {k: v for k, v in os.environ.items()
+            if k not in (*machine.PINS, "SAFER_LIT_PIN_KERNELS")}
+    out = subprocess.run([sys.executable, "-c", code], env={**base, **env}, check=True,
+                         capture_output=True, text=True)
+    return out.stdout.strip()
+
+
+_SHOW = ("import os, safer_lit, numpy\n"
+         "from safer_lit import machine\n"
+         "print([os.environ.get(k) for k in machine.PINS], 'X86_V4' in machine.numpy_simd())")
+
+
+def test_import_pins_the_kernels_before_numpy_loads():
+    """``import safer_lit`` sets machine.PINS when the caller did not: numpy's AVX-512
+    loops are then off whatever the CPU has, and a child process inherits the pins."""
+    assert _fresh(_SHOW) == f"{list(machine.PINS.values())} False"
+    # the caller's own value is kept, and SAFER_LIT_PIN_KERNELS=0 sets none
+    assert _fresh(_SHOW, OPENBLAS_CORETYPE="Prescott").startswith("['Prescott', 'X86_V4")
+    assert _fresh(_SHOW, SAFER_LIT_PIN_KERNELS="0").startswith("[None, None]")
+
+
+def test_pins_whose_effect_is_recorded_do_not_split_machines():
+    """A pin that changes nothing here (its effect, the core type or numpy's SIMD targets,
+    is recorded) leaves two records the same kernels; an unrecorded-effect pin does not, and
+    a record from before ``numpy_simd`` is compared by the rest."""
+    here = machine.machine_info()
+    unpinned = {**here, "pinned": {}}
+    assert machine.same_kernels(here, unpinned) is True
+    assert machine.same_kernels(here, {**here, "pinned": {"MKL_CBWR": "AVX2"}}) is False
+    assert machine.same_kernels(here, {**here, "numpy_simd": ["X86_V3", "X86_V4"]}) is False
+    older = {k: v for k, v in here.items() if k != "numpy_simd"}
+    assert machine.same_kernels(here, older) is True

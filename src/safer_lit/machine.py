@@ -25,12 +25,26 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["PINNING_VARIABLES", "machine_info", "machine_tag", "cpu_model", "same_kernels",
+__all__ = ["PINNING_VARIABLES", "PINS", "numpy_simd", "machine_info", "machine_tag", "cpu_model", "same_kernels",
            "kernels", "UNKNOWN_TAG"]
 
 PINNING_VARIABLES: tuple[str, ...] = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OPENBLAS_CORETYPE",
-                                      "ONEDNN_MAX_CPU_ISA")
+                                      "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES")
 """Environment variables that pin a library's kernel dispatch (recorded when set)."""
+PINS: dict[str, str] = {"OPENBLAS_CORETYPE": "Haswell",
+                        "NPY_DISABLE_CPU_FEATURES": "X86_V4,AVX512_ICL,AVX512_SPR"}
+"""The pins ``import safer_lit`` sets unless the caller set them or ``SAFER_LIT_PIN_KERNELS=0``
+(``safer_lit/__init__.py`` holds the same values: it runs before this module can be
+imported). With them, a run on an AVX-512 machine gives the bits of the same run on an AVX2
+one (README, "What reproducible means here")."""
+
+
+def numpy_simd() -> list[str]:
+    """numpy's SIMD dispatch targets in use in this process (``numpy.show_runtime``'s
+    ``found``): what ``NPY_DISABLE_CPU_FEATURES`` leaves of the CPU's."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
 UNKNOWN_TAG = "unrecorded-machine"
 """Tag of a record that names no machine (written before records carried one)."""
 
@@ -115,6 +129,7 @@ def machine_info() -> dict[str, Any]:
         "torch_blas": _torch_blas(),
         "torch": torch.__version__,
         "numpy": _version("numpy"),
+        "numpy_simd": numpy_simd(),
         "pybullet": _version("pybullet"),
         "python": platform.python_version(),
         "pinned": {k: os.environ[k] for k in PINNING_VARIABLES if os.environ.get(k)},
@@ -144,22 +159,36 @@ def machine_tag(info: Mapping[str, Any] | None) -> str:
     return "-".join(name + ([capability] if capability else []))
 
 
+_EFFECT_RECORDED = ("ATEN_CPU_CAPABILITY", "OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
+"""Pins whose effect the record states itself (``cpu_capability``, the BLAS core types,
+``numpy_simd``): compared by that effect, so a pin that changes nothing on a machine (Haswell
+on an AVX2 CPU) does not make its runs another machine's."""
+
+
 def kernels(info: Mapping[str, Any] | None) -> tuple | None:
     """What decides the numbers of a run besides its seed: CPU capability, BLAS core types,
-    torch's BLAS, the torch, numpy and pybullet versions, pinning variables. ``None`` for a
-    record without a machine."""
+    torch's BLAS, the torch, numpy and pybullet versions, numpy's SIMD targets (records from
+    before the field: ``None``), the pins whose effect is not recorded otherwise. ``None`` for
+    a record without a machine."""
     if not info:
         return None
     # core types only: numpy's and scipy's copies may be one library or two
     blas = tuple(sorted({str(b.get("architecture")) for b in info.get("blas", ())
                          if b.get("user_api") == "blas"}))
+    simd = info.get("numpy_simd")
     return (info.get("cpu_capability"), blas, info.get("torch_blas"), info.get("torch"),
             info.get("numpy"), info.get("pybullet"),
-            tuple(sorted((info.get("pinned") or {}).items())))
+            tuple(sorted((k, v) for k, v in (info.get("pinned") or {}).items()
+                         if k not in _EFFECT_RECORDED)),
+            None if simd is None else tuple(simd))
 
 
 def same_kernels(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> bool | None:
     """Whether two machine records ran the same kernels (so their runs must agree bit for
     bit); ``None`` when either names no machine."""
     ka, kb = kernels(a), kernels(b)
-    return None if ka is None or kb is None else ka == kb
+    if ka is None or kb is None:
+        return None
+    if ka[-1] is None or kb[-1] is None:     # a record from before numpy_simd: the rest decides
+        ka, kb = ka[:-1], kb[:-1]
+    return ka == kb
