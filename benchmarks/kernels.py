@@ -49,8 +49,13 @@ SETTINGS: dict[str, dict[str, str]] = {
                                 "OPENBLAS_CORETYPE": "Haswell"},
     "default+COMPATIBLE+Prescott": {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE",
                                     "OPENBLAS_CORETYPE": "Prescott"},
+    # what `import safer_lit` sets (safer_lit.machine.PINS)
+    "pins": {"OPENBLAS_CORETYPE": "Haswell",
+             "NPY_DISABLE_CPU_FEATURES": "X86_V4,AVX512_ICL,AVX512_SPR"},
 }
-"""Environment settings tried; ``unset`` is the reference."""
+"""Environment settings tried; ``unset`` is the reference: no pin at all, the package's own
+(``safer_lit.machine.PINS``) switched off by ``SAFER_LIT_PIN_KERNELS=0``."""
+_PIN_VARIABLES = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
 DIGEST_RUNS = ("smoke:cvpo-vanilla", "smoke:safer", "matched:cvpo-vanilla")
 TIMED_RUN = "matched:cvpo-vanilla"
 
@@ -72,8 +77,8 @@ def child(run: str, epochs: int, out: Path) -> None:
 
 
 def run_child(run: str, epochs: int, setting: str, tmp: Path, tag: str) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in
-           ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OPENBLAS_CORETYPE")}
+    env = {k: v for k, v in os.environ.items() if k not in _PIN_VARIABLES}
+    env["SAFER_LIT_PIN_KERNELS"] = "0"           # only the setting's own pins
     env.update(SETTINGS[setting])
     env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent / "src"), str(HERE)])
     out = tmp / f"{setting.replace(' ', '_').replace(',', '')}-{run.replace(':', '-')}-{tag}"
