@@ -103,11 +103,13 @@ def test_setting_labels_and_file_names_of_the_forms():
 
 
 def test_committed_evaluations_read_as_the_gradient_form():
-    """The records' evaluations, all written before the forms existed, read as ``gradient``;
-    every committed evaluation file (archive included, where newer runs hold every form)
-    round-trips through its name."""
+    """The records' evaluations (``results/<budget>/runs/``), all written before the forms
+    existed, read as ``gradient``; every committed evaluation file (the archive and the
+    re-runs in ``results/reruns/`` included, where newer runs hold every form) round-trips
+    through its name."""
     files = sorted((REPO / "results").glob("**/eval/*.csv"))
-    records = [f for f in files if f.relative_to(REPO / "results").parts[0] != "archive"]
+    records = [f for f in files if f.relative_to(REPO / "results").parts[0]
+               not in ("archive", "reruns")]
     assert len(records) > 200
     for f in files:
         fields = ev.parse_eval_file_name(f.name)
