@@ -37,6 +37,8 @@ from pathlib import Path  # noqa: E402
 
 from bitwise import RUNS  # noqa: E402
 
+from safer_lit.machine import PINS  # noqa: E402
+
 HERE = Path(__file__).resolve().parent
 SETTINGS: dict[str, dict[str, str]] = {
     "unset": {},
@@ -50,12 +52,11 @@ SETTINGS: dict[str, dict[str, str]] = {
     "default+COMPATIBLE+Prescott": {"ATEN_CPU_CAPABILITY": "default", "MKL_CBWR": "COMPATIBLE",
                                     "OPENBLAS_CORETYPE": "Prescott"},
     # what `import safer_lit` sets (safer_lit.machine.PINS)
-    "pins": {"OPENBLAS_CORETYPE": "Haswell",
-             "NPY_DISABLE_CPU_FEATURES": "X86_V4,AVX512_ICL,AVX512_SPR"},
+    "pins": dict(PINS),
 }
 """Environment settings tried; ``unset`` is the reference: no pin at all, the package's own
 (``safer_lit.machine.PINS``) switched off by ``SAFER_LIT_PIN_KERNELS=0``."""
-_PIN_VARIABLES = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
+_PIN_VARIABLES = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", *PINS)
 DIGEST_RUNS = ("smoke:cvpo-vanilla", "smoke:safer", "matched:cvpo-vanilla")
 TIMED_RUN = "matched:cvpo-vanilla"
 

@@ -25,18 +25,29 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["PINNING_VARIABLES", "PINS", "numpy_simd", "machine_info", "machine_tag", "cpu_model", "same_kernels",
-           "kernels", "UNKNOWN_TAG"]
+__all__ = ["PINNING_VARIABLES", "PINS", "pin_kernels", "numpy_simd", "machine_info",
+           "machine_tag", "cpu_model", "same_kernels", "kernels", "UNKNOWN_TAG"]
 
 PINNING_VARIABLES: tuple[str, ...] = ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "OPENBLAS_CORETYPE",
                                       "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES")
 """Environment variables that pin a library's kernel dispatch (recorded when set)."""
 PINS: dict[str, str] = {"OPENBLAS_CORETYPE": "Haswell",
                         "NPY_DISABLE_CPU_FEATURES": "X86_V4,AVX512_ICL,AVX512_SPR"}
-"""The pins ``import safer_lit`` sets unless the caller set them or ``SAFER_LIT_PIN_KERNELS=0``
-(``safer_lit/__init__.py`` holds the same values: it runs before this module can be
-imported). With them, a run on an AVX-512 machine gives the bits of the same run on an AVX2
-one (README, "What reproducible means here")."""
+"""The pins ``import safer_lit`` sets (:func:`pin_kernels`). With them, a run on an AVX-512
+machine gives the bits of the same run on an AVX2 one (README, "What reproducible means here")."""
+UNKNOWN_TAG = "unrecorded-machine"
+"""Tag of a record that names no machine (written before records carried one)."""
+
+
+def pin_kernels() -> None:
+    """Set :data:`PINS` in the environment, each unless the caller set it, all unless
+    ``SAFER_LIT_PIN_KERNELS=0``. Only libraries loaded afterwards see them: ``import safer_lit``
+    calls this before numpy loads, and child processes inherit the environment."""
+    import os
+
+    if os.environ.get("SAFER_LIT_PIN_KERNELS", "1") != "0":
+        for name, value in PINS.items():
+            os.environ.setdefault(name, value)
 
 
 def numpy_simd() -> list[str]:
@@ -45,8 +56,6 @@ def numpy_simd() -> list[str]:
     from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
     return [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
-UNKNOWN_TAG = "unrecorded-machine"
-"""Tag of a record that names no machine (written before records carried one)."""
 
 
 def cpu_model(cpuinfo: str | None = None) -> str:
