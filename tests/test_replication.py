@@ -101,6 +101,42 @@ def test_mirror_rule(area):
         replication.mirror(record.parent, record)
 
 
+def test_copy_run_changed_only_writes_only_what_differs(area, tmp_path):
+    live, _, _ = area
+    target = tmp_path / "kept"
+    assert replication.copy_run(live, target, changed_only=True) == FILES
+    kept = snapshot(target)
+    assert replication.copy_run(live, target, changed_only=True) == 0
+    assert snapshot(target) == kept                                 # not even rewritten
+    _retimed(live)
+    assert replication.copy_run(live, target, changed_only=True) == 1   # progress.csv only
+    assert replication.copy_run(live, target) == FILES
+
+
+def test_same_config_reads_an_old_record_in_todays_shape(area, tmp_path):
+    from safer_lit import configs
+    from safer_lit.runs import read_config
+
+    live, _, _ = area
+    values = json.loads((live / "config.json").read_text())
+    flat = json.loads(json.dumps(values))
+    for old, path in configs.FLAT_FIELDS["OffPolicyConfig"].items():   # the old flat shape
+        group, leaf = path.split(".")
+        if leaf in flat[group]:
+            flat[old] = flat[group].pop(leaf)
+    old = tmp_path / "old"
+    shutil.copytree(live, old)
+    (old / "config.json").write_text(json.dumps(flat))
+    assert read_config(old) == read_config(live) and replication.same_config(old, live)
+    # a record without a field means the behaviour before it (configs.PREDATED), not today's
+    del flat["anchor"]
+    (old / "config.json").write_text(json.dumps(flat))
+    assert read_config(old)["anchor"] == configs.PREDATED["OffPolicyConfig"]["anchor"]
+    assert not replication.same_config(old, live)
+    assert read_config(tmp_path / "nowhere") is None
+    assert not replication.same_config(tmp_path / "nowhere", live)
+
+
 def test_a_rerun_never_writes_into_the_committed_record(area, monkeypatch):
     """A fresh clone (the record committed, no runs/), ``SAFER_LIT_RECORDED=0``: the sweep trains
     again, ``safer-lit report``'s sync puts the run beside the record, the report compares."""

@@ -18,24 +18,12 @@ once, and this folder is emptied.
 from __future__ import annotations
 
 import argparse
-import shutil
 from pathlib import Path
 
 from safer_lit.paths import repo_root
-from safer_lit.replication import run_files
+from safer_lit.replication import copy_run
 
 KEPT = repo_root() / "results" / "reruns"
-
-
-def _copy(src: Path, dst: Path) -> int:
-    n = 0
-    for f in run_files(src):
-        target = dst / f.relative_to(src)
-        if not target.exists() or target.read_bytes() != f.read_bytes():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(f, target)
-            n += 1
-    return n
 
 
 def _finished(root: Path) -> list[Path]:
@@ -59,12 +47,13 @@ def main(argv: list[str] | None = None) -> None:
         runs = sorted(d.parent for d in live.glob("*/*/*/seed*/done.json"))
         for run in runs:
             rel = run.relative_to(live)
-            n = _copy(run, KEPT / rel.parts[0] / "runs" / Path(*rel.parts[1:]))
+            dst = KEPT / rel.parts[0] / "runs" / Path(*rel.parts[1:])
+            n = copy_run(run, dst, changed_only=True)
             print(f"kept {rel}: {n} file(s)")
     else:
         for run in _finished(KEPT):
             rel = run.relative_to(KEPT)
-            n = _copy(run, live / rel.parts[0] / Path(*rel.parts[2:]))
+            n = copy_run(run, live / rel.parts[0] / Path(*rel.parts[2:]), changed_only=True)
             print(f"restored {rel}: {n} file(s)")
 
 

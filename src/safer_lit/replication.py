@@ -41,7 +41,7 @@ from typing import Any
 import pandas as pd
 
 from safer_lit.machine import machine_info, machine_tag, same_kernels
-from safer_lit.runs import RunDir, _jsonable
+from safer_lit.runs import RunDir, read_config
 
 __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "record_of",
            "run_files",
@@ -104,21 +104,11 @@ def run_files(run: Path) -> list[Path]:
             and (f.suffix in (".csv", ".json") or f.name == RunDir.AGENT)]
 
 
-def _config(run: Path) -> dict[str, Any]:
-    from safer_lit.configs import normalize
-    from safer_lit.learners import config_class
-
-    values = json.loads((run / RunDir.CONFIG).read_text())
-    return _jsonable(normalize(config_class(values["method"]), values))
-
-
 def same_config(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     """Whether two runs have the same config, both read in today's shape
     (:func:`safer_lit.configs.normalize`, as ``sweep.finished_dir`` compares them)."""
-    a, b = Path(a), Path(b)
-    if not ((a / RunDir.CONFIG).exists() and (b / RunDir.CONFIG).exists()):
-        return False
-    return _config(a) == _config(b)
+    have_a, have_b = read_config(a), read_config(b)
+    return have_a is not None and have_a == have_b
 
 
 def same_run(a: str | os.PathLike, b: str | os.PathLike) -> bool:
@@ -128,13 +118,19 @@ def same_run(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     return pa.exists() and pb.exists() and pa.read_bytes() == pb.read_bytes()
 
 
-def _copy(live: Path, target: Path) -> int:
-    files = run_files(live)
-    for f in files:
+def copy_run(live: Path, target: Path, changed_only: bool = False) -> int:
+    """Copy the mirrored files of ``live`` (:func:`run_files`) into ``target``; return how many
+    were written. ``changed_only`` skips a file whose bytes ``target`` already holds, so that a
+    repeated copy leaves git's view of the folder untouched."""
+    n = 0
+    for f in run_files(live):
         dst = target / f.relative_to(live)
+        if changed_only and dst.exists() and dst.read_bytes() == f.read_bytes():
+            continue
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(f, dst)
-    return len(files)
+        n += 1
+    return n
 
 
 def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Path, int]:
@@ -148,12 +144,12 @@ def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Pat
         raise ValueError(f"{live} is not finished (no {RunDir.DONE}); only finished runs are "
                          f"mirrored")
     if not (record / RunDir.DONE).exists():
-        return "new", record, _copy(live, record)
+        return "new", record, copy_run(live, record)
     if same_run(live, record):
-        return "updated", record, _copy(live, record)
+        return "updated", record, copy_run(live, record)
     if not same_config(live, record):
         shutil.rmtree(record)
-        return "replaced", record, _copy(live, record)
+        return "replaced", record, copy_run(live, record)
     tag = machine_tag(json.loads((live / RunDir.DONE).read_text()).get("machine"))
     target = replication_dir(record, tag)
     if (target / RunDir.DONE).exists() and not same_run(live, target):
@@ -161,7 +157,7 @@ def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Pat
                       f"replication of it on this machine; nothing was copied (delete that "
                       f"folder to replace it)", stacklevel=2)
         return "kept", target, 0
-    return "replication", target, _copy(live, target)
+    return "replication", target, copy_run(live, target)
 
 
 def tables_dir(budget: str, run: str | os.PathLike) -> Path:

@@ -118,6 +118,25 @@ def _json_default(obj):
     raise TypeError(f"config value {obj!r} of type {type(obj).__name__} is not JSON-serialisable")
 
 
+def read_config(run: str | Path) -> dict[str, Any] | None:
+    """The ``config.json`` of the run folder ``run`` read in today's shape
+    (:func:`safer_lit.configs.normalize`: an old flat record nested, the fields it predates at
+    their defaults, which by rule are the old behaviour), in the form a fresh config takes
+    under ``_jsonable(config.to_dict())``; None if the folder has no ``config.json``.
+
+    The one reading behind "is this record that job?" (``sweep.record_folder``,
+    ``sweep.finished_dir``) and "are these two runs one config?" (``replication.same_config``).
+    """
+    from safer_lit.configs import normalize        # configs and learners import this module
+    from safer_lit.learners import config_class
+
+    path = Path(run) / RunDir.CONFIG
+    if not path.exists():
+        return None
+    values = json.loads(path.read_text())
+    return _jsonable(normalize(config_class(values["method"]), values))
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)

@@ -409,7 +409,7 @@ def record_folder(records: str | os.PathLike, task: str, label: str, seed: int,
     a folder is named against the defaults of its day, so after a default changes the old
     ``cvpo-vanilla`` record is the job ``cvpo-vanilla+anchor=update+...``. Where a new record
     goes when there is none of these."""
-    from safer_lit.runs import RunDir, _jsonable
+    from safer_lit.runs import RunDir, _jsonable, read_config
 
     task_dir = Path(records) / task
     exact = task_dir / label / f"seed{seed}"
@@ -429,14 +429,11 @@ def record_folder(records: str | os.PathLike, task: str, label: str, seed: int,
     want = None
     for folder in folders:
         config = folder / f"seed{seed}" / RunDir.CONFIG
-        if not config.exists():
-            continue
-        values = json.loads(config.read_text())
-        if values.get("method") != job.method:
+        if not config.exists() or json.loads(config.read_text()).get("method") != job.method:
             continue
         if want is None:
             want = _jsonable(job.config().to_dict())
-        if _jsonable(configs.normalize(config_class(job.method), values)) == want:
+        if read_config(folder / f"seed{seed}") == want:
             return folder / f"seed{seed}"
     return task_dir / job.label / f"seed{seed}"
 
@@ -463,7 +460,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     The record lets ``make repro`` rebuild tables and figures from the repository's run
     files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
     """
-    from safer_lit.runs import RunDir, _jsonable   # RunDir's own comparison form
+    from safer_lit.runs import RunDir, _jsonable, read_config
 
     live = job_dir(job, root)
     if is_finished(job, live):
@@ -473,11 +470,9 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     record = recorded_dir(job, root)
     if not (_is_recorded(job, record) and (record / RunDir.CONFIG).exists()):
         return None
-    want = job.config()
     # An older record (flat shape, or written before a field existed) reads in today's shape;
     # a missing field at its default, which by rule is the old behaviour.
-    have = configs.normalize(type(want), json.loads((record / RunDir.CONFIG).read_text()))
-    return record if _jsonable(want.to_dict()) == _jsonable(have) else None
+    return record if read_config(record) == _jsonable(job.config().to_dict()) else None
 
 
 def job_agent(job: Job, root: str | os.PathLike | None = None):
