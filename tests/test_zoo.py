@@ -453,3 +453,27 @@ def test_pins_whose_effect_is_recorded_do_not_split_machines():
     assert machine.same_kernels(here, {**here, "numpy_simd": ["X86_V3", "X86_V4"]}) is False
     older = {k: v for k, v in here.items() if k != "numpy_simd"}
     assert machine.same_kernels(here, older) is True
+
+
+# -- safer-lit agents check ------------------------------------------------------------
+
+def test_agents_check_reproduces_every_evaluation_file_and_names_one_altered(shipped, capsys):
+    record, _ = shipped
+    result = zoo.check(record, "smoke")
+    assert sorted(result.file) == sorted(f.name for f in (record / "eval").glob("*.csv"))
+    assert result.identical.all()
+    assert cli.main(["agents", "check", str(record), "--budget", "smoke"]) == 0
+    assert "every evaluation file reproduced byte for byte" in capsys.readouterr().out
+    natural = next((record / "eval").glob("natural_*.csv"))
+    text = natural.read_text().splitlines()
+    head, first = text[0].split(","), text[1].split(",")
+    first[head.index("cost")] = "99.0"                              # one recorded cell altered
+    natural.write_text("\n".join([text[0], ",".join(first), *text[2:]]) + "\n")
+    assert cli.main(["agents", "check", str(record), "--budget", "smoke"]) == 1
+    out = capsys.readouterr().out
+    assert f"{natural.name}: DIFFERS" in out and "1 file(s) DIFFER" in out
+
+
+def test_agents_check_rejects_a_folder_without_a_run(tmp_path, capsys):
+    assert cli.main(["agents", "check", str(tmp_path / "nowhere")]) == 2
+    assert "not a run directory" in capsys.readouterr().err

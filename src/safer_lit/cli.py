@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from .budgets import BUDGET_NAMES, BUDGETS, DEFAULT_BUDGET
 
@@ -213,6 +214,32 @@ def _cmd_agents_list(args) -> int:
     return 0
 
 
+def _cmd_agents_check(args) -> int:
+    from . import zoo
+
+    try:
+        if args.run_dirs:
+            runs = [(Path(r), args.budget or "small") for r in args.run_dirs]
+        else:
+            table = zoo.list(args.budget)
+            runs = [(Path(r.path), r.budget) for r in table.itertuples()]
+        if not runs:
+            print("no shipped agents to check")
+            return 0
+        differ = 0
+        for run, budget in runs:
+            result = zoo.check(run, budget)
+            for r in result.itertuples():
+                print(f"{run}/eval/{r.file}: {'identical' if r.identical else 'DIFFERS'} "
+                      f"(reward {r.reward:.2f}, cost {r.cost:.2f})")
+            differ += int((~result.identical).sum())
+    except (ValueError, FileNotFoundError) as err:
+        return _error(err)
+    print(f"{len(runs)} agent(s): " + ("every evaluation file reproduced byte for byte"
+                                       if not differ else f"{differ} file(s) DIFFER"))
+    return 1 if differ else 0
+
+
 def _cmd_agents_export(args) -> int:
     from . import zoo
 
@@ -296,12 +323,22 @@ def _add_evaluate(sub) -> None:
 
 
 def _add_agents(sub) -> None:
-    ag = sub.add_parser("agents", help="list the shipped agents, or export one from a checkpoint")
+    ag = sub.add_parser("agents", help="list or check the shipped agents, or export one from a "
+                        "checkpoint")
     ag_sub = ag.add_subparsers(dest="action", required=True)
     ls = ag_sub.add_parser("list", help="the committed records that ship agent.pt")
     ls.add_argument("--budget", type=_budget, help="one budget (default: small and paper)")
     ls.add_argument("--all", action="store_true", help="also the records without an agent")
     ls.set_defaults(func=_cmd_agents_list)
+    ck = ag_sub.add_parser("check", help="re-evaluate shipped agents against their evaluation files",
+                           description="Load each shipped agent (or each RUN_DIR's) and re-evaluate "
+                           "it under the settings every file of its eval/ names; print whether "
+                           "each file is reproduced byte for byte (exit 1 if one differs).")
+    ck.add_argument("run_dirs", nargs="*", metavar="RUN_DIR",
+                    help="run folders (default: every shipped agent of --budget)")
+    ck.add_argument("--budget", type=_budget,
+                    help="the records' budget (default: small and paper; for RUN_DIRs, small)")
+    ck.set_defaults(func=_cmd_agents_check)
     ex = ag_sub.add_parser("export", help="write agent.pt of a finished run from its checkpoint",
                            description="For runs trained before runs wrote agent.pt: the final "
                            "checkpoint's actor and critics, and their sha256 in done.json.")

@@ -17,6 +17,8 @@ override of the run (``safer+mstep.xi_adv=0.03``, :attr:`safer_lit.sweep.Job.lab
   (:func:`safer_lit.sweep.record_folder`); :func:`record` is the folder.
 * :func:`list`: a table of the committed records and which of them ship an agent.
 * :func:`load_run`: the agent of any run directory, live (``runs/``) or committed.
+* :func:`check`: re-evaluates a record's shipped agent under the settings of each of its
+  evaluation files and says whether each file is reproduced byte for byte.
 * :func:`export`: writes ``agent.pt`` for a finished run that has a checkpoint but no agent
   file (a run trained before runs shipped their agents).
 
@@ -40,8 +42,8 @@ from safer_lit.machine import machine_tag
 from safer_lit.runs import RunDir
 from safer_lit.training import AGENT, Agent, read_agent, save_agent
 
-__all__ = ["load", "find", "record", "list", "load_run", "export", "records_dir", "NoAgent",
-           "NotRecorded"]
+__all__ = ["load", "find", "record", "list", "load_run", "export", "check", "records_dir",
+           "NoAgent", "NotRecorded"]
 
 LISTED_BUDGETS: tuple[str, ...] = ("small", "paper")
 """Budgets whose records are committed (``smoke`` writes under ``build/``)."""
@@ -194,3 +196,33 @@ def list(budget: str | None = None, *, all_records: bool = False) -> pd.DataFram
                          "path": str(run)})
     return pd.DataFrame(rows, columns=["budget", "task", "label", "seed", "agent", "machine",
                                        "kb", "path"])
+
+
+def check(run: str | os.PathLike, budget: str = "small") -> pd.DataFrame:
+    """Re-evaluate the agent of the run folder ``run`` under the settings each of its
+    evaluation files names (:func:`safer_lit.evaluate.parse_eval_file_name`: attack, form, eps,
+    episodes, attack steps, episode seed), with ``budget``'s envs in lockstep as the sweep
+    evaluates, and compare the new rows with the file's text.
+
+    One row per file: ``file``, ``attack``, ``form``, ``reward`` and ``cost`` (the new means) and
+    ``identical`` (the new CSV equals the recorded one, byte for byte). A ``mad`` or ``random``
+    file is re-evaluated as well; a name that is not an evaluation file is an error. A bar
+    over the files unless ``SAFER_LIT_QUIET``."""
+    from safer_lit import evaluate
+    from safer_lit.progress import progress
+
+    run = Path(run)
+    agent = load_run(run)
+    n_envs = get_budget(budget).eval_envs
+    files = sorted((run / "eval").glob("*.csv"))
+    rows = []
+    for f in progress(files, desc=f"check {run.parent.name}/{run.name}", unit="file"):
+        s = evaluate.parse_eval_file_name(f.name)
+        frame = evaluate.evaluate(agent, attack=s["attack"], eps=s["eps"],
+                                  episodes=s["episodes"], seed=s["seed"],
+                                  attack_form=s["form"], attack_steps=s["attack_steps"],
+                                  n_envs=n_envs)
+        rows.append({"file": f.name, "attack": s["attack"], "form": s["form"],
+                     "reward": float(frame.reward.mean()), "cost": float(frame.cost.mean()),
+                     "identical": frame.to_csv(index=False) == f.read_text()})
+    return pd.DataFrame(rows, columns=["file", "attack", "form", "reward", "cost", "identical"])
