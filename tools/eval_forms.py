@@ -3,7 +3,8 @@
     .venv/bin/python tools/eval_forms.py RUNS_ROOT [--task ball-circle] [--seeds 2 ...] \
         [--forms sign adam] [--budget small]
 
-For each finished ``RUNS_ROOT/<task>/<label>/seed<k>/`` holding a checkpoint, loads its agent
+For each finished ``RUNS_ROOT/<task>/<label>/seed<k>/`` holding ``agent.pt`` or a checkpoint
+(a live run, or a record restored by ``tools/reruns.py restore``), loads its agent
 and writes the Table 2 MC and MR evaluations under each form with
 ``evaluate.evaluate_settings`` (the budget's episodes and envs, each form's steps from
 ``evaluate.budget_attack_steps``). The ``gradient`` form's files are the sweep's own. Files
@@ -16,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from safer_lit import attacks, evaluate, offpolicy
+from safer_lit import attacks, evaluate, zoo
 from safer_lit.progress import progress
 
 
@@ -32,10 +33,11 @@ def main(argv: list[str] | None = None) -> None:
     if bad:
         raise SystemExit(f"unknown form(s) {bad}; valid: {list(attacks.FORM_NAMES)}")
     runs = [r for r in sorted((args.root / args.task).glob("*/seed*"))
-            if (r / "done.json").exists() and (r / "checkpoint.pt").exists()
+            if (r / "done.json").exists()
+            and ((r / "checkpoint.pt").exists() or (r / "agent.pt").exists())
             and (not args.seeds or int(r.name.removeprefix("seed")) in args.seeds)]
     for run in progress(runs, desc="runs"):
-        agent = offpolicy.load_agent(run)
+        agent = zoo.load_run(run)                 # agent.pt, else the last checkpoint
         for form in args.forms:
             df = evaluate.evaluate_settings(agent, run, args.budget, attacks=("mc", "mr"), forms=form)
             means = df.groupby("attack")["cost"].mean().round(1).to_dict()
