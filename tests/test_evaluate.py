@@ -103,22 +103,26 @@ def test_setting_labels_and_file_names_of_the_forms():
 
 
 def test_committed_evaluations_read_as_the_gradient_form():
-    """The records' evaluations (``results/<budget>/runs/``), all written before the forms
-    existed, read as ``gradient``; every committed evaluation file (the archive and the
-    re-runs in ``results/reruns/`` included, where newer runs hold every form) round-trips
-    through its name."""
+    """The records' evaluations (``results/<budget>/runs/``) written before the forms existed
+    read as ``gradient``; a record written since holds the adopted forms and no other, so no
+    record mixes the two attackers. Every committed evaluation file (the archive and the
+    re-runs in ``results/reruns/`` included) round-trips through its name."""
     files = sorted((REPO / "results").glob("**/eval/*.csv"))
     records = [f for f in files if f.relative_to(REPO / "results").parts[0]
                not in ("archive", "reruns")]
-    assert len(records) > 200
+    forms_of: dict[Path, set[str]] = {}
     for f in files:
         fields = ev.parse_eval_file_name(f.name)
         form = fields.pop("form")
-        if f in records:
-            assert form == "gradient", f
+        if f in records and fields["attack"] in ev.FORM_ATTACKS:
+            forms_of.setdefault(f.parents[1], set()).add(form)
         assert ev.eval_file_name(form=form, **fields) == f.name   # the same name today
         attack = ev.setting_label(fields["attack"], form)
         assert set(pd.read_csv(f, usecols=["attack"]).attack) in ({fields["attack"]}, {attack}), f
+    old = [run for run, forms in forms_of.items() if forms == {"gradient"}]
+    assert len(old) > 40                                        # the records from before
+    for run, forms in forms_of.items():
+        assert forms in ({"gradient"}, set(ev.ADOPTED_FORMS)), (run, forms)
 
 
 def test_the_form_labels_the_attack_column_and_natural_ignores_it(agent):
