@@ -16,6 +16,7 @@ import torch
 
 from safer_lit import cli, evaluate, machine, offpolicy, onpolicy, report, sweep, training, zoo
 from safer_lit.budgets import get_budget
+from safer_lit.envs import TASK_NAMES
 from safer_lit.networks import QEnsemble
 from safer_lit.training import AGENT, Agent, AgentFileError
 
@@ -235,8 +236,10 @@ def test_list_shows_what_is_shipped(shipped):
 
 def test_list_all_records_of_the_repository():
     committed = zoo.list("small", all_records=True)
-    assert len(committed) >= 48 and set(committed.task) == {"ball-circle", "car-circle"}
+    assert len(committed) >= 48
+    assert {"ball-circle", "car-circle"} <= set(committed.task) <= set(TASK_NAMES)
     assert set(committed[~committed.agent].machine) <= {machine.UNKNOWN_TAG}
+    assert machine.UNKNOWN_TAG not in set(committed[committed.agent].machine)   # agents name it
 
 
 def test_export_writes_the_agent_of_a_run_trained_before_agent_files(smoke_run, tmp_path):
