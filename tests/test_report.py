@@ -58,6 +58,24 @@ def test_update_paper_repro_rewrites_known_sections(tmp_path):
     assert "VIOLATED" in md.read_text() and md.read_text().startswith("intro\n")
 
 
+def test_update_paper_repro_regenerates_only_the_named_sections(tmp_path, monkeypatch, capsys):
+    from safer_lit import cli
+
+    _results(tmp_path / "results", "paper")
+    md = tmp_path / "paper_repro.md"
+    both = ("<!-- generated:theory-verdicts begin -->\nold\n<!-- generated:theory-verdicts end -->\n"
+            "<!-- generated:theory-table7 begin -->\nold\n<!-- generated:theory-table7 end -->\n")
+    md.write_text(both)
+    assert report.update_paper_repro(md, tmp_path / "results", names=["theory-table7"]) \
+        == ["theory-table7"]
+    text = md.read_text()
+    assert text.count("\nold\n") == 1 and "| robust |" in text and "VIOLATED" not in text
+    with pytest.raises(ValueError, match=r"unknown section\(s\) \['tabel7'\].*theory-table7"):
+        report.update_paper_repro(md, tmp_path / "results", names=["tabel7"])
+    assert cli.main(["report", "--sections", "tabel7", "--no-sync"]) == 2
+    assert "unknown section(s) ['tabel7']" in capsys.readouterr().err
+
+
 def test_missing_results_say_not_run(tmp_path):
     assert "Not run yet" in report.theory_verdicts_section(tmp_path)
 

@@ -97,7 +97,10 @@ def _cmd_budgets(args) -> int:
 def _cmd_report(args) -> int:
     from .report import update_paper_repro
 
-    names = update_paper_repro()
+    try:
+        names = update_paper_repro(names=args.sections, sync=not args.no_sync)
+    except ValueError as err:
+        return _error(err)
     print(f"paper_repro.md: regenerated {len(names)} section(s): {', '.join(names) or 'none'}")
     return 0
 
@@ -389,8 +392,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("tasks", help="print the task table").set_defaults(func=_cmd_tasks)
     sub.add_parser("budgets", help="print the budgets").set_defaults(func=_cmd_budgets)
-    sub.add_parser("report", help="regenerate the generated sections of paper_repro.md "
-                   "from results/").set_defaults(func=_cmd_report)
+    rp = sub.add_parser("report", help="regenerate the generated sections of paper_repro.md "
+                        "from results/",
+                        description="Mirror the finished live runs into results/ (new records, "
+                        "or replications beside the records), then regenerate the generated "
+                        "sections of paper_repro.md.")
+    rp.add_argument("--sections", nargs="+", metavar="NAME",
+                    help="only these sections (default: every one; e.g. replications)")
+    rp.add_argument("--no-sync", action="store_true",
+                    help="do not mirror the live runs first; read results/ as it is")
+    rp.set_defaults(func=_cmd_report)
 
     sw = sub.add_parser("sweep", help="train and evaluate a grid of runs (local pool or Dask)",
                         description="Train and evaluate (natural, MC, MR) every job of a grid "

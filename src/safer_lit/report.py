@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import pandas as pd
 
@@ -708,17 +708,24 @@ SECTIONS: dict[str, Callable[[Path | None], str]] = {
 """Every generated section of ``paper_repro.md``, by marker name."""
 
 
-def update_paper_repro(path: Path | None = None, results_root: Path | None = None) -> list[str]:
-    """Regenerate every generated section of ``paper_repro.md``; return the names rewritten."""
+def update_paper_repro(path: Path | None = None, results_root: Path | None = None,
+                       names: Sequence[str] | None = None, sync: bool = True) -> list[str]:
+    """Regenerate the generated sections of ``paper_repro.md`` (``names``, default every one of
+    :data:`SECTIONS`); return the names rewritten. With the repository's ``results/``
+    (``results_root`` None) the finished live runs are first mirrored into it
+    (:func:`sync_runs`) unless ``sync`` is False."""
+    unknown = sorted(set(names or ()) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"unknown section(s) {unknown}; valid sections are {list(SECTIONS)}")
     path = Path(path) if path is not None else repo_root() / "paper_repro.md"
-    if results_root is None:
+    if results_root is None and sync:
         for budget in BUDGET_NAMES:
             if budget != "smoke":
                 sync_runs(budget)
     text = path.read_text()
     done = []
     for name, make in SECTIONS.items():
-        if _BEGIN.format(name=name) in text:
+        if (names is None or name in names) and _BEGIN.format(name=name) in text:
             text = replace_section(text, name, make(results_root))
             done.append(name)
     path.write_text(text)
