@@ -634,8 +634,9 @@ def _run(cfg, iterations=6, updates=3, dtype=torch.float64):
 @pytest.mark.parametrize("schedule", ["dual", "fixed"])    # Eq. (65), and the adopted weight
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_fused_m_step_follows_the_term_by_term_one(name, schedule):
-    """Several M-steps (Adam, multipliers moving by Eqs. 64-65) of loss_impl='fused' follow
-    loss_impl='terms' in float64: parameters, multipliers and diagnostics agree to rounding."""
+    """Several M-steps (Adam; the multipliers moving by Eq. 64, and beta-tilde by Eq. 65 or
+    held fixed) of loss_impl='fused' follow loss_impl='terms' in float64: parameters,
+    multipliers and diagnostics agree to rounding."""
     base = {**CONFIGS[name].to_dict(), "iterations": 6, "beta_tilde_schedule": schedule}
     a_terms, m_terms, o_terms = _run(MStepConfig(**{**base, "loss_impl": "terms"}))
     a_fused, m_fused, o_fused = _run(MStepConfig(**{**base, "loss_impl": "fused"}))

@@ -124,6 +124,7 @@ def test_same_config_reads_an_old_record_in_todays_shape(area, tmp_path):
         group, leaf = path.split(".")
         if leaf in flat[group]:
             flat[old] = flat[group].pop(leaf)
+    assert flat != values and "xi" in flat                          # some fields did move
     old = tmp_path / "old"
     shutil.copytree(live, old)
     (old / "config.json").write_text(json.dumps(flat))
@@ -135,6 +136,10 @@ def test_same_config_reads_an_old_record_in_todays_shape(area, tmp_path):
     assert not replication.same_config(old, live)
     assert read_config(tmp_path / "nowhere") is None
     assert not replication.same_config(tmp_path / "nowhere", live)
+    del flat["method"]
+    (old / "config.json").write_text(json.dumps(flat))
+    with pytest.raises(ValueError, match=r"config.json: method None is not one of \["):
+        read_config(old)
 
 
 def test_a_rerun_never_writes_into_the_committed_record(area, monkeypatch):

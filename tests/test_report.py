@@ -72,6 +72,8 @@ def test_update_paper_repro_regenerates_only_the_named_sections(tmp_path, monkey
     assert text.count("\nold\n") == 1 and "| robust |" in text and "VIOLATED" not in text
     with pytest.raises(ValueError, match=r"unknown section\(s\) \['tabel7'\].*theory-table7"):
         report.update_paper_repro(md, tmp_path / "results", names=["tabel7"])
+    with pytest.raises(ValueError, match=r"no markers for section\(s\) \['claims'\]"):
+        report.update_paper_repro(md, tmp_path / "results", names="claims")
     assert cli.main(["report", "--sections", "tabel7", "--no-sync"]) == 2
     assert "unknown section(s) ['tabel7']" in capsys.readouterr().err
 

@@ -474,7 +474,19 @@ def test_agents_check_reproduces_every_evaluation_file_and_names_one_altered(shi
     natural.write_text("\n".join([text[0], ",".join(first), *text[2:]]) + "\n")
     assert cli.main(["agents", "check", str(record), "--budget", "smoke"]) == 1
     out = capsys.readouterr().out
-    assert f"{natural.name}: DIFFERS" in out and "1 file(s) DIFFER" in out
+    assert f"{natural.name}: DIFFERS" in out and "1 file(s) DIFFER or are missing" in out
+
+
+def test_agents_check_counts_a_run_without_evaluations_and_names_a_stray_file(shipped, capsys):
+    record, _ = shipped
+    assert zoo.check(record).identical.all()                        # budget read off the path
+    (record / "eval" / "notes.csv").write_text("x\n")
+    with pytest.raises(ValueError, match=rf"{record}: 'notes.csv' is not an evaluation file"):
+        zoo.check(record)
+    shutil.rmtree(record / "eval")
+    assert cli.main(["agents", "check", str(record)]) == 1
+    out = capsys.readouterr().out
+    assert "no evaluation files to check" in out and "1 file(s) DIFFER or are missing" in out
 
 
 def test_agents_check_rejects_a_folder_without_a_run(tmp_path, capsys):

@@ -222,25 +222,30 @@ def _cmd_agents_check(args) -> int:
 
     try:
         if args.run_dirs:
-            runs = [(Path(r), args.budget or "small") for r in args.run_dirs]
+            runs = [(Path(r), args.budget) for r in args.run_dirs]
         else:
             table = zoo.list(args.budget)
             runs = [(Path(r.path), r.budget) for r in table.itertuples()]
         if not runs:
-            print("no shipped agents to check")
+            print(f"no shipped agents under {zoo.records_dir(args.budget or 'small').parent.parent}"
+                  f" at budget(s) {[args.budget] if args.budget else list(zoo.LISTED_BUDGETS)} "
+                  "(`safer-lit agents list --all` lists the records)")
             return 0
-        differ = 0
+        bad = 0
         for run, budget in runs:
             result = zoo.check(run, budget)
+            if result.empty:
+                print(f"{run}: no evaluation files to check")
+                bad += 1
             for r in result.itertuples():
                 print(f"{run}/eval/{r.file}: {'identical' if r.identical else 'DIFFERS'} "
                       f"(reward {r.reward:.2f}, cost {r.cost:.2f})")
-            differ += int((~result.identical).sum())
+            bad += int((~result.identical).sum())
     except (ValueError, FileNotFoundError) as err:
         return _error(err)
     print(f"{len(runs)} agent(s): " + ("every evaluation file reproduced byte for byte"
-                                       if not differ else f"{differ} file(s) DIFFER"))
-    return 1 if differ else 0
+                                       if not bad else f"{bad} file(s) DIFFER or are missing"))
+    return 1 if bad else 0
 
 
 def _cmd_agents_export(args) -> int:
@@ -340,7 +345,8 @@ def _add_agents(sub) -> None:
     ck.add_argument("run_dirs", nargs="*", metavar="RUN_DIR",
                     help="run folders (default: every shipped agent of --budget)")
     ck.add_argument("--budget", type=_budget,
-                    help="the records' budget (default: small and paper; for RUN_DIRs, small)")
+                    help="the records' budget (default: small and paper; for RUN_DIRs, the "
+                    "budget in their path)")
     ck.set_defaults(func=_cmd_agents_check)
     ex = ag_sub.add_parser("export", help="write agent.pt of a finished run from its checkpoint",
                            description="For runs trained before runs wrote agent.pt: the final "

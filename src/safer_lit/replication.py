@@ -44,7 +44,7 @@ from safer_lit.machine import machine_info, machine_tag, same_kernels
 from safer_lit.runs import RunDir, read_config
 
 __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "record_of",
-           "run_files",
+           "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
            "replications",
            "replicate"]
@@ -118,10 +118,12 @@ def same_run(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     return pa.exists() and pb.exists() and pa.read_bytes() == pb.read_bytes()
 
 
-def copy_run(live: Path, target: Path, changed_only: bool = False) -> int:
+def copy_run(live: str | os.PathLike, target: str | os.PathLike, changed_only: bool = False
+             ) -> int:
     """Copy the mirrored files of ``live`` (:func:`run_files`) into ``target``; return how many
-    were written. ``changed_only`` skips a file whose bytes ``target`` already holds, so that a
-    repeated copy leaves git's view of the folder untouched."""
+    were written. ``changed_only`` skips a file whose bytes ``target`` already holds: its mtime
+    stays, and the count is of the files that changed."""
+    live, target = Path(live), Path(target)
     n = 0
     for f in run_files(live):
         dst = target / f.relative_to(live)

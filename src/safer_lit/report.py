@@ -714,10 +714,15 @@ def update_paper_repro(path: Path | None = None, results_root: Path | None = Non
     :data:`SECTIONS`); return the names rewritten. With the repository's ``results/``
     (``results_root`` None) the finished live runs are first mirrored into it
     (:func:`sync_runs`) unless ``sync`` is False."""
+    if isinstance(names, str):
+        names = [names]
     unknown = sorted(set(names or ()) - set(SECTIONS))
     if unknown:
         raise ValueError(f"unknown section(s) {unknown}; valid sections are {list(SECTIONS)}")
     path = Path(path) if path is not None else repo_root() / "paper_repro.md"
+    absent = [n for n in names or () if _BEGIN.format(name=n) not in path.read_text()]
+    if absent:
+        raise ValueError(f"{path} has no markers for section(s) {absent}")
     if results_root is None and sync:
         for budget in BUDGET_NAMES:
             if budget != "smoke":

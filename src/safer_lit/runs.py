@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 __all__ = ["seed_everything", "single_threaded", "rng_state", "set_rng_state", "RunDir",
-           "ConfigMismatch", "RunBusy"]
+           "ConfigMismatch", "RunBusy", "read_config"]
 
 
 def seed_everything(seed: int) -> None:
@@ -118,23 +118,31 @@ def _json_default(obj):
     raise TypeError(f"config value {obj!r} of type {type(obj).__name__} is not JSON-serialisable")
 
 
-def read_config(run: str | Path) -> dict[str, Any] | None:
+def read_config(run: str | Path, cls: type | None = None) -> dict[str, Any] | None:
     """The ``config.json`` of the run folder ``run`` read in today's shape
     (:func:`safer_lit.configs.normalize`: an old flat record nested, the fields it predates at
     their defaults, which by rule are the old behaviour), in the form a fresh config takes
     under ``_jsonable(config.to_dict())``; None if the folder has no ``config.json``.
 
+    ``cls`` is the config class to read it as; by default the class of the learner of its
+    ``method`` field (a ``ValueError`` naming the file when that field is missing or unknown).
+
     The one reading behind "is this record that job?" (``sweep.record_folder``,
     ``sweep.finished_dir``) and "are these two runs one config?" (``replication.same_config``).
     """
     from safer_lit.configs import normalize        # configs and learners import this module
-    from safer_lit.learners import config_class
+    from safer_lit.learners import LEARNERS, config_class
 
     path = Path(run) / RunDir.CONFIG
     if not path.exists():
         return None
     values = json.loads(path.read_text())
-    return _jsonable(normalize(config_class(values["method"]), values))
+    if cls is None:
+        if values.get("method") not in LEARNERS:
+            raise ValueError(f"{path}: method {values.get('method')!r} is not one of "
+                             f"{sorted(LEARNERS)}")
+        cls = config_class(values["method"])
+    return _jsonable(normalize(cls, values))
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

@@ -460,7 +460,7 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     The record lets ``make repro`` rebuild tables and figures from the repository's run
     files without re-training; ``SAFER_LIT_RECORDED=0`` turns it off.
     """
-    from safer_lit.runs import RunDir, _jsonable, read_config
+    from safer_lit.runs import _jsonable, read_config
 
     live = job_dir(job, root)
     if is_finished(job, live):
@@ -468,11 +468,13 @@ def finished_dir(job: Job, root: str | os.PathLike) -> Path | None:
     if os.environ.get(RECORDED_ENV, "1") == "0":
         return None
     record = recorded_dir(job, root)
-    if not (_is_recorded(job, record) and (record / RunDir.CONFIG).exists()):
+    if not _is_recorded(job, record):
         return None
     # An older record (flat shape, or written before a field existed) reads in today's shape;
     # a missing field at its default, which by rule is the old behaviour.
-    return record if read_config(record) == _jsonable(job.config().to_dict()) else None
+    want = job.config()
+    have = read_config(record, type(want))
+    return record if have is not None and have == _jsonable(want.to_dict()) else None
 
 
 def job_agent(job: Job, root: str | os.PathLike | None = None):

@@ -198,27 +198,38 @@ def list(budget: str | None = None, *, all_records: bool = False) -> pd.DataFram
                                        "kb", "path"])
 
 
-def check(run: str | os.PathLike, budget: str = "small") -> pd.DataFrame:
+def check(run: str | os.PathLike, budget: str | None = None) -> pd.DataFrame:
     """Re-evaluate the agent of the run folder ``run`` under the settings each of its
-    evaluation files names (:func:`safer_lit.evaluate.parse_eval_file_name`: attack, form, eps,
-    episodes, attack steps, episode seed), with ``budget``'s envs in lockstep as the sweep
-    evaluates, and compare the new rows with the file's text.
+    evaluation files names (:func:`safer_lit.evaluate.parse_eval_file_name`: attack, form,
+    episodes, attack steps, episode seed; eps from the file's own ``eps`` column, which the
+    name rounds), with the budget's envs in lockstep as the sweep evaluates, and compare the
+    new rows with the file's text. ``budget``: by default the ``<budget>`` of the path
+    (``results/<budget>/runs/...`` or ``runs/<budget>/...``).
 
     One row per file: ``file``, ``attack``, ``form``, ``reward`` and ``cost`` (the new means) and
-    ``identical`` (the new CSV equals the recorded one, byte for byte). A ``mad`` or ``random``
-    file is re-evaluated as well; a name that is not an evaluation file is an error. A bar
-    over the files unless ``SAFER_LIT_QUIET``."""
+    ``identical`` (the new CSV equals the recorded one, byte for byte). A CSV in ``eval/`` that
+    is not an evaluation file is a ``ValueError`` naming the run. A bar over the files unless
+    ``SAFER_LIT_QUIET``."""
     from safer_lit import evaluate
     from safer_lit.progress import progress
 
     run = Path(run)
     agent = load_run(run)
+    if budget is None:
+        budget = next((p for p in reversed(run.resolve().parts) if p in BUDGET_NAMES), None)
+        if budget is None:
+            raise ValueError(f"{run}: no budget in its path ({builtins.list(BUDGET_NAMES)}); "
+                             f"pass one")
     n_envs = get_budget(budget).eval_envs
     files = sorted((run / "eval").glob("*.csv"))
     rows = []
     for f in progress(files, desc=f"check {run.parent.name}/{run.name}", unit="file"):
-        s = evaluate.parse_eval_file_name(f.name)
-        frame = evaluate.evaluate(agent, attack=s["attack"], eps=s["eps"],
+        try:
+            s = evaluate.parse_eval_file_name(f.name)
+        except ValueError as err:
+            raise ValueError(f"{run}: {err}") from None
+        eps = float(pd.read_csv(f, usecols=["eps"]).eps.iloc[0])
+        frame = evaluate.evaluate(agent, attack=s["attack"], eps=eps,
                                   episodes=s["episodes"], seed=s["seed"],
                                   attack_form=s["form"], attack_steps=s["attack_steps"],
                                   n_envs=n_envs)
