@@ -185,6 +185,23 @@ def test_compare_reports_identity_and_the_first_differing_epoch(area, tmp_path):
     assert "first differing epoch: 2 (columns loss_q_r)" in c.text()
     _set(other, 1, "ep_cost", "86.0")
     assert replication.compare(record, other).first_epoch == 1
+    # a record from before a column was logged: named, and the epochs read on the rest
+    header, rows = _progress(record)
+    drop = header.index("policy_std") if "policy_std" in header else header.index("eta")
+    shutil.rmtree(other)
+    shutil.copytree(record, other)
+    import csv
+
+    with (other / "progress.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([[c for j, c in enumerate(r) if j != drop]
+                                 for r in [header, *rows]])
+    c = replication.compare(record, other)
+    assert not c.identical and not c.progress_identical and c.first_epoch is None
+    assert c.unshared_columns == (header[drop],)
+    assert f"columns only one run logs: {header[drop]}" in c.text()
+    _set(other, len(rows), "ep_cost", "86.0")                       # the last epoch
+    c = replication.compare(record, other)
+    assert (c.first_epoch, c.columns) == (len(rows), ("ep_cost",))
     # an evaluation that differs, and weights that differ
     shutil.rmtree(other)
     shutil.copytree(record, other)
@@ -221,6 +238,26 @@ def test_replication_section_with_altered_numbers_names_the_first_epoch(area):
     row = next(line for line in text.splitlines() if f"`smoke/{REL}`" in line)
     assert f"| {tag} → intel-xeon-avx512 | no | 2 |" in row
     assert "Machines of the committed records" in text and f"`smoke`: {tag} 1" in text
+
+
+def test_replication_section_reads_each_side_under_its_own_attacker(area):
+    """A record evaluated before issue 26 (MC and MR gradient files only) beside a replication
+    evaluated under the adopted forms: each side's MC/MR is its own strongest form."""
+    live, record, _ = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    for attack in ("mc", "mr"):                      # the record: the gradient form alone
+        files = sorted((record / "eval").glob(f"{attack}-*.csv"))
+        frame = pd.read_csv(files[0]).assign(attack=attack)
+        frame.to_csv(record / "eval" / f"{attack}_eps0.05_n1_k200_srun.csv", index=False)
+        for f in files:
+            f.unlink()
+    _retimed(live)
+    assert replication.mirror(live, record)[0] == "replication"
+    row = next(line for line in report.replications_section(results).splitlines()
+               if f"`smoke/{REL}`" in line)
+    mc, mr = row.split(" | ")[6:8]
+    assert "(gradient → " in mc and "(gradient → " in mr and "-" not in (mc, mr), row
 
 
 # -- safer-lit replicate ------------------------------------------------------------------

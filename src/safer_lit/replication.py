@@ -223,7 +223,7 @@ class Comparison:
     first_epoch: int | None
     """The first epoch whose progress row differs (``None``: none differs)."""
     columns: tuple[str, ...]
-    """The columns that differ in that row."""
+    """The columns that differ in that row (of those both runs log)."""
     counters_identical: bool
     """``done.json``'s counters (env steps, updates, cumulative cost, ...) are equal."""
     weights_identical: bool | None
@@ -237,6 +237,9 @@ class Comparison:
     """Whether both ran the same float kernels (``safer_lit.machine.same_kernels``)."""
     record_machine: dict[str, Any] = field(default_factory=dict, repr=False)
     replication_machine: dict[str, Any] = field(default_factory=dict, repr=False)
+    unshared_columns: tuple[str, ...] = ()
+    """Progress columns only one of the two logs (a record written before a column existed);
+    the progress is then not identical, and the first differing epoch is read on the rest."""
 
     @property
     def identical(self) -> bool:
@@ -249,6 +252,8 @@ class Comparison:
         lines = [f"record      {self.record} ({self.machines[0]})",
                  f"replication {self.replication} ({self.machines[1]})",
                  f"bitwise identical: {'yes' if self.identical else 'no'}"]
+        if self.unshared_columns:
+            lines.append(f"columns only one run logs: {', '.join(self.unshared_columns)}")
         if self.first_epoch is not None:
             lines.append(f"first differing epoch: {self.first_epoch} "
                          f"(columns {', '.join(self.columns)})")
@@ -276,19 +281,21 @@ def compare(record: str | os.PathLike, replication: str | os.PathLike) -> Compar
         if not (run / RunDir.PROGRESS).exists():
             raise ValueError(f"{run} is not a run: it has no {RunDir.PROGRESS}")
     (ha, ra), (hb, rb) = _rows(record / RunDir.PROGRESS), _rows(replication / RunDir.PROGRESS)
+    # A column one of them lacks (a record from before it was logged) is named; the first
+    # differing epoch is read on the columns both have.
+    shared = [c for c in ha if c in hb]
+    only = tuple(sorted(set(ha) ^ set(hb)))
     first, columns = None, ()
     for i in range(max(len(ra), len(rb))):
         a, b = (ra[i] if i < len(ra) else None), (rb[i] if i < len(rb) else None)
-        if ha == hb and a == b:
-            continue
-        first = int(a[ha.index("epoch")]) if a is not None and "epoch" in ha else i + 1
-        if ha != hb:
-            columns = tuple(sorted(set(ha) ^ set(hb))) or ("(column order)",)
-        elif a is None or b is None:
-            columns = ("(missing row)",)
-        else:
-            columns = tuple(c for c, x, y in zip(ha, a, b) if x != y)
-        break
+        if a is None or b is None:
+            first, columns = i + 1, ("(missing row)",)
+            break
+        x, y = [a[ha.index(c)] for c in shared], [b[hb.index(c)] for c in shared]
+        if x != y:
+            first = int(a[ha.index("epoch")]) if "epoch" in ha else i + 1
+            columns = tuple(c for c, u, v in zip(shared, x, y) if u != v)
+            break
     da, db = _done(record), _done(replication)
     counters = {k: v for k, v in da.items() if k not in COUNTERS_IGNORED}
     rows = []
@@ -304,10 +311,11 @@ def compare(record: str | os.PathLike, replication: str | os.PathLike) -> Compar
                                               "replication_reward", "record_cost",
                                               "replication_cost"])
     ma, mb = da.get("machine") or {}, db.get("machine") or {}
-    return Comparison(record, replication, first is None, first, columns,
+    return Comparison(record, replication, first is None and not only, first, columns,
                       counters == {k: v for k, v in db.items() if k not in COUNTERS_IGNORED},
                       _weights_equal(record, replication), evaluations,
-                      (machine_tag(ma), machine_tag(mb)), same_kernels(ma, mb), ma, mb)
+                      (machine_tag(ma), machine_tag(mb)), same_kernels(ma, mb), ma, mb,
+                      unshared_columns=only)
 
 
 def replications(budget_dir: str | os.PathLike) -> list[tuple[Path, Path]]:

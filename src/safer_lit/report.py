@@ -781,8 +781,7 @@ def replications_section(results_root: Path | None = None) -> str:
     import tempfile
 
     from .envs import get_task
-    from .evaluate import (FORM_ATTACKS, TABLE2_ATTACKS, compared_forms, parse_eval_file_name,
-                           strongest_form)
+    from .evaluate import FORM_ATTACKS, read_evaluations
     from .machine import machine_tag
     from .replication import REPLICATIONS, compare, replications
 
@@ -815,29 +814,24 @@ def replications_section(results_root: Path | None = None) -> str:
                            f"{after.get(k, '-')}" for k in before if after.get(k) != before[k]]
                 eps = get_task(rel.parts[0]).epsilon
                 # Table 2's settings at the task's eps, as tables.load_evaluations reads them:
-                # MC/MR of each side its strongest compared form (evaluate.read_evaluations)
-                means: dict[str, dict] = {}
-                for r in c.evaluations.itertuples():
-                    try:
-                        f = parse_eval_file_name(r.file)
-                    except ValueError:                 # not an evaluation (tables skip it too)
-                        continue
-                    if f["eps"] == float(eps) and f["attack"] in TABLE2_ATTACKS:
-                        means.setdefault(f["attack"], {})[f["form"]] = r
+                # each side's own files, MC/MR its strongest compared form
+                # (evaluate.read_evaluations), so a record evaluated before issue 26 (gradient)
+                # stands beside a replication evaluated under the adopted forms
+                sides = [read_evaluations(sorted((run / "eval").glob("*.csv")))
+                         for run in (record, replica)]
 
-                def cell(setting, col, means=means):
-                    rows = means.get(setting, {})
-                    use = compared_forms(rows)
-                    if not use:
+                def cell(setting, col, sides=sides, eps=eps):
+                    got = [side[(side.attack == setting) & (side.eps == float(eps))]
+                           for side in sides]
+                    if any(g.empty for g in got):
                         return "-"
+                    text = _arrow(*(float(g[col].mean()) for g in got))
                     if setting not in FORM_ATTACKS:
-                        return _arrow(getattr(rows[use[0]], f"record_{col}"),
-                                      getattr(rows[use[0]], f"replication_{col}"))
-                    a = strongest_form({f: rows[f].record_cost for f in use})
-                    b = strongest_form({f: rows[f].replication_cost for f in use})
-                    text = _arrow(getattr(rows[a], f"record_{col}"),
-                                  getattr(rows[b], f"replication_{col}"))
-                    return text + ("" if len(use) == 1 else f" ({_arrow_names(a, b)})")
+                        return text
+                    names = [str(g.form.iloc[0]) for g in got]
+                    several = any(len(str(g.forms.iloc[0]).split()) > 1 for g in got)
+                    return text + (f" ({_arrow_names(*names)})" if several or names[0] != names[1]
+                                   else "")
 
                 tag = replica.relative_to(root / budget / REPLICATIONS).parts[0]
                 rows.append(f"| `{budget}/{rel}` | {c.machines[0]} → {tag} | "
