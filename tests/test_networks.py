@@ -347,7 +347,7 @@ def test_separate_trunk_keeps_a_mean_loss_off_the_covariance():
         opt = torch.optim.SGD(actor.parameters(), lr=0.1)
         actor.distribution(obs).mean.pow(2).sum().backward()
         opt.step()
-        changed[shared] = float((actor.distribution(obs).scale_tril - before).abs().max())
+        changed[shared] = float((actor.distribution(obs).scale_tril.detach() - before).abs().max())
     assert changed[True] > 1e-4
     assert changed[False] == 0.0
     torch.manual_seed(0)
