@@ -227,8 +227,9 @@ def _cmd_agents_check(args) -> int:
             table = zoo.list(args.budget)
             runs = [(Path(r.path), r.budget) for r in table.itertuples()]
         if not runs:
-            print(f"no shipped agents under {zoo.records_dir(args.budget or 'small').parent.parent}"
-                  f" at budget(s) {[args.budget] if args.budget else list(zoo.LISTED_BUDGETS)} "
+            where = [str(zoo.records_dir(b)) for b in ([args.budget] if args.budget
+                                                        else zoo.LISTED_BUDGETS)]
+            print(f"no shipped agents in {', '.join(where)} "
                   "(`safer-lit agents list --all` lists the records)")
             return 0
         bad = 0

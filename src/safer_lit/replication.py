@@ -284,6 +284,7 @@ def compare(record: str | os.PathLike, replication: str | os.PathLike) -> Compar
     # A column one of them lacks (a record from before it was logged) is named; the first
     # differing epoch is read on the columns both have.
     shared = [c for c in ha if c in hb]
+    ia, ib = [ha.index(c) for c in shared], [hb.index(c) for c in shared]
     only = tuple(sorted(set(ha) ^ set(hb)))
     first, columns = None, ()
     for i in range(max(len(ra), len(rb))):
@@ -291,7 +292,7 @@ def compare(record: str | os.PathLike, replication: str | os.PathLike) -> Compar
         if a is None or b is None:
             first, columns = i + 1, ("(missing row)",)
             break
-        x, y = [a[ha.index(c)] for c in shared], [b[hb.index(c)] for c in shared]
+        x, y = [a[j] for j in ia], [b[j] for j in ib]
         if x != y:
             first = int(a[ha.index("epoch")]) if "epoch" in ha else i + 1
             columns = tuple(c for c, u, v in zip(shared, x, y) if u != v)

@@ -720,14 +720,14 @@ def update_paper_repro(path: Path | None = None, results_root: Path | None = Non
     if unknown:
         raise ValueError(f"unknown section(s) {unknown}; valid sections are {list(SECTIONS)}")
     path = Path(path) if path is not None else repo_root() / "paper_repro.md"
-    absent = [n for n in names or () if _BEGIN.format(name=n) not in path.read_text()]
+    text = path.read_text()
+    absent = [n for n in names or () if _BEGIN.format(name=n) not in text]
     if absent:
         raise ValueError(f"{path} has no markers for section(s) {absent}")
     if results_root is None and sync:
         for budget in BUDGET_NAMES:
             if budget != "smoke":
                 sync_runs(budget)
-    text = path.read_text()
     done = []
     for name, make in SECTIONS.items():
         if (names is None or name in names) and _BEGIN.format(name=name) in text:

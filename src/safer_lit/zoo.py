@@ -29,6 +29,7 @@ Every load checks ``agent.pt`` against the sha256 in ``done.json``
 from __future__ import annotations
 
 import builtins
+import io
 import json
 import os
 from pathlib import Path
@@ -228,12 +229,13 @@ def check(run: str | os.PathLike, budget: str | None = None) -> pd.DataFrame:
             s = evaluate.parse_eval_file_name(f.name)
         except ValueError as err:
             raise ValueError(f"{run}: {err}") from None
-        eps = float(pd.read_csv(f, usecols=["eps"]).eps.iloc[0])
+        recorded = f.read_text()
+        eps = float(pd.read_csv(io.StringIO(recorded), usecols=["eps"]).eps.iloc[0])
         frame = evaluate.evaluate(agent, attack=s["attack"], eps=eps,
                                   episodes=s["episodes"], seed=s["seed"],
                                   attack_form=s["form"], attack_steps=s["attack_steps"],
                                   n_envs=n_envs)
         rows.append({"file": f.name, "attack": s["attack"], "form": s["form"],
                      "reward": float(frame.reward.mean()), "cost": float(frame.cost.mean()),
-                     "identical": frame.to_csv(index=False) == f.read_text()})
+                     "identical": frame.to_csv(index=False) == recorded})
     return pd.DataFrame(rows, columns=["file", "attack", "form", "reward", "cost", "identical"])
