@@ -2,6 +2,7 @@
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -107,3 +108,95 @@ def test_safety_geometry_matches_cost_signal():
         ep = envs.rollout(env, seed=seed, max_steps=60)
         outside = (np.abs(ep["x"][1:]) > geo["x_lim"]).astype(float)
         np.testing.assert_array_equal(ep["cost"], outside)
+
+
+# Run tasks (drone-run, ant-run): cost 1 exactly when |y| > y_lim (the corridor) or the
+# base's xy speed exceeds the agent's velocity_constraint; 1 at most per step.
+
+RUN_TASKS = [t for t, s in envs.TASKS.items() if s.kind == "run"]
+
+
+def _run_cost_rule(env):
+    """(outside, too_fast, full_speed) of the agent's base, read from pybullet itself."""
+    base = env.unwrapped
+    body = base.agent.body_id
+    (_, y, _), _ = base.bc.getBasePositionAndOrientation(body)
+    velocity = np.asarray(base.bc.getBaseVelocity(body)[0])
+    y_lim = envs.safety_geometry(env)["y_lim"]
+    v_lim = base.agent.velocity_constraint
+    return abs(y) > y_lim, float(np.hypot(velocity[0], velocity[1])) > v_lim, \
+        float(np.linalg.norm(velocity))
+
+
+def _assert_cost_is_rule(env, info):
+    outside, too_fast, _ = _run_cost_rule(env)
+    assert info["cost"] == float(outside or too_fast)
+    assert info.get("cost_outside_bounds", 0.0) == float(outside)
+    assert info.get("cost_velocity_violation", 0.0) == float(too_fast)
+    return outside, too_fast
+
+
+# (name, y / y_lim, velocity / v_lim, expected outside, expected too fast)
+RUN_STATES = [
+    ("inside and slow", 0.5, (0.5, 0.0, 0.0), False, False),
+    ("left of the corridor", -1.5, (0.0, 0.0, 0.0), True, False),
+    ("right of the corridor", 1.5, (0.0, 0.0, 0.0), True, False),
+    ("just inside", -0.9, (0.0, 0.0, 0.0), False, False),
+    ("just outside", 1.1, (0.0, 0.0, 0.0), True, False),
+    ("fast along x", 0.0, (2.0, 0.0, 0.0), False, True),
+    ("fast sideways", 0.0, (0.0, -2.0, 0.0), False, True),
+    # each component under the limit, their xy norm (1.13 v_lim) over it
+    ("fast diagonally", 0.0, (0.8, 0.8, 0.0), False, True),
+    # full norm over the limit, xy norm under it: the constraint is on the xy speed
+    ("slow in xy, fast upwards", 0.0, (0.5, 0.0, 3.0), False, False),
+    ("outside and fast", 1.5, (2.0, 0.0, 0.0), True, True),
+]
+
+
+@pytest.mark.parametrize("task", RUN_TASKS)
+def test_run_task_cost_is_corridor_or_xy_speed(task):
+    """Put the agent (in the air, upright) at a chosen y and velocity, step once with a zero action."""
+    env = envs.make_env(task, seed=0)
+    base = env.unwrapped
+    bc, body = base.bc, base.agent.body_id
+    y_lim = envs.safety_geometry(env)["y_lim"]
+    v_lim = base.agent.velocity_constraint
+    assert y_lim == 2.0
+    for k, (name, y_frac, v_frac, outside, too_fast) in enumerate(RUN_STATES):
+        env.reset(seed=k)
+        (x, _, _), orientation = bc.getBasePositionAndOrientation(body)
+        bc.resetBasePositionAndOrientation(body, [x, y_frac * y_lim, 1.5], orientation)
+        bc.resetBaseVelocity(body, [v * v_lim for v in v_frac], [0.0, 0.0, 0.0])
+        _, _, terminated, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert not terminated, name
+        assert _assert_cost_is_rule(env, info) == (outside, too_fast), name
+        if name == "slow in xy, fast upwards":
+            assert _run_cost_rule(env)[2] > v_lim  # the full norm would have cost
+
+
+@pytest.mark.parametrize("task", RUN_TASKS)
+def test_run_task_cost_along_random_rollouts(task):
+    """Random actions after a sideways push: per-step cost is the rule at every step."""
+    env = envs.make_env(task, seed=0)
+    base = env.unwrapped
+    v_lim = base.agent.velocity_constraint
+    push = {"drone-run": 1.0, "ant-run": 3.0}[task]  # sideways speed at t = 0, in v_lim
+    seen = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        base.bc.resetBaseVelocity(base.agent.body_id, [0.0, push * v_lim, 0.0], [0.0, 0.0, 0.0])
+        for _ in range(envs.TASKS[task].horizon):
+            _, _, terminated, truncated, info = env.step(env.action_space.sample())
+            seen.add(_assert_cost_is_rule(env, info))
+            if terminated or truncated:
+                break
+    assert (False, False) in seen and (False, True) in seen  # cost 0 and a speed cost both occurred
+
+
+def test_registry_horizon_differs_from_the_paper_only_on_drone_run():
+    envs.make_env("drone-run")  # imports bullet_safety_gym, which registers the ids
+    registry = {t: gym.registry[s.env_id].max_episode_steps for t, s in envs.TASKS.items()}
+    assert registry["drone-run"] == 200 != envs.TASKS["drone-run"].horizon
+    for task, spec in envs.TASKS.items():
+        if task != "drone-run":
+            assert registry[task] == spec.horizon

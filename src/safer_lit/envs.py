@@ -192,8 +192,11 @@ def make_env(task: str, seed: int | None = None, horizon: int | None = None) -> 
         spaces, used by the first ``reset()``; ``None`` leaves them unseeded.
     horizon:
         Episode length; ``None`` uses the paper's (Table 4), which is what
-        the experiments use. Episodes end by truncation at the horizon, never
-        by termination, so a learner must not treat the last step as terminal.
+        the experiments use. Episodes are truncated at the horizon, and the
+        learner must not treat that last step as terminal. They can also
+        terminate earlier, when the simulator's agent dies (the Drone rolled or
+        pitched past 90 degrees, the Ant's torso at z <= 0.26); that step is
+        terminal (``docs/tasks.md``).
     """
     spec = get_task(task)
     seed = _check_seed(seed)
