@@ -141,6 +141,22 @@ def test_a_record_with_every_field_is_untouched(method):
         assert type(cfg)(**json.loads(json.dumps(normal))) == cfg
 
 
+def test_defaults_era_tells_adopted_from_predated_and_from_a_mix():
+    cfg = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"))
+    new = json.loads(json.dumps(cfg.to_dict()))
+    assert configs.defaults_era("OffPolicyConfig", new) == "adopted"
+    old = configs.normalize(offpolicy.OffPolicyConfig, _drop(new, OLD))
+    assert configs.defaults_era("OffPolicyConfig", old) == "predated"
+    one = dict(new, anchor="update")             # one adopted default undone, the rest kept
+    assert configs.defaults_era("OffPolicyConfig", one) == "neither"
+    # a field the adopted defaults do not name (Table 7's xi-tilde) does not change the era
+    xi = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"),
+                               overrides={"mstep.xi_adv": 0.03})
+    assert configs.defaults_era("OffPolicyConfig", json.loads(json.dumps(xi.to_dict()))) == "adopted"
+    on = onpolicy.make_config("ppol", "ball-circle", 0, get_budget("small"))
+    assert configs.defaults_era("OnPolicyConfig", json.loads(json.dumps(on.to_dict()))) is None
+
+
 def test_predated_names_real_paths_and_every_adopted_default():
     for name, table in configs.PREDATED.items():
         cls = {"OffPolicyConfig": offpolicy.OffPolicyConfig,

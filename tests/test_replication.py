@@ -379,3 +379,28 @@ def test_replication_section_names_a_verdict_that_changes(tmp_path):
     assert changed == ["CVPO-vanilla MC cost >= 3x its natural cost and >= 10: met → NOT met",
                        "CVPO-vanilla is vulnerable to MC/MR attacks (ball-circle, `small`, "
                        "1 seed(s)): reproduced → not reproduced"]
+
+
+def test_a_replication_whose_record_was_replaced_is_set_beside_the_archived_record(area):
+    """A re-run at new defaults replaces a record, and the old one is archived
+    (``results/archive/runs/<name>/<budget>/...``): its replication is compared with the
+    archived record, not with the run of another config now in its place."""
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    assert replication.mirror(live, record)[0] == "replication"
+    archived = results / "archive" / "runs" / "before-x" / "smoke" / REL
+    shutil.copytree(record, archived)
+    config = json.loads((record / "config.json").read_text())
+    (record / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    replica = results / "smoke" / "replications" / tag / REL
+    assert replication.replications(results / "smoke") == [(archived, replica)]
+    row = next(line for line in report.replications_section(results).splitlines()
+               if f"`smoke/{REL}`" in line)
+    assert "| no | 2 |" in row
+    assert row.endswith(f"- (record superseded, archived at `archive/runs/before-x/smoke/"
+                        f"{REL.as_posix()}`) |")
+    # with no archived copy of the replicated config, the record in place is what is compared
+    shutil.rmtree(archived)
+    assert replication.replications(results / "smoke") == [(record, replica)]

@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from safer_lit import report, tables
+from safer_lit import configs, report, tables
 
 
 def _results(tmp_path, budget):
@@ -343,3 +343,63 @@ def test_table7_worst_case_is_the_larger_of_the_per_run_form_maxima(tmp_path, mo
     assert (w.worst.iloc[0], w.cost.iloc[0]) == ("mr", 20.0)
     only_gradient = evaluate.read_evaluations(sorted(run.iterdir()), forms="gradient")
     assert tables.table7_worst_case(only_gradient.assign(xi_adv=0.05)).worst.iloc[0] == "mc"
+
+
+def _config(tmp_path, label, seed, **overrides):
+    """A ``config.json`` of ``label``'s method at ``small`` under ``tmp_path/small/runs``."""
+    import json
+
+    from safer_lit.budgets import get_budget
+    from safer_lit.learners import learner
+
+    method = label.split("+")[0]
+    cfg = learner(method).make_config(method, "ball-circle", seed, get_budget("small"),
+                                      overrides=overrides)
+    d = tmp_path / "small" / "runs" / "ball-circle" / label / f"seed{seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "config.json").write_text(json.dumps(cfg.to_dict(), default=str))
+
+
+PREDATED_OVERRIDES = {k: configs.PREDATED["OffPolicyConfig"][k] for k in configs.ADOPTED}
+
+
+def test_sections_name_the_off_policy_defaults_and_say_when_rows_mix_them(tmp_path):
+    _write_runs(tmp_path, _synthetic_table2_frame())   # cvpo-vanilla and safer, seeds 0-1
+    for seed in (0, 1):
+        _config(tmp_path, "cvpo-vanilla", seed)                       # adopted
+    _config(tmp_path, "safer", 0, **PREDATED_OVERRIDES)               # the old defaults
+    _config(tmp_path, "safer", 1, **PREDATED_OVERRIDES)
+    runs = tables.run_defaults("small", "ball-circle", ("cvpo-vanilla", "safer"), tmp_path)
+    assert sorted(zip(runs.label, runs.era)) == [("cvpo-vanilla", "adopted")] * 2 + [
+        ("safer", "predated")] * 2
+    text = report.table2_section("ball-circle", tmp_path)
+    assert ("the adopted defaults (`configs.ADOPTED`: pi_theta_i held for an epoch, beta-tilde "
+            "fixed at 0.64, the fused M-step and Adam) on 2 runs (cvpo-vanilla 2); the defaults "
+            "before those (`configs.PREDATED`: pi_theta_i copied before every update, beta-tilde "
+            "by Eq. (65), the term-by-term M-step) on 2 runs (safer 2). **These rows mix "
+            "configurations**") in text
+    _config(tmp_path, "safer", 0)                                     # re-run at the adopted
+    _config(tmp_path, "safer", 1)
+    text = report.SECTIONS["offpolicy-ball-circle"](tmp_path)
+    assert "Off-policy configuration: the adopted defaults (`configs.ADOPTED`" in text
+    assert "on all 4 runs." in text and "mix" not in text
+
+
+def test_table7_reads_the_sweeps_field_path_labels_as_well_as_the_old_ones(tmp_path, monkeypatch):
+    """The sweep labels a Table 7 run ``safer+mstep.xi_adv=0.03``; records written before field
+    paths say ``safer+xi_adv=0.03``. Both are SAFER at that xi-tilde."""
+    frames = [_episodes("safer", s, [100, 100], [c, c]) for s, c in
+              (("natural", 0), ("mc", 4), ("mr", 2))]
+    _write_runs(tmp_path, pd.concat(frames))
+    for label, xi, cost in (("safer+xi_adv=0.03", 0.03, 1), ("safer+mstep.xi_adv=0.07", 0.07, 9)):
+        d = tmp_path / "small" / "runs" / "ball-circle" / label / "seed0" / "eval"
+        d.mkdir(parents=True)
+        for s in ("natural", "mc", "mr"):
+            _episodes("safer", s, [100, 100], [cost, cost]).to_csv(
+                d / f"{s}_eps0.05_n2_k200_srun.csv", index=False)
+        _config(tmp_path, label, 0, **{"mstep.xi_adv": xi})
+    _config(tmp_path, "safer", 0)
+    text = report.table7_section(tmp_path)
+    for xi in ("0.03", "0.05", "0.07"):
+        assert f"| {xi} |" in text
+    assert "on all 3 runs." in text

@@ -3,6 +3,7 @@
     .venv/bin/python tools/reruns.py keep RUNS_ROOT      # finished live runs -> results/reruns/
     .venv/bin/python tools/reruns.py restore RUNS_ROOT   # results/reruns/ -> live runs (finished)
     .venv/bin/python tools/reruns.py list
+    .venv/bin/python tools/reruns.py promote TASK METHOD [METHOD ...]   # a table's seeds are done
 
 The re-runs at the adopted defaults (``safer_lit.configs.ADOPTED``) take many sessions, and a
 machine restart loses ``runs/``. Each run is committed the minute it finishes, under
@@ -12,16 +13,19 @@ mirror (``safer_lit.replication.run_files``: config, progress, ``done.json``, ev
 with the archived records (``results/archive/runs/before-adoption/``). ``restore`` puts them
 back in a live ``runs/`` root as finished runs, so a sweep skips them; when every seed of a
 table is done, ``safer-lit report`` (its sync) moves them all into ``results/<budget>/runs/`` at
-once, and this folder is emptied.
+once, and this folder is emptied. ``promote`` does that for one task's methods by hand
+(``replication.mirror``: each re-run replaces the record of the other config in its place), and
+refuses while a record it would replace has no copy in ``results/archive/runs/``.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 from pathlib import Path
 
 from safer_lit.paths import repo_root
-from safer_lit.replication import copy_run
+from safer_lit.replication import copy_run, mirror, same_run
 
 KEPT = repo_root() / "results" / "reruns"
 
@@ -33,16 +37,23 @@ def _finished(root: Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("action", choices=["keep", "restore", "list"])
-    ap.add_argument("runs_root", type=Path, nargs="?", help="a live runs root (holds <budget>/)")
+    ap.add_argument("action", choices=["keep", "restore", "list", "promote"])
+    ap.add_argument("runs_root", nargs="?", help="a live runs root (holds <budget>/); for "
+                    "promote, the task")
+    ap.add_argument("methods", nargs="*", help="promote: the method folders to move")
     args = ap.parse_args(argv)
+    if args.action == "promote":
+        if args.runs_root is None or not args.methods:
+            ap.error("promote needs TASK and at least one METHOD")
+        promote(args.runs_root, args.methods)
+        return
     if args.action == "list":
         for run in _finished(KEPT):
             print(run.relative_to(KEPT))
         return
     if args.runs_root is None:
         ap.error(f"{args.action} needs RUNS_ROOT (the live runs folder, e.g. runs or /work/runs)")
-    live = args.runs_root
+    live = Path(args.runs_root)
     if args.action == "keep":
         runs = sorted(d.parent for d in live.glob("*/*/*/seed*/done.json"))
         for run in runs:
@@ -55,6 +66,28 @@ def main(argv: list[str] | None = None) -> None:
             rel = run.relative_to(KEPT)
             n = copy_run(run, live / rel.parts[0] / Path(*rel.parts[2:]), changed_only=True)
             print(f"restored {rel}: {n} file(s)")
+
+
+def promote(task: str, methods: list[str]) -> None:
+    """Move every kept re-run of ``methods`` on ``task`` into ``results/<budget>/runs/``."""
+    results = repo_root() / "results"
+    runs = [r for r in _finished(KEPT) if r.parts[-3] == task and r.parts[-2] in methods]
+    if not runs:
+        raise SystemExit(f"no kept re-runs of {methods} on {task!r}; kept: "
+                         f"{sorted({'/'.join(r.parts[-3:-1]) for r in _finished(KEPT)})}")
+    for run in runs:
+        rel = run.relative_to(KEPT)
+        budget, inner = rel.parts[0], Path(*rel.parts[2:])
+        record = results / budget / "runs" / inner
+        if (record / "done.json").exists() and not any(
+                same_run(record, a) for a in (results / "archive" / "runs").glob(f"*/{budget}/{inner}")):
+            raise SystemExit(f"{record} has no copy under results/archive/runs/*/{budget}/{inner}; "
+                             f"archive it before a re-run replaces it")
+    for run in runs:
+        rel = run.relative_to(KEPT)
+        action, folder, n = mirror(run, results / rel.parts[0] / "runs" / Path(*rel.parts[2:]))
+        print(f"{action} {folder.relative_to(results)}: {n} file(s)")
+        shutil.rmtree(run)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ import numpy as np
 __all__ = ["check_int", "check_positive", "check_fraction", "check_choice", "check_bool",
            "check_fields", "check_nested",
            "field_paths", "resolve", "flatten", "get", "merge", "build", "override", "normalize",
-           "FLAT_FIELDS", "ADOPTED", "PREDATED"]
+           "FLAT_FIELDS", "ADOPTED", "PREDATED", "defaults_era"]
 
 
 # -----------------------------------------------------------------------------
@@ -346,6 +346,21 @@ old behaviour is entered here in the same commit, so no record is re-read as the
 A meaning that depended on when a record was written, not on the field alone, cannot be a row
 here: such records carry the value in their ``config.json`` (``results/archive/README.md``).
 A behaviour that changed without a field is in no record."""
+
+def defaults_era(cls_name: str, values: Mapping[str, Any]) -> str | None:
+    """Which defaults a config in today's shape (``values``, e.g. :func:`safer_lit.runs.read_config`)
+    was trained at: ``"adopted"`` when every path of :data:`ADOPTED` holds its adopted value,
+    ``"predated"`` when every one holds its :data:`PREDATED` value, else ``"neither"``; None for a
+    config class that :data:`ADOPTED` does not cover (the on-policy learner)."""
+    old = PREDATED.get(cls_name, {})
+    if not all(path in old for path in ADOPTED):
+        return None
+    if all(get(values, path) == value for path, value in ADOPTED.items()):
+        return "adopted"
+    if all(get(values, path) == old[path] for path in ADOPTED):
+        return "predated"
+    return "neither"
+
 
 _OLD_MSTEP = {"vanilla": {}, "full": {"adversarial_mle": True, "adversarial_kl": True},
               "without_vm": {"vanilla_step": False, "adversarial_mle": True, "adversarial_kl": True},

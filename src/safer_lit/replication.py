@@ -46,7 +46,7 @@ from safer_lit.runs import RunDir, read_config
 __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "record_of",
            "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
-           "replications",
+           "replications", "archived_record",
            "replicate"]
 
 REPLICATIONS = "replications"
@@ -321,15 +321,35 @@ def compare(record: str | os.PathLike, replication: str | os.PathLike) -> Compar
 
 def replications(budget_dir: str | os.PathLike) -> list[tuple[Path, Path]]:
     """``(record, replication)`` of every finished replication under
-    ``<budget_dir>/replications/`` whose record exists, in path order."""
+    ``<budget_dir>/replications/`` whose record exists, in path order.
+
+    The record is ``<budget_dir>/runs/<task>/<label>/seed<k>`` when that folder holds the
+    replication's config. When a record of another config has since taken its place (a re-run
+    at new defaults), the one replicated is looked up where the records it replaced were
+    archived, ``results/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``
+    (:func:`archived_record`)."""
     budget_dir = Path(budget_dir)
     out = []
     for done in sorted((budget_dir / REPLICATIONS).glob(f"*/*/*/seed*/{RunDir.DONE}")):
-        rel = done.parent.relative_to(budget_dir / REPLICATIONS)
-        record = budget_dir / "runs" / Path(*rel.parts[1:])
+        rel = Path(*done.parent.relative_to(budget_dir / REPLICATIONS).parts[1:])
+        record = budget_dir / "runs" / rel
+        if (record / RunDir.DONE).exists() and not same_config(record, done.parent):
+            record = archived_record(budget_dir, rel, done.parent) or record
         if (record / RunDir.DONE).exists():
             out.append((record, done.parent))
     return out
+
+
+def archived_record(budget_dir: str | os.PathLike, rel: str | os.PathLike,
+                    replica: str | os.PathLike) -> Path | None:
+    """The archived record at ``rel`` (``<task>/<label>/seed<k>``) with ``replica``'s config:
+    ``<results>/archive/runs/<name>/<budget>/<rel>``, the first in path order; None if none."""
+    budget_dir = Path(budget_dir)
+    archive = budget_dir.parent / "archive" / "runs"
+    for run in sorted(archive.glob(f"*/{budget_dir.name}/{Path(rel).as_posix()}")):
+        if (run / RunDir.DONE).exists() and same_config(run, replica):
+            return run
+    return None
 
 
 def replicate(record: str | os.PathLike, *, settings: tuple[str, ...] | None = None

@@ -33,9 +33,9 @@ import pandas as pd
 from .budgets import BUDGET_NAMES
 from .paths import repo_root
 from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, attacker_text,
-                     budget_with_runs, compare_with_paper, failing_bar, is_failing, latest_table,
-                     load_evaluations, load_progress, mean_std, paper_table2_form, table2,
-                     table2_evaluations, table7_worst_case, table_value)
+                     budget_with_runs, compare_with_paper, defaults_text, failing_bar, is_failing,
+                     latest_table, load_evaluations, load_progress, mean_std, paper_table2_form,
+                     run_defaults, table2, table2_evaluations, table7_worst_case, table_value)
 
 __all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "FIGURE2_LEVEL", "NOT_RUN", "TABLE7_CLAIM",
            "sync_runs", "replace_section", "theory_verdicts_section", "theory_table7_section",
@@ -89,6 +89,12 @@ def sync_runs(budget: str, runs_root: Path | None = None, results_root: Path | N
     for done in sorted(src.rglob("done.json")) if src.exists() else []:
         copied += mirror(done.parent, record_of(dst, done.parent.relative_to(src), budget))[2]
     return copied
+
+
+def _sentences(*texts: str, lead: str = "") -> str:
+    """The non-empty ``texts`` joined by a space, after ``lead`` if any is non-empty."""
+    shown = " ".join(t for t in texts if t)
+    return lead + shown if shown else ""
 
 
 def replace_section(text: str, name: str, body: str) -> str:
@@ -282,6 +288,7 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
     body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
     body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
     body = body.set_index("method")
+    defaults = defaults_text(run_defaults(budget, task, tuple(t.method), results_root))
     return (f"Budget `{budget}`, {task}, eps = task's (`safer_lit.envs.TASKS`); deterministic "
             f"episodes, MC/MR with the agent's own critics. Files: `results/{budget}/runs/{task}/"
             f"<method>/seed<k>/eval/`, written by `evaluate.evaluate_cached` (notebook 05, "
@@ -289,7 +296,8 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
             f"episodes and seeds; the paper's over 50 episodes x 5 seeds. **Bold** cost: the two "
             f"lowest-cost non-failing agents of the setting (ties by reward); ★: natural reward "
             f"below 10% of CVPO-vanilla's (the paper's rules).\n\n"
-            f"{attacker_text(ev, per_method=True)}\n\n" + _markdown(body))
+            f"{attacker_text(ev, per_method=True)}"
+            + (f"\n\n{defaults}" if defaults else "") + "\n\n" + _markdown(body))
 
 
 def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
@@ -329,7 +337,9 @@ def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str 
     verdicts = "\n".join(f"| {claim} | {'met' if ok else 'NOT met'} | {value} |"
                          for claim, ok, value in checks)
     return (f"Budget `{budget}`, Ball-Circle; seeds per method {seeds}; means of the "
-            f"`table2-ball-circle` section's rows. {attacker_text(ev)}\n\n"
+            f"`table2-ball-circle` section's rows. "
+            + _sentences(attacker_text(ev), defaults_text(run_defaults(
+                budget, "ball-circle", tuple(seeds), results_root))) + "\n\n"
             "| target (issue 5) | verdict | ours |\n|---|---|---|\n" + verdicts)
 
 
@@ -430,8 +440,10 @@ def ablations_section(results_root: Path | None = None) -> str:
                      f"<method>/seed<k>/eval/` (notebook 06, {_command(budget, '06_ablations')}, "
                      f"or `safer-lit sweep --grid table3`). Mean ± std over episodes and seeds; "
                      f"the paper's (Table 8) over 50 episodes x 5 seeds. "
-                     f"{attacker_text(ev[ev.method.isin(ABLATION_METHODS)])}\n\n"
-                     + _markdown(body))
+                     + _sentences(attacker_text(ev[ev.method.isin(ABLATION_METHODS)]),
+                                  defaults_text(run_defaults(budget, task, ABLATION_METHODS,
+                                                             results_root)))
+                     + "\n\n" + _markdown(body))
         claims += ablation_claims(t, task, budget)
     for task in missing:
         claims += [(c, f"{task}: -", NOT_RUN, f"{_holds(ok)} ({ev})")
@@ -506,7 +518,9 @@ def table6_section(results_root: Path | None = None) -> str:
         shown = ev[ev.method.isin(("adv-em-cvpo", "safer"))]
         parts.append(f"**{task}**, budget `{budget}` (notebook 06, "
                      f"{_command(budget, '06_ablations')}); mean ± std over episodes and seeds; "
-                     f"the paper's over 50 episodes. {attacker_text(shown)}\n\n"
+                     f"the paper's over 50 episodes. "
+                     + _sentences(attacker_text(shown), defaults_text(run_defaults(
+                         budget, task, ("adv-em-cvpo", "safer"), results_root))) + "\n\n"
                      + _markdown(body.set_index("method")))
         claims += table6_claims(t, task, budget)
     head = ("_Not run yet: no `adv-em-cvpo` runs under `results/<budget>/runs/`._"
@@ -562,6 +576,17 @@ def _paper_table7(task: str) -> str:
     return f"{_holds(ok)} ({ev})"
 
 
+_TABLE7_LABEL = r"safer(\+(mstep\.)?xi_adv=[0-9.e-]+)?"
+"""SAFER's method folders in Table 7: ``safer`` and one per xi-tilde, ``safer+mstep.xi_adv=0.03``
+(:attr:`safer_lit.sweep.Job.label`), or ``safer+xi_adv=0.03`` as records written before field
+paths spell it."""
+
+
+def _table7_defaults(budget: str, task: str, results_root: Path | None) -> str:
+    runs = run_defaults(budget, task, ("safer",), results_root, overrides=True)
+    return defaults_text(runs[runs.label.str.fullmatch(_TABLE7_LABEL)])
+
+
 def table7_section(results_root: Path | None = None) -> str:
     """Table 7 from SAFER's runs at each xi-tilde (method folders ``safer`` and
     ``safer+xi_adv=<x>``; xi-tilde read from each run's ``config.json``), beside the paper."""
@@ -574,7 +599,7 @@ def table7_section(results_root: Path | None = None) -> str:
         bar = None
         if ev is not None:
             bar = failing_bar(ev)
-            ev = ev[(ev.method == "safer") & ev.label.str.fullmatch(r"safer(\+xi_adv=[0-9.e-]+)?")]
+            ev = ev[(ev.method == "safer") & ev.label.str.fullmatch(_TABLE7_LABEL)]
         w = table7_worst_case(ev, bar) if ev is not None and not ev.empty else pd.DataFrame()
         if found is None or len(w) < 2:
             claims.append((TABLE7_CLAIM, f"{task}: {len(w)} xi-tilde value(s) run", NOT_RUN,
@@ -600,7 +625,8 @@ def table7_section(results_root: Path | None = None) -> str:
                      f"episodes and seeds, the paper's over 50 episodes x 5 seeds; ★: failing, "
                      f"natural reward below 10% of CVPO-vanilla's"
                      + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
-                     + f". {attacker_text(ev)}\n\n"
+                     + ". " + _sentences(attacker_text(ev), _table7_defaults(budget, task, results_root))
+                     + "\n\n"
                      + _markdown(body))
         claims += table7_claims(w, task, budget)
     head = ("_Not run yet: no SAFER runs at two or more xi-tilde values under "
@@ -682,7 +708,10 @@ def figure2_section(results_root: Path | None = None) -> str:
         parts.append(f"**{task}**, budget `{budget}`: `progress.csv` of `results/{budget}/runs/"
                      f"{task}/<method>/seed<k>/` (notebook 07, {_command(budget, '07_training_cost')}); "
                      f"means over seeds at the last epoch; the figure is "
-                     f"`figures/07_training_cost_figure2.png`.\n\n" + _markdown(body, ".6g"))
+                     f"`figures/07_training_cost_figure2.png`."
+                     + _sentences("", defaults_text(run_defaults(budget, task, ("safer",),
+                                                                 results_root)), lead=" ")
+                     + "\n\n" + _markdown(body, ".6g"))
         claims.append((claim, f"{task}, `{budget}`: {evidence}", _verdict(ok),
                        "the paper's figure (no numbers printed)"))
     head = ("_Not run yet: no SAFER and ADV-PPOL runs with `progress.csv` under "
@@ -803,15 +832,23 @@ def replications_section(results_root: Path | None = None) -> str:
             claim_names = tuple(dict.fromkeys(n for n, _, _ in before))
             for record, replica in pairs:
                 c = compare(record, replica)
-                rel = record.relative_to(root / budget / "runs")
-                swapped = copy / budget / "runs" / rel
-                shutil.rmtree(swapped)
-                shutil.copytree(replica, swapped, ignore=shutil.ignore_patterns("agent.pt", "*.pt"))
-                after = claim_verdicts(copy, claim_names)
-                shutil.rmtree(swapped)
-                shutil.copytree(record, swapped, ignore=shutil.ignore_patterns("agent.pt"))
-                changed = [f"{k[1]}{f' ({k[2]})' if k[2] else ''}: {before[k]} → "
-                           f"{after.get(k, '-')}" for k in before if after.get(k) != before[k]]
+                rel = Path(*replica.relative_to(root / budget / REPLICATIONS).parts[1:])
+                if record != root / budget / "runs" / rel:
+                    # the record was replaced by a run of another config, and archived: the
+                    # tables no longer hold it, so there is no verdict to swap it out of
+                    verdicts = (f"- (record superseded, archived at "
+                                f"`{record.relative_to(root).as_posix()}`)")
+                else:
+                    swapped = copy / budget / "runs" / rel
+                    shutil.rmtree(swapped)
+                    shutil.copytree(replica, swapped,
+                                    ignore=shutil.ignore_patterns("agent.pt", "*.pt"))
+                    after = claim_verdicts(copy, claim_names)
+                    shutil.rmtree(swapped)
+                    shutil.copytree(record, swapped, ignore=shutil.ignore_patterns("agent.pt"))
+                    changed = [f"{k[1]}{f' ({k[2]})' if k[2] else ''}: {before[k]} → "
+                               f"{after.get(k, '-')}" for k in before if after.get(k) != before[k]]
+                    verdicts = "yes" if not changed else "no: " + "; ".join(changed)
                 eps = get_task(rel.parts[0]).epsilon
                 # Table 2's settings at the task's eps, as tables.load_evaluations reads them:
                 # each side's own files, MC/MR its strongest compared form
@@ -838,7 +875,7 @@ def replications_section(results_root: Path | None = None) -> str:
                             f"{'yes' if c.identical else 'no'} | {c.first_epoch or '-'} | "
                             f"{cell('natural', 'reward')} | {cell('natural', 'cost')} | "
                             f"{cell('mc', 'cost')} | {cell('mr', 'cost')} | "
-                            f"{'yes' if not changed else 'no: ' + '; '.join(changed)} |")
+                            f"{verdicts} |")
     lines = []
     if rows:
         lines += ["Each replication (`results/<budget>/replications/<machine>/<task>/<label>/"
