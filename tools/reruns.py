@@ -24,6 +24,7 @@ import argparse
 import shutil
 from pathlib import Path
 
+from safer_lit.budgets import BUDGET_NAMES
 from safer_lit.paths import repo_root
 from safer_lit.replication import copy_run, mirror, same_run
 
@@ -55,7 +56,9 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(f"{args.action} needs RUNS_ROOT (the live runs folder, e.g. runs or /work/runs)")
     live = Path(args.runs_root)
     if args.action == "keep":
-        runs = sorted(d.parent for d in live.glob("*/*/*/seed*/done.json"))
+        # a live root also holds folders that are no budget (calibration runs): not re-runs
+        runs = sorted(d.parent for d in live.glob("*/*/*/seed*/done.json")
+                      if d.parts[-5] in BUDGET_NAMES)
         for run in runs:
             rel = run.relative_to(live)
             dst = KEPT / rel.parts[0] / "runs" / Path(*rel.parts[1:])
