@@ -403,3 +403,23 @@ def test_table7_reads_the_sweeps_field_path_labels_as_well_as_the_old_ones(tmp_p
     for xi in ("0.03", "0.05", "0.07"):
         assert f"| {xi} |" in text
     assert "on all 3 runs." in text
+
+
+def test_claims_name_every_table2_claim_on_every_task_and_the_unrun_methods(tmp_path):
+    """All four tasks have a row for each Table 2 claim; a task without evaluations says
+    "not run" for each, and a task's Table 2 section names the paper's methods it lacks."""
+    from safer_lit.envs import TASK_NAMES
+
+    _write_runs(tmp_path, _synthetic_table2_frame())          # ball-circle only
+    rows = [line for line in report.claims_section(tmp_path).splitlines()
+            if line.startswith("| ") and "Table 2" not in line]
+    claims = {line.split(" | ")[0][2:] for line in rows if "ball-circle" in line}
+    assert len(claims) == 4
+    for task in TASK_NAMES:
+        mine = [line for line in rows if f"| {task}" in line]
+        assert {line.split(" | ")[0][2:] for line in mine} == claims, task
+        if task != "ball-circle":
+            assert all(line.endswith("| not run at this budget |") for line in mine)
+    text = report.table2_section("ball-circle", tmp_path)
+    assert "Not run at this budget: " in text and "adv-ppol" in text.split("Not run at")[1]
+    assert "_Not run yet: no drone-run evaluations" in report.table2_section("drone-run", tmp_path)

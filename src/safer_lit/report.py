@@ -289,6 +289,13 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
     body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
     body = body.set_index("method")
     defaults = defaults_text(run_defaults(budget, task, tuple(t.method), results_root))
+    from . import paper
+
+    table5 = paper.table5()
+    unrun = [m for m in dict.fromkeys(table5[table5.task == task].method) if m not in set(t.method)]
+    if unrun:
+        defaults = _sentences(defaults, f"Not run at this budget: {', '.join(unrun)} (of the "
+                                        f"paper's Table 5 rows for {task}).")
     return (f"Budget `{budget}`, {task}, eps = task's (`safer_lit.envs.TASKS`); deterministic "
             f"episodes, MC/MR with the agent's own critics. Files: `results/{budget}/runs/{task}/"
             f"<method>/seed<k>/eval/`, written by `evaluate.evaluate_cached` (notebook 05, "
@@ -345,21 +352,28 @@ def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str 
 
 def claims_section(results_root: Path | None = None) -> str:
     """The claims-at-a-glance table: every verdict from a rule in this module."""
+    from .envs import TASK_NAMES
+
     rows, attackers = theory_claims(results_root), []
-    for task in ("ball-circle", "car-circle"):
+    for task in TASK_NAMES:
         budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
                        and not load_evaluations(b, task, results_root).empty), None)
         if budget is None:
-            rows.append((f"Table 2 claims on {task}", "-", "not run at this budget"))
+            # every claim by name, each without runs (table2_claims of an empty table)
+            rows.extend((c, f"{task}: no evaluations", v) for c, _, v in table2_claims(
+                table2(load_evaluations(BUDGET_NAMES[-1], task, results_root)), task, "-"))
             continue
         ev = table2_evaluations(budget, task, results_root)
-        rows.extend(table2_claims(table2(ev), task, budget))
-        attackers.append(f"* {task}, `{budget}`: {attacker_text(ev)}")
+        t = table2(ev)
+        rows.extend(table2_claims(t, task, budget))
+        attackers.append(f"* {task}, `{budget}`: " + _sentences(attacker_text(ev), defaults_text(
+            run_defaults(budget, task, tuple(t.method), results_root))))
     lines = ["| claim (paper) | evidence here | verdict (rule in `safer_lit.report`) |",
              "|---|---|---|"]
     lines += [f"| {c} | {e} | {v} |" for c, e, v in rows]
     if attackers:
-        lines += ["", "The MC and MR costs of the Table 2 claims:", "", *attackers]
+        lines += ["", "The MC and MR costs of the Table 2 claims, and the off-policy defaults "
+                  "behind them:", "", *attackers]
     return "\n".join(lines)
 
 # -----------------------------------------------------------------------------
@@ -728,6 +742,8 @@ SECTIONS: dict[str, Callable[[Path | None], str]] = {
     "offpolicy-ball-circle": offpolicy_ball_circle_section,
     "table2-ball-circle": lambda root=None: table2_section("ball-circle", root),
     "table2-car-circle": lambda root=None: table2_section("car-circle", root),
+    "table2-drone-run": lambda root=None: table2_section("drone-run", root),
+    "table2-ant-run": lambda root=None: table2_section("ant-run", root),
     "claims": claims_section,
     "ablations-table3": ablations_section,
     "ablations-table6": table6_section,
