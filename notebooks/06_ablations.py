@@ -224,8 +224,9 @@ assert set(verdicts.verdict) <= {"reproduced", "not reproduced", report.NOT_RUN}
 # ## Summary
 #
 # * The three ablations of Section 5.2 and ADV-EM-CVPO are rows of `offpolicy.METHODS`;
-#   Table 7 is SAFER with the override `xi_adv`, in its own method folder
-#   (`safer+xi_adv=0.03`). All are jobs of `safer_lit.sweep`, shared with notebook 05.
+#   Table 7 is SAFER with the override `mstep.xi_adv`, in its own method folder
+#   (`safer+mstep.xi_adv=0.03`; records written before field paths spell it
+#   `safer+xi_adv=0.03`). All are jobs of `safer_lit.sweep`, shared with notebook 05.
 # * Tables 3 / 8, 6 and 7 are printed beside the paper's, mean ± std, and every claim gets
 #   a verdict from a rule in `safer_lit.report`, applied to our runs and to the paper's own
 #   numbers; the printed sentences above say which claims this budget reproduces.

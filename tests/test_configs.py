@@ -155,6 +155,8 @@ def test_defaults_era_tells_adopted_from_predated_and_from_a_mix():
     assert configs.defaults_era("OffPolicyConfig", json.loads(json.dumps(xi.to_dict()))) == "adopted"
     on = onpolicy.make_config("ppol", "ball-circle", 0, get_budget("small"))
     assert configs.defaults_era("OnPolicyConfig", json.loads(json.dumps(on.to_dict()))) is None
+    with pytest.raises(ValueError, match="'OffpolicyConfig' is not one of"):
+        configs.defaults_era("OffpolicyConfig", new)
 
 
 def test_predated_names_real_paths_and_every_adopted_default():

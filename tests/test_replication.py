@@ -401,6 +401,16 @@ def test_a_replication_whose_record_was_replaced_is_set_beside_the_archived_reco
     assert "| no | 2 |" in row
     assert row.endswith(f"- (record superseded, archived at `archive/runs/before-x/smoke/"
                         f"{REL.as_posix()}`) |")
-    # with no archived copy of the replicated config, the record in place is what is compared
+    # with no archived copy of the replicated config there is nothing to compare it with
     shutil.rmtree(archived)
-    assert replication.replications(results / "smoke") == [(record, replica)]
+    assert replication.replications(results / "smoke") == []
+    assert replication.superseded_replications(results / "smoke") == [replica]
+    text = report.replications_section(results)
+    assert f"`smoke/{REL}`" not in text.split("Replications whose record")[0]
+    assert (f"Replications whose record was replaced and not archived, so not compared: "
+            f"`smoke/replications/{tag}/{REL.as_posix()}`.") in text
+    # and it does not let a replication of the new record overwrite it: a warning names why
+    (live / "config.json").write_text((record / "config.json").read_text())
+    _set(live, 1, "ep_reward", "2.0")
+    with pytest.warns(UserWarning, match="a replication of the record of another config"):
+        assert replication.mirror(live, record)[0] == "kept"

@@ -1,5 +1,7 @@
 """safer_lit.report: generated sections of paper_repro.md from result files."""
 
+import shutil
+
 import pandas as pd
 import pytest
 
@@ -374,15 +376,24 @@ def test_sections_name_the_off_policy_defaults_and_say_when_rows_mix_them(tmp_pa
         ("safer", "predated")] * 2
     text = report.table2_section("ball-circle", tmp_path)
     assert ("the adopted defaults (`configs.ADOPTED`: pi_theta_i held for an epoch, beta-tilde "
-            "fixed at 0.64, the fused M-step and Adam) on 2 runs (cvpo-vanilla 2); the defaults "
-            "before those (`configs.PREDATED`: pi_theta_i copied before every update, beta-tilde "
-            "by Eq. (65), the term-by-term M-step) on 2 runs (safer 2). **These rows mix "
+            "fixed at 0.64, the fused M-step and Adam) on 2 off-policy runs (cvpo-vanilla 2); the "
+            "defaults before those (`configs.PREDATED`: pi_theta_i copied before every update, "
+            "beta-tilde by Eq. (65), the term-by-term M-step) on 2 off-policy runs (safer 2). **These rows mix "
             "configurations**") in text
     _config(tmp_path, "safer", 0)                                     # re-run at the adopted
     _config(tmp_path, "safer", 1)
     text = report.SECTIONS["offpolicy-ball-circle"](tmp_path)
     assert "Off-policy configuration: the adopted defaults (`configs.ADOPTED`" in text
-    assert "on all 4 runs." in text and "mix" not in text
+    assert "on all 4 off-policy runs." in text and "mix" not in text
+    # a folder that is no run the tables read (no evaluation, a partial seed, an unknown
+    # method) is not counted and stops nothing
+    _config(tmp_path, "safer", 7)
+    odd = tmp_path / "small" / "runs" / "ball-circle" / "other" / "seed0-partial" / "eval"
+    odd.mkdir(parents=True)
+    (odd.parent / "config.json").write_text('{"method": "foo"}')
+    _episodes("safer", "natural", [1, 1], [0, 0]).to_csv(odd / "natural_eps0.05_n2_k200_srun.csv",
+                                                         index=False)
+    assert "on all 4 off-policy runs." in report.SECTIONS["offpolicy-ball-circle"](tmp_path)
 
 
 def test_table7_reads_the_sweeps_field_path_labels_as_well_as_the_old_ones(tmp_path, monkeypatch):
@@ -402,7 +413,13 @@ def test_table7_reads_the_sweeps_field_path_labels_as_well_as_the_old_ones(tmp_p
     text = report.table7_section(tmp_path)
     for xi in ("0.03", "0.05", "0.07"):
         assert f"| {xi} |" in text
-    assert "on all 3 runs." in text
+    assert "on all 3 off-policy runs." in text
+    # the same xi-tilde and seed in both spellings would be averaged as one: refused
+    d = tmp_path / "small" / "runs" / "ball-circle" / "safer+mstep.xi_adv=0.03" / "seed0" / "eval"
+    shutil.copytree(tmp_path / "small" / "runs" / "ball-circle" / "safer+xi_adv=0.03" / "seed0" / "eval", d)
+    _config(tmp_path, "safer+mstep.xi_adv=0.03", 0, **{"mstep.xi_adv": 0.03})
+    with pytest.raises(ValueError, match=r"xi-tilde 0.03, seed 0 has two runs"):
+        report.table7_section(tmp_path)
 
 
 def test_claims_name_every_table2_claim_on_every_task_and_the_unrun_methods(tmp_path):

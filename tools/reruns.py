@@ -26,7 +26,7 @@ from pathlib import Path
 
 from safer_lit.budgets import BUDGET_NAMES
 from safer_lit.paths import repo_root
-from safer_lit.replication import copy_run, mirror, same_run
+from safer_lit.replication import copy_run, mirror, record_of, same_config, same_run
 
 KEPT = repo_root() / "results" / "reruns"
 
@@ -72,25 +72,32 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def promote(task: str, methods: list[str]) -> None:
-    """Move every kept re-run of ``methods`` on ``task`` into ``results/<budget>/runs/``."""
+    """Move every kept re-run of ``methods`` on ``task`` into ``results/<budget>/runs/``: each
+    to its record's folder (``replication.record_of``, so a label spelt the old way,
+    ``safer+xi_adv=0.03``, is found), replacing a record of another config only when that
+    record has a copy under ``results/archive/runs/*/<budget>/``."""
     results = repo_root() / "results"
     runs = [r for r in _finished(KEPT) if r.parts[-3] == task and r.parts[-2] in methods]
     if not runs:
         raise SystemExit(f"no kept re-runs of {methods} on {task!r}; kept: "
                          f"{sorted({'/'.join(r.parts[-3:-1]) for r in _finished(KEPT)})}")
+    targets = {}
     for run in runs:
         rel = run.relative_to(KEPT)
         budget, inner = rel.parts[0], Path(*rel.parts[2:])
-        record = results / budget / "runs" / inner
-        if (record / "done.json").exists() and not any(
-                same_run(record, a) for a in (results / "archive" / "runs").glob(f"*/{budget}/{inner}")):
-            raise SystemExit(f"{record} has no copy under results/archive/runs/*/{budget}/{inner}; "
+        record = record_of(results / budget / "runs", inner, budget)
+        targets[run] = record
+        if not (record / "done.json").exists() or same_config(run, record):
+            continue                       # nothing is replaced (a new record, or a replication)
+        old = record.relative_to(results / budget / "runs").as_posix()
+        if not any(same_run(record, a) for a in (results / "archive" / "runs").glob(f"*/{budget}/{old}")):
+            raise SystemExit(f"{record} has no copy under results/archive/runs/*/{budget}/{old}; "
                              f"archive it before a re-run replaces it")
-    for run in runs:
-        rel = run.relative_to(KEPT)
-        action, folder, n = mirror(run, results / rel.parts[0] / "runs" / Path(*rel.parts[2:]))
+    for run, record in targets.items():
+        action, folder, n = mirror(run, record)
         print(f"{action} {folder.relative_to(results)}: {n} file(s)")
-        shutil.rmtree(run)
+        if action != "kept":               # "kept" copied nothing: the re-run stays here
+            shutil.rmtree(run)
 
 
 if __name__ == "__main__":

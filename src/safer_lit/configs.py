@@ -347,12 +347,15 @@ A meaning that depended on when a record was written, not on the field alone, ca
 here: such records carry the value in their ``config.json`` (``results/archive/README.md``).
 A behaviour that changed without a field is in no record."""
 
+
 def defaults_era(cls_name: str, values: Mapping[str, Any]) -> str | None:
     """Which defaults a config in today's shape (``values``, e.g. :func:`safer_lit.runs.read_config`)
     was trained at: ``"adopted"`` when every path of :data:`ADOPTED` holds its adopted value,
     ``"predated"`` when every one holds its :data:`PREDATED` value, else ``"neither"``; None for a
     config class that :data:`ADOPTED` does not cover (the on-policy learner)."""
-    old = PREDATED.get(cls_name, {})
+    if cls_name not in PREDATED:
+        raise ValueError(f"config class {cls_name!r} is not one of {sorted(PREDATED)}")
+    old = PREDATED[cls_name]
     if not all(path in old for path in ADOPTED):
         return None
     if all(get(values, path) == value for path, value in ADOPTED.items()):

@@ -46,7 +46,7 @@ from safer_lit.runs import RunDir, read_config
 __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "record_of",
            "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
-           "replications", "archived_record",
+           "replications", "archived_record", "superseded_replications",
            "replicate"]
 
 REPLICATIONS = "replications"
@@ -155,9 +155,12 @@ def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Pat
     tag = machine_tag(json.loads((live / RunDir.DONE).read_text()).get("machine"))
     target = replication_dir(record, tag)
     if (target / RunDir.DONE).exists() and not same_run(live, target):
-        warnings.warn(f"{live} re-runs the record {record}, and {target} already holds another "
-                      f"replication of it on this machine; nothing was copied (delete that "
-                      f"folder to replace it)", stacklevel=2)
+        why = ("another replication of it on this machine" if same_config(target, record) else
+               "a replication of the record of another config this one replaced (see "
+               "replication.archived_record)")
+        warnings.warn(f"{live} re-runs the record {record}, and {target} already holds {why}; "
+                      f"nothing was copied (move that folder away to write this one)",
+                      stacklevel=2)
         return "kept", target, 0
     return "replication", target, copy_run(live, target)
 
@@ -328,15 +331,30 @@ def replications(budget_dir: str | os.PathLike) -> list[tuple[Path, Path]]:
     at new defaults), the one replicated is looked up where the records it replaced were
     archived, ``results/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``
     (:func:`archived_record`)."""
+    return [(record, replica) for record, replica in _paired(budget_dir) if record is not None]
+
+
+def superseded_replications(budget_dir: str | os.PathLike) -> list[Path]:
+    """The finished replications under ``<budget_dir>/replications/`` whose record was replaced
+    by a run of another config and has no archived copy (:func:`replications` leaves them out:
+    there is nothing of their config to compare them with)."""
+    return [replica for record, replica in _paired(budget_dir) if record is None]
+
+
+def _paired(budget_dir: str | os.PathLike) -> list[tuple[Path | None, Path]]:
     budget_dir = Path(budget_dir)
-    out = []
+    out: list[tuple[Path | None, Path]] = []
     for done in sorted((budget_dir / REPLICATIONS).glob(f"*/*/*/seed*/{RunDir.DONE}")):
         rel = Path(*done.parent.relative_to(budget_dir / REPLICATIONS).parts[1:])
-        record = budget_dir / "runs" / rel
-        if (record / RunDir.DONE).exists() and not same_config(record, done.parent):
-            record = archived_record(budget_dir, rel, done.parent) or record
-        if (record / RunDir.DONE).exists():
-            out.append((record, done.parent))
+        record: Path | None = budget_dir / "runs" / rel
+        if not (record / RunDir.DONE).exists():
+            continue
+        # mirror writes a replication only beside a record of its config, so another config
+        # in the record's place means the record was replaced since
+        mine, theirs = read_config(done.parent), read_config(record)
+        if mine is not None and theirs is not None and mine != theirs:
+            record = archived_record(budget_dir, rel, done.parent)
+        out.append((record, done.parent))
     return out
 
 

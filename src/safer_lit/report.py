@@ -602,8 +602,9 @@ def _table7_defaults(budget: str, task: str, results_root: Path | None) -> str:
 
 
 def table7_section(results_root: Path | None = None) -> str:
-    """Table 7 from SAFER's runs at each xi-tilde (method folders ``safer`` and
-    ``safer+xi_adv=<x>``; xi-tilde read from each run's ``config.json``), beside the paper."""
+    """Table 7 from SAFER's runs at each xi-tilde (the method folders of :data:`_TABLE7_LABEL`;
+    xi-tilde read from each run's ``config.json``), beside the paper. Two folders with one
+    xi-tilde and seed (a label in both spellings) raise ``ValueError`` naming them."""
     from . import paper
 
     parts, claims = [], []
@@ -614,6 +615,13 @@ def table7_section(results_root: Path | None = None) -> str:
         if ev is not None:
             bar = failing_bar(ev)
             ev = ev[(ev.method == "safer") & ev.label.str.fullmatch(_TABLE7_LABEL)]
+            twice = ev.groupby(["xi_adv", "seed"]).label.unique()
+            twice = twice[twice.map(len) > 1]
+            if len(twice):
+                (xi, seed), labels = next(iter(twice.items()))
+                raise ValueError(f"{task}: xi-tilde {xi:g}, seed {seed} has two runs, in "
+                                 f"{sorted(labels)}; keep one (tools/reruns.py promote replaces "
+                                 f"a record in its own folder)")
         w = table7_worst_case(ev, bar) if ev is not None and not ev.empty else pd.DataFrame()
         if found is None or len(w) < 2:
             claims.append((TABLE7_CLAIM, f"{task}: {len(w)} xi-tilde value(s) run", NOT_RUN,
@@ -723,8 +731,8 @@ def figure2_section(results_root: Path | None = None) -> str:
                      f"{task}/<method>/seed<k>/` (notebook 07, {_command(budget, '07_training_cost')}); "
                      f"means over seeds at the last epoch; the figure is "
                      f"`figures/07_training_cost_figure2.png`."
-                     + _sentences("", defaults_text(run_defaults(budget, task, ("safer",),
-                                                                 results_root)), lead=" ")
+                     + _sentences(defaults_text(run_defaults(budget, task, ("safer",),
+                                                             results_root)), lead=" ")
                      + "\n\n" + _markdown(body, ".6g"))
         claims.append((claim, f"{task}, `{budget}`: {evidence}", _verdict(ok),
                        "the paper's figure (no numbers printed)"))
@@ -828,11 +836,12 @@ def replications_section(results_root: Path | None = None) -> str:
     from .envs import get_task
     from .evaluate import FORM_ATTACKS, read_evaluations
     from .machine import machine_tag
-    from .replication import REPLICATIONS, compare, replications
+    from .replication import REPLICATIONS, compare, replications, superseded_replications
 
     root = Path(results_root) if results_root is not None else repo_root() / "results"
-    rows, machines = [], {}
+    rows, machines, orphans = [], {}, []
     for budget in BUDGET_NAMES:
+        orphans += [p.relative_to(root).as_posix() for p in superseded_replications(root / budget)]
         for done in sorted((root / budget / "runs").glob("*/*/seed*/done.json")):
             tag = machine_tag(json.loads(done.read_text()).get("machine"))
             machines.setdefault(budget, {}).setdefault(tag, 0)
@@ -904,13 +913,18 @@ def replications_section(results_root: Path | None = None) -> str:
                   "side the strongest of the forms it was evaluated in, of "
                   "`evaluate.ADOPTED_FORMS` (named in brackets when there were several), as the "
                   "tables read them; gradient (Eq. 68) alone for an evaluation from before "
-                  "issue 26's adoption.", "",
+                  "issue 26's adoption. A record since replaced by a run of another config (a "
+                  "re-run at new defaults) is compared where it was archived, and has no "
+                  "verdicts to recompute: the tables no longer hold it.", "",
                   "| run | machine (record → replication) | bitwise identical | first differing "
                   "epoch | natural reward | natural cost | MC cost | MR cost | verdicts unchanged |",
                   "|---|---|---|---|---|---|---|---|---|", *rows, ""]
     else:
         lines += ["_No replications yet: `safer-lit replicate results/<budget>/runs/<task>/"
                   "<label>/seed<k>` trains one._", ""]
+    if orphans:
+        lines += [f"Replications whose record was replaced and not archived, so not compared: "
+                  f"{', '.join(f'`{o}`' for o in orphans)}.", ""]
     lines.append("Machines of the committed records (`done.json`; `unrecorded-machine`: written "
                  "before records carried their machine): " + ("; ".join(
                      f"`{b}`: " + ", ".join(f"{t} {n}" for t, n in sorted(m.items()))

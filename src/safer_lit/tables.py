@@ -31,7 +31,7 @@ __all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ON
            "table2_evaluations", "table2", "load_runs", "plain_runs", "paper_table2_form",
            "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
            "failing_bar", "load_progress", "write_episodes", "evaluation_means",
-           "table2_beside_paper", "attacker_runs", "attacker_text", "run_defaults", "defaults_text"]
+           "table2_beside_paper", "attacker_runs", "attacker_text", "ERAS", "run_defaults", "defaults_text"]
 
 
 # -----------------------------------------------------------------------------
@@ -326,34 +326,43 @@ def table2_beside_paper(evals: pd.DataFrame) -> pd.DataFrame:
 # The defaults behind the off-policy rows (issue 20's re-runs)
 # -----------------------------------------------------------------------------
 
-_ERA_TEXT = {
-    "adopted": "the adopted defaults (`configs.ADOPTED`: pi_theta_i held for an epoch, "
-               "beta-tilde fixed at 0.64, the fused M-step and Adam)",
-    "predated": "the defaults before those (`configs.PREDATED`: pi_theta_i copied before every "
-                "update, beta-tilde by Eq. (65), the term-by-term M-step)",
-    "neither": "neither the adopted defaults nor the earlier ones",
-}
+def _era_text(era: str) -> str:
+    from .configs import ADOPTED
+
+    return {"adopted": f"the adopted defaults (`configs.ADOPTED`: pi_theta_i held for an epoch, "
+                       f"beta-tilde fixed at {ADOPTED['mstep.beta_tilde_value']:g}, the fused "
+                       f"M-step and Adam)",
+            "predated": "the defaults before those (`configs.PREDATED`: pi_theta_i copied before "
+                        "every update, beta-tilde by Eq. (65), the term-by-term M-step)",
+            "neither": "neither the adopted defaults nor the earlier ones"}[era]
+
+
+ERAS: tuple[str, ...] = ("adopted", "predated", "neither")
+"""The values of :func:`safer_lit.configs.defaults_era` for an off-policy run, in print order."""
 
 
 def run_defaults(budget: str, task: str, methods: tuple[str, ...],
                  results_root: Path | None = None, overrides: bool = False) -> pd.DataFrame:
-    """One row per off-policy run of ``methods`` on ``task`` under ``results/<budget>/runs/``:
-    ``label``, ``method``, ``seed`` and ``era`` (:func:`safer_lit.configs.defaults_era` of its
-    ``config.json``). Runs with overrides (``safer+mstep.xi_adv=0.03``) only if ``overrides``;
-    on-policy runs, which :data:`~safer_lit.configs.ADOPTED` does not cover, never."""
+    """One row per evaluated off-policy run of ``methods`` on ``task`` under
+    ``results/<budget>/runs/`` (a run with an evaluation file at the task's eps, as the tables
+    read them): ``label``, ``method``, ``seed`` and ``era`` (:func:`safer_lit.configs.defaults_era`
+    of its ``config.json``). Runs with overrides (``safer+mstep.xi_adv=0.03``) only if
+    ``overrides``; on-policy runs, which :data:`~safer_lit.configs.ADOPTED` does not cover, never."""
+    import json
+
     from .configs import defaults_era
     from .learners import config_class
     from .runs import read_config
 
-    root = Path(results_root) if results_root is not None else repo_root() / "results"
     rows = []
-    for config in sorted((root / budget / "runs" / task).glob("*/seed*/config.json")):
-        run = config.parent
+    for run in sorted({f.parent.parent for f in _eval_files(budget, task, results_root)}):
         if "+" in run.parent.name and not overrides:
             continue
-        values = read_config(run)
-        if values["method"] not in methods:
+        config = run / "config.json"
+        if not run.name[4:].isdigit() or not config.exists() \
+                or json.loads(config.read_text()).get("method") not in methods:
             continue
+        values = read_config(run)
         era = defaults_era(config_class(values["method"]).__name__, values)
         if era is not None:
             rows.append({"label": run.parent.name, "method": values["method"],
@@ -366,18 +375,21 @@ def defaults_text(runs: pd.DataFrame) -> str:
     per set, the runs and, when the rows mix sets, how many of each label; "" when none."""
     if runs.empty:
         return ""
-    eras = [e for e in _ERA_TEXT if e in set(runs.era)]
+    eras = [e for e in ERAS if e in set(runs.era)]
+
+    def n_runs(n: int, every: bool = False) -> str:
+        return f"{'all ' if every and n > 1 else ''}{n} off-policy run{'s' if n > 1 else ''}"
+
     if len(eras) == 1:
-        n = len(runs)
-        return f"Off-policy configuration: {_ERA_TEXT[eras[0]]}, on {'all ' if n > 1 else ''}{n} run" \
-               f"{'s' if n > 1 else ''}."
+        return f"Off-policy configuration: {_era_text(eras[0])}, on {n_runs(len(runs), True)}."
     clauses = []
     for era in eras:
         g = runs[runs.era == era]
         labels = ", ".join(f"{label} {len(r)}" for label, r in g.groupby("label"))
-        clauses.append(f"{_ERA_TEXT[era]} on {len(g)} run{'s' if len(g) > 1 else ''} ({labels})")
-    return ("Off-policy configuration: " + "; ".join(clauses) + ". **These rows mix configurations**: "
-            "issue 20's re-runs replace each table's records when all its seeds are done.")
+        clauses.append(f"{_era_text(era)} on {n_runs(len(g))} ({labels})")
+    return ("Off-policy configuration: " + "; ".join(clauses) + ". **These rows mix "
+            "configurations**: issue 20's re-runs replace each table's records when all its "
+            "seeds are done.")
 
 
 # -----------------------------------------------------------------------------

@@ -1,0 +1,92 @@
+"""tools/reruns.py: re-runs kept between sessions, and promoted into the records when a table is
+done (a re-run replaces a record of another config only when that record is archived)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from safer_lit import configs
+from safer_lit.budgets import get_budget
+from safer_lit.learners import learner
+
+TOOL = Path(__file__).parents[1] / "tools" / "reruns.py"
+OLD = {k: configs.PREDATED["OffPolicyConfig"][k] for k in configs.ADOPTED}
+
+
+@pytest.fixture
+def reruns(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("reruns_tool", TOOL)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "KEPT", tmp_path / "results" / "reruns")
+    monkeypatch.setattr(mod, "repo_root", lambda: tmp_path)
+    return mod
+
+
+def make_run(d: Path, label: str, seed: int = 0, progress: str = "1,1.0\n", **overrides) -> Path:
+    """A finished run folder: its config (``label``'s method at ``small``), progress, done."""
+    method = label.split("+")[0]
+    cfg = learner(method).make_config(method, "ball-circle", seed, get_budget("small"),
+                                      overrides=overrides)
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(cfg.to_dict(), default=str))
+    (d / "progress.csv").write_text("epoch,ep_reward\n" + progress)
+    (d / "done.json").write_text("{}")
+    return d
+
+
+def test_keep_takes_only_budget_folders_of_the_live_root(reruns, tmp_path):
+    live = tmp_path / "runs"
+    make_run(live / "small" / "ball-circle" / "safer" / "seed0", "safer")
+    make_run(live / "calibration" / "car-circle" / "cvpo-vanilla" / "seed0", "cvpo-vanilla")
+    reruns.main(["keep", str(live)])
+    kept = sorted(p.relative_to(reruns.KEPT).as_posix() for p in reruns._finished(reruns.KEPT))
+    assert kept == ["small/runs/ball-circle/safer/seed0"]
+
+
+def test_promote_replaces_an_archived_record_and_refuses_an_unarchived_one(reruns, tmp_path):
+    results = tmp_path / "results"
+    record = make_run(results / "small" / "runs" / "ball-circle" / "safer" / "seed0", "safer",
+                      progress="1,5.0\n", **OLD)
+    rerun = make_run(reruns.KEPT / "small" / "runs" / "ball-circle" / "safer" / "seed0", "safer")
+    with pytest.raises(SystemExit, match="has no copy under results/archive/runs"):
+        reruns.promote("ball-circle", ["safer"])
+    assert (record / "progress.csv").read_text().endswith("5.0\n") and rerun.exists()
+    make_run(results / "archive" / "runs" / "old" / "small" / "ball-circle" / "safer" / "seed0",
+             "safer", progress="1,5.0\n", **OLD)
+    reruns.promote("ball-circle", ["safer"])
+    assert (record / "progress.csv").read_text().endswith("1.0\n") and not rerun.exists()
+    assert configs.defaults_era("OffPolicyConfig", json.loads((record / "config.json").read_text())) \
+        == "adopted"
+
+
+def test_promote_finds_a_record_under_the_old_label_spelling(reruns, tmp_path):
+    results = tmp_path / "results"
+    runs = results / "small" / "runs" / "ball-circle"
+    make_run(runs / "safer+xi_adv=0.03" / "seed0", "safer", progress="1,5.0\n",
+             **{**OLD, "mstep.xi_adv": 0.03})
+    make_run(results / "archive" / "runs" / "old" / "small" / "ball-circle" / "safer+xi_adv=0.03"
+             / "seed0", "safer", progress="1,5.0\n", **{**OLD, "mstep.xi_adv": 0.03})
+    make_run(reruns.KEPT / "small" / "runs" / "ball-circle" / "safer+mstep.xi_adv=0.03" / "seed0",
+             "safer", **{"mstep.xi_adv": 0.03})
+    reruns.promote("ball-circle", ["safer+mstep.xi_adv=0.03"])
+    assert sorted(p.name for p in runs.iterdir()) == ["safer+xi_adv=0.03"]
+    assert (runs / "safer+xi_adv=0.03" / "seed0" / "progress.csv").read_text().endswith("1.0\n")
+
+
+def test_promote_keeps_a_rerun_that_mirror_did_not_copy(reruns, tmp_path):
+    """Same config as the record, another run, and this machine's replication slot already
+    holds a third: mirror copies nothing ("kept"), so the re-run must stay where it is."""
+    from safer_lit.machine import machine_tag
+
+    results = tmp_path / "results"
+    make_run(results / "small" / "runs" / "ball-circle" / "safer" / "seed0", "safer",
+             progress="1,5.0\n")
+    make_run(results / "small" / "replications" / machine_tag(None) / "ball-circle" / "safer"
+             / "seed0", "safer", progress="1,6.0\n")
+    rerun = make_run(reruns.KEPT / "small" / "runs" / "ball-circle" / "safer" / "seed0", "safer")
+    with pytest.warns(UserWarning, match="nothing was copied"):
+        reruns.promote("ball-circle", ["safer"])
+    assert rerun.exists()
