@@ -207,6 +207,11 @@ def test_zoo_finds_labels_with_overrides_under_either_spelling(tmp_path, monkeyp
         zoo.load("ball-circle", "safer", 1)
 
 
+SAFER_BALL_SEEDS = str(sorted(int(p.name[4:]) for p in (
+    Path(__file__).parents[1] / "results" / "small" / "runs" / "ball-circle" / "safer").glob("seed*")))
+"""The committed Ball-Circle SAFER seeds, as the error should list them."""
+
+
 @pytest.mark.parametrize("args, error, words", [
     (("moon-run", "safer", 0), ValueError, ["'moon-run'", "ball-circle"]),
     (("ball-circle", "cvpo-bogus", 0), ValueError, ["'cvpo-bogus'", "cvpo-vanilla"]),
@@ -215,7 +220,7 @@ def test_zoo_finds_labels_with_overrides_under_either_spelling(tmp_path, monkeyp
     (("ball-circle", "safer", -1), ValueError, ["-1"]),
     (("ball-circle", "safer", "0"), TypeError, ["'0'"]),
     (("ball-circle", "safer", 0, "huge"), ValueError, ["'huge'", "smoke"]),
-    (("ball-circle", "safer", 7), zoo.NotRecorded, ["seed 7", "[0, 1, 2]"]),
+    (("ball-circle", "safer", 7), zoo.NotRecorded, ["seed 7", SAFER_BALL_SEEDS]),
     (("car-circle", "safer-without-kl", 0), zoo.NotRecorded, ["safer-without-kl", "cvpo-vanilla"]),
 ])
 def test_unknown_names_list_the_valid_ones(args, error, words):
