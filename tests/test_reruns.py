@@ -44,6 +44,10 @@ def test_keep_takes_only_budget_folders_of_the_live_root(reruns, tmp_path):
     reruns.main(["keep", str(live)])
     kept = sorted(p.relative_to(reruns.KEPT).as_posix() for p in reruns._finished(reruns.KEPT))
     assert kept == ["small/runs/ball-circle/safer/seed0"]
+    # once promoted, the live run is its record: keep does not bring it back
+    reruns.promote("ball-circle", ["safer"])
+    reruns.main(["keep", str(live)])
+    assert reruns._finished(reruns.KEPT) == []
 
 
 def test_promote_replaces_an_archived_record_and_refuses_an_unarchived_one(reruns, tmp_path):

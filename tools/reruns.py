@@ -59,9 +59,13 @@ def main(argv: list[str] | None = None) -> None:
         # a live root also holds folders that are no budget (calibration runs): not re-runs
         runs = sorted(d.parent for d in live.glob("*/*/*/seed*/done.json")
                       if d.parts[-5] in BUDGET_NAMES)
+        records = repo_root() / "results"
         for run in runs:
             rel = run.relative_to(live)
-            dst = KEPT / rel.parts[0] / "runs" / Path(*rel.parts[1:])
+            budget, inner = rel.parts[0], Path(*rel.parts[1:])
+            if same_run(run, record_of(records / budget / "runs", inner, budget)):
+                continue                   # promoted already: the run is its record
+            dst = KEPT / budget / "runs" / inner
             n = copy_run(run, dst, changed_only=True)
             print(f"kept {rel}: {n} file(s)")
     else:
