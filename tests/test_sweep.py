@@ -193,6 +193,20 @@ def test_plan(runs, capsys):
     row, = plans.plan([Job("ball-circle", "ppol", 0, "smoke")], speeds=[other])
     assert row["steps_per_s"] == pytest.approx(2000.0)
     assert row["basis"].startswith("measured at other settings")
+    # measured on another task only: plus the simulator's extra seconds per step there,
+    # from another method of the same learner run on both tasks (medians: a slow outlier at 10)
+    sa = Job("drone-run", "sa-ppol", 0, "smoke")
+    sa_ball = {"method": "sa-ppol", "task": "ball-circle", "steps_per_s": 2000.0,
+               "config": Job("ball-circle", "sa-ppol", 0, "smoke").config().to_dict()}
+    ppol = [{"method": "ppol", "task": t, "steps_per_s": r,
+             "config": Job(t, "ppol", 0, "smoke").config().to_dict()}
+            for t, r in (("ball-circle", 4000.0), ("ball-circle", 4000.0), ("ball-circle", 10.0),
+                         ("drone-run", 1000.0))]
+    row, = plans.plan([sa], speeds=[sa_ball, *ppol])
+    assert row["steps_per_s"] == pytest.approx(1 / (1 / 2000 + 1 / 1000 - 1 / 4000))
+    assert row["basis"] == "measured on ball-circle, +0.75 ms/step (ppol on drone-run - on ball-circle)"
+    row, = plans.plan([sa], speeds=[sa_ball])
+    assert row["steps_per_s"] == pytest.approx(2000.0) and row["basis"] == "measured on ball-circle"
 
 
 # -- running ----------------------------------------------------------------------

@@ -5,7 +5,9 @@ training env steps over a steps-per-second rate, plus evaluation. The rate is
 measured where possible, from the ``done.json`` (``steps_per_s``) of finished runs in
 ``runs/`` and ``results/*/runs/``: first a run of the same method, task and
 speed-relevant fields (:data:`SPEED_FIELDS`), then the same method and fields on
-another task, then any run of the method with its seconds per step scaled by the ratio
+another task, plus the seconds per step that this task's simulator costs beyond the other's,
+where another method of the same learner was run on both (the difference of its median seconds
+per step), then any run of the method with its seconds per step scaled by the ratio
 of ``updates_per_step`` (the module docstring of ``safer_lit.offpolicy``: that ratio
 sets the wall time), then any run of the method as it is (on-policy methods have no
 ``updates_per_step``). Without any run of the method, :data:`DEFAULT_STEPS_PER_S` is
@@ -88,6 +90,29 @@ def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
 
 
+def _median(values: list[float]) -> float:
+    v = sorted(values)
+    return (v[(len(v) - 1) // 2] + v[len(v) // 2]) / 2
+
+
+def _task_extra(config: dict[str, Any], task: str, src: str,
+                speeds: list[dict[str, Any]]) -> tuple[float, str] | None:
+    """The seconds per env step that ``task``'s simulator costs beyond ``src``'s, measured on
+    another method of the same config class and speed fields run on both (the first such
+    method by name): its median seconds per step on ``task`` minus on ``src``; None if there
+    is none. The env's cost adds to every learner's update cost, so it is added, not scaled.
+    Medians, because a run trained beside a busy core logs a rate several times lower."""
+    cls, key = config_class(config["method"]), _speed_key(config)
+    for ref in sorted({s["method"] for s in speeds if s["method"] != config["method"]}):
+        if config_class(ref) is not cls:
+            continue
+        rates = {t: [s["steps_per_s"] for s in speeds if s["method"] == ref and s["task"] == t
+                     and _speed_key(s["config"]) == key] for t in (task, src)}
+        if rates[task] and rates[src]:
+            return 1.0 / _median(rates[task]) - 1.0 / _median(rates[src]), ref
+    return None
+
+
 def _rate(config: dict[str, Any], speeds: list[dict[str, Any]]) -> tuple[float, str]:
     """Training env steps per second for ``config`` and where the number comes from."""
     method, task, key = config.get("method"), config.get("task"), _speed_key(config)
@@ -97,7 +122,14 @@ def _rate(config: dict[str, Any], speeds: list[dict[str, Any]]) -> tuple[float, 
         return _mean(exact), f"measured ({len(exact)} runs)"
     other = [s for s in same if _speed_key(s["config"]) == key]
     if other:
-        return _mean([s["steps_per_s"] for s in other]), f"measured on {other[0]['task']}"
+        src = other[0]["task"]
+        base = [s["steps_per_s"] for s in other if s["task"] == src]
+        extra = _task_extra(config, task, src, speeds)
+        if extra is not None:
+            seconds, ref = extra
+            return 1.0 / (1.0 / _median(base) + seconds), (
+                f"measured on {src}, {seconds * 1e3:+.2f} ms/step ({ref} on {task} - on {src})")
+        return _mean([s["steps_per_s"] for s in other]), f"measured on {src}"
     u = config.get("updates_per_step")
     scalable = [s for s in same if s["config"].get("updates_per_step") and u]
     if scalable:
