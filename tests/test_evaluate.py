@@ -104,9 +104,10 @@ def test_setting_labels_and_file_names_of_the_forms():
 
 def test_committed_evaluations_read_as_the_gradient_form():
     """The records' evaluations (``results/<budget>/runs/``) written before the forms existed
-    read as ``gradient``; a record written since holds the adopted forms and no other, so no
-    record mixes the two attackers. Every committed evaluation file (the archive and the
-    re-runs in ``results/reruns/`` included) round-trips through its name."""
+    read as ``gradient``; a record written since holds the adopted forms, and the tables read
+    it through those alone, also where notebook 04 compared other forms on its agent (its
+    gradient curve). Every committed evaluation file (the archive and the re-runs in
+    ``results/reruns/`` included) round-trips through its name."""
     files = sorted((REPO / "results").glob("**/eval/*.csv"))
     records = [f for f in files if f.relative_to(REPO / "results").parts[0]
                not in ("archive", "reruns")]
@@ -121,8 +122,13 @@ def test_committed_evaluations_read_as_the_gradient_form():
         assert set(pd.read_csv(f, usecols=["attack"]).attack) in ({fields["attack"]}, {attack}), f
     old = [run for run, forms in forms_of.items() if forms == {"gradient"}]
     assert len(old) > 40                                        # the records from before
+    adopted = {f"{f}:{s}" for f, s in zip(ev.ADOPTED_FORMS, (10, 60))}
     for run, forms in forms_of.items():
-        assert forms in ({"gradient"}, set(ev.ADOPTED_FORMS)), (run, forms)
+        assert forms == {"gradient"} or forms >= set(ev.ADOPTED_FORMS), (run, forms)
+        if forms != {"gradient"}:
+            read = ev.read_evaluations(sorted((run / "eval").glob("*.csv")))
+            compared = {f for fs in read.forms.dropna() for f in fs.split()}
+            assert compared == adopted, (run, compared)         # gradient never compared
 
 
 def test_the_form_labels_the_attack_column_and_natural_ignores_it(agent):

@@ -257,28 +257,39 @@ def test_a_failing_safer_does_not_meet_the_attacked_cost_target(tmp_path):
 
 # -- the attacker behind the MC/MR numbers (issue 26) ---------------------------------------
 
-def test_committed_records_read_as_before_through_the_adopted_attacker():
-    """Every committed record was evaluated before the adoption (MC/MR of the gradient form
-    only): the tables' reading is its files' rows, row for row, as the loader read them
-    before, and the report says the attacker was gradient only."""
+def test_committed_records_read_through_their_own_attacker():
+    """A committed record evaluated before the adoption (MC/MR of the gradient form only) reads
+    as its files' rows, row for row, as the loader read them before; a record evaluated since
+    reads through the adopted forms alone. The report names both."""
     from pathlib import Path
 
+    from safer_lit.evaluate import ADOPTED_FORMS
     from safer_lit.paths import repo_root
 
     root = repo_root() / "results"
+    kinds = set()
     for task in ("ball-circle", "car-circle"):
         ev = tables.load_evaluations("small", task)
-        files = sorted((root / "small" / "runs" / task).glob("*/seed*/eval/*_eps0.05_*.csv"))
-        before = pd.concat([pd.read_csv(f) for f in files if f.name.split("_")[0] in
-                            ("natural", "mc", "mr") and "+" not in Path(f).parts[-4]],
-                           ignore_index=True)
-        pd.testing.assert_frame_equal(ev.drop(columns=["form", "forms"]), before)
-        assert set(ev.form.dropna()) == {"gradient"} and set(ev.forms.dropna()) == {"gradient:200"}
+        for (method, seed), run in ev.groupby(["method", "seed"], sort=False):
+            folder = root / "small" / "runs" / task / method / f"seed{seed}"
+            attacked = run[run.attack != "natural"]
+            if set(attacked.forms) == {"gradient:200"}:
+                kinds.add("gradient")
+                files = sorted(folder.glob("eval/*_eps0.05_*.csv"))
+                before = pd.concat([pd.read_csv(f) for f in files if f.name.split("_")[0] in
+                                    ("natural", "mc", "mr")], ignore_index=True)
+                pd.testing.assert_frame_equal(run.drop(columns=["form", "forms"])
+                                              .reset_index(drop=True), before)
+            else:
+                kinds.add("adopted")
+                assert set(attacked.forms) == {"sign:10 adam:60"}, (folder, set(attacked.forms))
+                assert set(attacked.form) <= set(ADOPTED_FORMS)
         shown = tables.table2_evaluations("small", task)
-        assert tables.attacker_text(shown).startswith(
-            f"MC/MR attacker: gradient (Eq. 68, 200 steps) only, on all "
-            f"{len(shown.groupby(['method', 'seed']))} runs. These runs were evaluated before "
-            f"issue 26 adopted, per run, ")
+        text = tables.attacker_text(shown)
+        assert text.startswith("MC/MR attacker: ")
+        n = len(shown.groupby(["method", "seed"]))
+        assert f"on all {n} runs" in text or "per run the strongest of sign" in text
+    assert kinds == {"gradient", "adopted"}      # the re-runs (adopted) beside older records
 
 
 def _write_runs(tmp_path, frame, extra=()):
