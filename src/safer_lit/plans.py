@@ -25,6 +25,7 @@ import math
 import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from statistics import median
 from typing import Any
 
 from safer_lit import configs
@@ -90,11 +91,6 @@ def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
 
 
-def _median(values: list[float]) -> float:
-    v = sorted(values)
-    return (v[(len(v) - 1) // 2] + v[len(v) // 2]) / 2
-
-
 def _task_extra(config: dict[str, Any], task: str, src: str,
                 speeds: list[dict[str, Any]]) -> tuple[float, str] | None:
     """The seconds per env step that ``task``'s simulator costs beyond ``src``'s, measured on
@@ -109,7 +105,7 @@ def _task_extra(config: dict[str, Any], task: str, src: str,
         rates = {t: [s["steps_per_s"] for s in speeds if s["method"] == ref and s["task"] == t
                      and _speed_key(s["config"]) == key] for t in (task, src)}
         if rates[task] and rates[src]:
-            return 1.0 / _median(rates[task]) - 1.0 / _median(rates[src]), ref
+            return 1.0 / median(rates[task]) - 1.0 / median(rates[src]), ref
     return None
 
 
@@ -127,7 +123,7 @@ def _rate(config: dict[str, Any], speeds: list[dict[str, Any]]) -> tuple[float, 
         extra = _task_extra(config, task, src, speeds)
         if extra is not None:
             seconds, ref = extra
-            return 1.0 / (1.0 / _median(base) + seconds), (
+            return 1.0 / (1.0 / median(base) + seconds), (
                 f"measured on {src}, {seconds * 1e3:+.2f} ms/step ({ref} on {task} - on {src})")
         return _mean([s["steps_per_s"] for s in other]), f"measured on {src}"
     u = config.get("updates_per_step")

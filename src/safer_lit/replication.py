@@ -46,7 +46,7 @@ from safer_lit.runs import RunDir, read_config
 __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", "record_of",
            "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
-           "replications", "archived_record", "superseded_replications",
+           "replications", "archived_record", "superseded_replications", "paired_replications",
            "replicate"]
 
 REPLICATIONS = "replications"
@@ -331,17 +331,21 @@ def replications(budget_dir: str | os.PathLike) -> list[tuple[Path, Path]]:
     at new defaults), the one replicated is looked up where the records it replaced were
     archived, ``results/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``
     (:func:`archived_record`)."""
-    return [(record, replica) for record, replica in _paired(budget_dir) if record is not None]
+    return [(record, replica) for record, replica in paired_replications(budget_dir)
+            if record is not None]
 
 
 def superseded_replications(budget_dir: str | os.PathLike) -> list[Path]:
     """The finished replications under ``<budget_dir>/replications/`` whose record was replaced
     by a run of another config and has no archived copy (:func:`replications` leaves them out:
     there is nothing of their config to compare them with)."""
-    return [replica for record, replica in _paired(budget_dir) if record is None]
+    return [replica for record, replica in paired_replications(budget_dir) if record is None]
 
 
-def _paired(budget_dir: str | os.PathLike) -> list[tuple[Path | None, Path]]:
+def paired_replications(budget_dir: str | os.PathLike) -> list[tuple[Path | None, Path]]:
+    """``(record, replication)`` of every finished replication under
+    ``<budget_dir>/replications/`` whose record folder exists: the record as
+    :func:`replications` finds it, None where it was replaced and not archived."""
     budget_dir = Path(budget_dir)
     out: list[tuple[Path | None, Path]] = []
     for done in sorted((budget_dir / REPLICATIONS).glob(f"*/*/*/seed*/{RunDir.DONE}")):

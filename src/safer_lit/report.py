@@ -279,6 +279,8 @@ def table2_claims(t: pd.DataFrame, task: str, budget: str) -> list[tuple[str, st
 
 def table2_section(task: str, results_root: Path | None = None) -> str:
     """Table 2 / 5 rows of ``task`` at the largest budget with evaluations, beside the paper."""
+    from . import paper
+
     budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
                    and not load_evaluations(b, task, results_root).empty), None)
     if budget is None:
@@ -288,14 +290,11 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
     body = compare_with_paper(t, task, tuple(dict.fromkeys(t.method)))   # t's row order
     body.loc[t.shaded.to_numpy(), "cost"] = "**" + body.cost[t.shaded.to_numpy()] + "**"
     body = body.set_index("method")
-    defaults = defaults_text(run_defaults(budget, task, tuple(t.method), results_root))
-    from . import paper
-
     table5 = paper.table5()
     unrun = [m for m in dict.fromkeys(table5[table5.task == task].method) if m not in set(t.method)]
-    if unrun:
-        defaults = _sentences(defaults, f"Not run at this budget: {', '.join(unrun)} (of the "
-                                        f"paper's Table 5 rows for {task}).")
+    notes = _sentences(defaults_text(run_defaults(budget, task, tuple(t.method), results_root)),
+                       f"Not run at this budget: {', '.join(unrun)} (of the paper's Table 5 rows "
+                       f"for {task})." if unrun else "")
     return (f"Budget `{budget}`, {task}, eps = task's (`safer_lit.envs.TASKS`); deterministic "
             f"episodes, MC/MR with the agent's own critics. Files: `results/{budget}/runs/{task}/"
             f"<method>/seed<k>/eval/`, written by `evaluate.evaluate_cached` (notebook 05, "
@@ -304,7 +303,7 @@ def table2_section(task: str, results_root: Path | None = None) -> str:
             f"lowest-cost non-failing agents of the setting (ties by reward); ★: natural reward "
             f"below 10% of CVPO-vanilla's (the paper's rules).\n\n"
             f"{attacker_text(ev, per_method=True)}"
-            + (f"\n\n{defaults}" if defaults else "") + "\n\n" + _markdown(body))
+            + (f"\n\n{notes}" if notes else "") + "\n\n" + _markdown(body))
 
 
 def offpolicy_ball_circle_section(results_root: Path | None = None, budget: str = "small") -> str:
@@ -836,17 +835,18 @@ def replications_section(results_root: Path | None = None) -> str:
     from .envs import get_task
     from .evaluate import FORM_ATTACKS, read_evaluations
     from .machine import machine_tag
-    from .replication import REPLICATIONS, compare, replications, superseded_replications
+    from .replication import REPLICATIONS, compare, paired_replications
 
     root = Path(results_root) if results_root is not None else repo_root() / "results"
     rows, machines, orphans = [], {}, []
     for budget in BUDGET_NAMES:
-        orphans += [p.relative_to(root).as_posix() for p in superseded_replications(root / budget)]
         for done in sorted((root / budget / "runs").glob("*/*/seed*/done.json")):
             tag = machine_tag(json.loads(done.read_text()).get("machine"))
             machines.setdefault(budget, {}).setdefault(tag, 0)
             machines[budget][tag] += 1
-        pairs = replications(root / budget)
+        paired = paired_replications(root / budget)
+        orphans += [p.relative_to(root).as_posix() for r, p in paired if r is None]
+        pairs = [(r, p) for r, p in paired if r is not None]
         if not pairs:
             continue
         with tempfile.TemporaryDirectory() as tmp:

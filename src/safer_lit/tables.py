@@ -350,20 +350,20 @@ def run_defaults(budget: str, task: str, methods: tuple[str, ...],
     ``overrides``; on-policy runs, which :data:`~safer_lit.configs.ADOPTED` does not cover, never."""
     import json
 
-    from .configs import defaults_era
+    from .configs import defaults_era, normalize
     from .learners import config_class
-    from .runs import read_config
 
     rows = []
     for run in sorted({f.parent.parent for f in _eval_files(budget, task, results_root)}):
-        if "+" in run.parent.name and not overrides:
-            continue
         config = run / "config.json"
-        if not run.name[4:].isdigit() or not config.exists() \
-                or json.loads(config.read_text()).get("method") not in methods:
+        if ("+" in run.parent.name and not overrides) or not run.name[4:].isdigit() \
+                or not config.exists():
             continue
-        values = read_config(run)
-        era = defaults_era(config_class(values["method"]).__name__, values)
+        values = json.loads(config.read_text())
+        if values.get("method") not in methods:      # also an unknown method: not a table's
+            continue
+        cls = config_class(values["method"])
+        era = defaults_era(cls.__name__, normalize(cls, values))
         if era is not None:
             rows.append({"label": run.parent.name, "method": values["method"],
                          "seed": int(run.name[4:]), "era": era})
