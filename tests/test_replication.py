@@ -414,3 +414,74 @@ def test_a_replication_whose_record_was_replaced_is_set_beside_the_archived_reco
     _set(live, 1, "ep_reward", "2.0")
     with pytest.warns(UserWarning, match="a replication of the record of another config"):
         assert replication.mirror(live, record)[0] == "kept"
+
+
+def test_a_replaced_records_replication_follows_it_into_the_archive(area):
+    """When the record a replication replicates is replaced and archived, the replication moves
+    beside the archived record (``archive/runs/<name>/<budget>/replications/<tag>/...``), is
+    still compared there, and frees its machine's slot for a replication of the new record."""
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    assert replication.mirror(live, record)[0] == "replication"
+    slot = results / "smoke" / "replications" / tag / REL
+    old_progress = (slot / "progress.csv").read_bytes()
+    archived = results / "archive" / "runs" / "before-x" / "smoke" / REL
+    shutil.copytree(record, archived)
+    config = json.loads((record / "config.json").read_text())
+    (record / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    # archive_superseded moves it, and the pair is found in the archive
+    moved = results / "archive" / "runs" / "before-x" / "smoke" / "replications" / tag / REL
+    assert replication.archive_superseded(results / "smoke") == [moved]
+    assert not slot.exists() and (moved / "progress.csv").read_bytes() == old_progress
+    assert replication.paired_replications(results / "smoke") == [(archived, moved)]
+    assert replication.archive_superseded(results / "smoke") == []      # nothing left to move
+    row = next(line for line in report.replications_section(results).splitlines()
+               if f"`smoke/{REL}`" in line)
+    assert f"| {tag} |" not in row and f"→ {tag} | no | 2 |" in row
+    assert row.endswith(f"- (record superseded, archived at `archive/runs/before-x/smoke/"
+                        f"{REL.as_posix()}`) |")
+    # the slot is free: a replication of the new record is written there
+    (live / "config.json").write_text((record / "config.json").read_text())
+    _set(live, 1, "ep_reward", "2.0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert replication.mirror(live, record)[0] == "replication"
+    assert (slot / "done.json").exists() and replication.same_config(slot, record)
+
+
+def test_mirror_moves_an_archived_records_replication_out_of_the_slot(area):
+    """mirror itself frees the slot: a replication of the replaced record, whose record is
+    archived, goes to the archive before the new replication is written."""
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    replication.mirror(live, record)
+    archived = results / "archive" / "runs" / "before-x" / "smoke" / REL
+    shutil.copytree(record, archived)
+    config = json.loads((record / "config.json").read_text())
+    (record / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    (live / "config.json").write_text((record / "config.json").read_text())
+    _set(live, 1, "ep_reward", "2.0")
+    assert replication.mirror(live, record)[0] == "replication"
+    moved = results / "archive" / "runs" / "before-x" / "smoke" / "replications" / tag / REL
+    assert replication.same_config(moved, archived)
+    assert replication.same_config(results / "smoke" / "replications" / tag / REL, record)
+
+
+def test_archive_replication_rejects_a_mismatch(area, tmp_path):
+    live, record, tag = area
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    replication.mirror(live, record)
+    replica = record.parents[4] / "smoke" / "replications" / tag / REL
+    other = tmp_path / "other" / "smoke" / REL
+    shutil.copytree(record, other)
+    config = json.loads((record / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    with pytest.raises(ValueError, match="configs differ"):
+        replication.archive_replication(replica, other)
+    with pytest.raises(ValueError, match="is not a replication"):
+        replication.replica_parts(record)

@@ -15,7 +15,9 @@ back in a live ``runs/`` root as finished runs, so a sweep skips them; when ever
 table is done, ``safer-lit report`` (its sync) moves them all into ``results/<budget>/runs/`` at
 once, and this folder is emptied. ``promote`` does that for one task's methods by hand
 (``replication.mirror``: each re-run replaces the record of the other config in its place), and
-refuses while a record it would replace has no copy in ``results/archive/runs/``.
+refuses while a record it would replace has no copy in ``results/archive/runs/``; the
+replications of the records it replaced follow them into the archive
+(``replication.archive_superseded``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from pathlib import Path
 
 from safer_lit.budgets import BUDGET_NAMES
 from safer_lit.paths import repo_root
-from safer_lit.replication import copy_run, mirror, record_of, same_config, same_run
+from safer_lit.replication import (archive_superseded, copy_run, mirror, record_of, same_config,
+                                   same_run)
 
 KEPT = repo_root() / "results" / "reruns"
 
@@ -102,6 +105,10 @@ def promote(task: str, methods: list[str]) -> None:
         print(f"{action} {folder.relative_to(results)}: {n} file(s)")
         if action != "kept":               # "kept" copied nothing: the re-run stays here
             shutil.rmtree(run)
+    # the replications of the records just replaced follow them into the archive
+    for budget in sorted({run.relative_to(KEPT).parts[0] for run in runs}):
+        for moved in archive_superseded(results / budget):
+            print(f"archived replication {moved.relative_to(results)}")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,10 @@ finished live run from ``runs/`` into ``results/``:
 :func:`compare` sets a replication beside its record: bitwise identical or not (the progress
 rows without their timing columns, every evaluation file both have, the agents' weights),
 the first epoch whose progress row differs, and the evaluation means side by side.
+When a record is replaced and archived (``results/archive/runs/<name>/<budget>/<task>/...``),
+its replications follow it into ``results/archive/runs/<name>/<budget>/replications/<machine-tag>/``
+(:func:`archive_superseded`), so that its machine's slot is free for a replication of the
+record now in its place, and the pair is still compared where it lies.
 ``safer-lit replicate RUN_DIR`` re-trains a record from its ``config.json`` straight into
 the replication area (:func:`replicate`) and prints the comparison.
 """
@@ -47,7 +51,7 @@ __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", 
            "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
            "replications", "archived_record", "superseded_replications", "paired_replications",
-           "replicate"]
+           "replica_parts", "archive_replication", "archive_superseded", "replicate"]
 
 REPLICATIONS = "replications"
 """Folder of ``results/<budget>/`` that holds the replications, one folder per machine tag."""
@@ -154,10 +158,17 @@ def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Pat
         return "replaced", record, copy_run(live, record)
     tag = machine_tag(json.loads((live / RunDir.DONE).read_text()).get("machine"))
     target = replication_dir(record, tag)
+    if (target / RunDir.DONE).exists() and not same_config(target, record):
+        # the slot holds a replication of the record this one replaced: it goes to that
+        # record's archive, when there is one, and frees the slot
+        budget_dir, _, rel = record_parts(record)
+        archived = archived_record(budget_dir, rel, target)
+        if archived is not None:
+            archive_replication(target, archived)
     if (target / RunDir.DONE).exists() and not same_run(live, target):
         why = ("another replication of it on this machine" if same_config(target, record) else
-               "a replication of the record of another config this one replaced (see "
-               "replication.archived_record)")
+               "a replication of the record of another config this one replaced, with no "
+               "archived copy of that record to go beside (replication.archive_replication)")
         warnings.warn(f"{live} re-runs the record {record}, and {target} already holds {why}; "
                       f"nothing was copied (move that folder away to write this one)",
                       stacklevel=2)
@@ -343,13 +354,15 @@ def superseded_replications(budget_dir: str | os.PathLike) -> list[Path]:
 
 
 def paired_replications(budget_dir: str | os.PathLike) -> list[tuple[Path | None, Path]]:
-    """``(record, replication)`` of every finished replication under
-    ``<budget_dir>/replications/`` whose record folder exists: the record as
-    :func:`replications` finds it, None where it was replaced and not archived."""
+    """``(record, replication)`` of every finished replication of ``budget_dir``'s records:
+    those under ``<budget_dir>/replications/`` whose record folder exists, with the record as
+    :func:`replications` finds it (None where it was replaced and not archived), then those
+    archived beside their records (``<results>/archive/runs/<name>/<budget>/replications/``,
+    :func:`archive_superseded`), each with its archived record."""
     budget_dir = Path(budget_dir)
     out: list[tuple[Path | None, Path]] = []
     for done in sorted((budget_dir / REPLICATIONS).glob(f"*/*/*/seed*/{RunDir.DONE}")):
-        rel = Path(*done.parent.relative_to(budget_dir / REPLICATIONS).parts[1:])
+        _, rel = replica_parts(done.parent)
         record: Path | None = budget_dir / "runs" / rel
         if not (record / RunDir.DONE).exists():
             continue
@@ -359,7 +372,61 @@ def paired_replications(budget_dir: str | os.PathLike) -> list[tuple[Path | None
         if mine is not None and theirs is not None and mine != theirs:
             record = archived_record(budget_dir, rel, done.parent)
         out.append((record, done.parent))
+    archive = budget_dir.parent / "archive" / "runs"
+    for done in sorted(archive.glob(f"*/{budget_dir.name}/{REPLICATIONS}/*/*/*/seed*/"
+                                    f"{RunDir.DONE}")):
+        _, rel = replica_parts(done.parent)
+        record = done.parents[5] / rel
+        if (record / RunDir.DONE).exists():
+            out.append((record, done.parent))
     return out
+
+
+def replica_parts(replica: str | os.PathLike) -> tuple[str, Path]:
+    """``(machine tag, <task>/<label>/seed<k>)`` of a replication folder
+    ``.../replications/<tag>/<task>/<label>/seed<k>``, in the results or in the archive."""
+    parts = Path(replica).parts
+    if len(parts) < 5 or parts[-5] != REPLICATIONS:
+        raise ValueError(f"{replica} is not a replication: expected "
+                         f".../{REPLICATIONS}/<machine-tag>/<task>/<label>/seed<k>")
+    return parts[-4], Path(*parts[-3:])
+
+
+def archive_replication(replica: str | os.PathLike, archived: str | os.PathLike) -> Path:
+    """Move the replication ``replica`` of a record since replaced to the archived copy of that
+    record, ``archived`` (``<results>/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``):
+    into ``<results>/archive/runs/<name>/<budget>/replications/<tag>/<task>/<label>/seed<k>``.
+    Return the new folder. Raises ``ValueError`` when ``archived`` has another config than
+    ``replica``, or when the archive already holds another run in that place."""
+    replica, archived = Path(replica), Path(archived)
+    if not same_config(replica, archived):
+        raise ValueError(f"{replica} is not a replication of {archived}: their configs differ")
+    tag, rel = replica_parts(replica)
+    if archived.parts[-3:] != rel.parts:
+        raise ValueError(f"{archived} is not the archived record at {rel.as_posix()}")
+    target = archived.parents[2] / REPLICATIONS / tag / rel
+    if target.exists():
+        if not same_run(replica, target):
+            raise ValueError(f"{target} already holds another run; {replica} was not moved")
+        shutil.rmtree(replica)
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(replica), str(target))
+    return target
+
+
+def archive_superseded(budget_dir: str | os.PathLike) -> list[Path]:
+    """Move every replication under ``<budget_dir>/replications/`` whose record was replaced
+    and archived (:func:`paired_replications`) beside that archived record
+    (:func:`archive_replication`); return the folders it moved them to. Replications of
+    current records, and those of a replaced record with no archived copy, stay."""
+    budget_dir = Path(budget_dir)
+    moved = []
+    for record, replica in paired_replications(budget_dir):
+        if record is not None and replica.is_relative_to(budget_dir / REPLICATIONS) \
+                and not record.is_relative_to(budget_dir / "runs"):
+            moved.append(archive_replication(replica, record))
+    return moved
 
 
 def archived_record(budget_dir: str | os.PathLike, rel: str | os.PathLike,

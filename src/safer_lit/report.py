@@ -835,7 +835,7 @@ def replications_section(results_root: Path | None = None) -> str:
     from .envs import get_task
     from .evaluate import FORM_ATTACKS, read_evaluations
     from .machine import machine_tag
-    from .replication import REPLICATIONS, compare, paired_replications
+    from .replication import REPLICATIONS, compare, paired_replications, replica_parts
 
     root = Path(results_root) if results_root is not None else repo_root() / "results"
     rows, machines, orphans = [], {}, []
@@ -857,7 +857,7 @@ def replications_section(results_root: Path | None = None) -> str:
             claim_names = tuple(dict.fromkeys(n for n, _, _ in before))
             for record, replica in pairs:
                 c = compare(record, replica)
-                rel = Path(*replica.relative_to(root / budget / REPLICATIONS).parts[1:])
+                tag, rel = replica_parts(replica)
                 if record != root / budget / "runs" / rel:
                     # the record was replaced by a run of another config, and archived: the
                     # tables no longer hold it, so there is no verdict to swap it out of
@@ -895,7 +895,6 @@ def replications_section(results_root: Path | None = None) -> str:
                     return text + (f" ({_arrow_names(*names)})" if several or names[0] != names[1]
                                    else "")
 
-                tag = replica.relative_to(root / budget / REPLICATIONS).parts[0]
                 rows.append(f"| `{budget}/{rel}` | {c.machines[0]} → {tag} | "
                             f"{'yes' if c.identical else 'no'} | {c.first_epoch or '-'} | "
                             f"{cell('natural', 'reward')} | {cell('natural', 'cost')} | "
