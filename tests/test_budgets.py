@@ -55,3 +55,32 @@ def test_from_parameters_rejects(kwargs, exc):
 def test_from_parameters_accepts():
     b = budgets.from_parameters("smoke", 2, EPS=(0.1, float))
     assert b.name == "smoke"
+
+
+def test_small_per_task_epochs_follow_the_calibration_rule():
+    """Each committed calibration (``results/small/calibration/<task>/cvpo-vanilla/seed0``) sets
+    its task's ``small`` off-policy epochs by the rule of ``docs/offpolicy_findings.md``: the
+    first evaluated epoch E at which the evaluations at E and E + 25 both reach half the paper's
+    natural reward at a cost of at most the limit, or the calibration's length if none does."""
+    import pandas as pd
+
+    from safer_lit import paper
+    from safer_lit.envs import get_task
+    from safer_lit.paths import repo_root
+
+    files = sorted((repo_root() / "results" / "small" / "calibration").glob(
+        "*/cvpo-vanilla/seed0/calibration.csv"))
+    assert files, "no committed calibration"
+    small = budgets.get_budget("small")
+    for path in files:
+        task = get_task(path.parts[-4])
+        frame = pd.read_csv(path).set_index("epoch")
+        target = paper.value(paper.table5(), task.name, "cvpo-vanilla", "natural", "reward")[0] / 2
+        meets = (frame.reward >= target) & (frame.cost <= task.cost_limit)
+        chosen = next((int(e) for e in frame.index if meets[e] and meets.get(e + 25, False)),
+                      int(frame.index.max()))
+        assert small.offpolicy_for(task.name)["epochs"] == chosen, task.name
+    # the tasks without a calibration keep the budget's common epochs
+    calibrated = {p.parts[-4] for p in files}
+    for name in set(TASK_NAMES) - calibrated:
+        assert small.offpolicy_for(name)["epochs"] == small.offpolicy["epochs"]

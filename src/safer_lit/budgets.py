@@ -167,9 +167,10 @@ BUDGETS: dict[str, Budget] = {
                    # this schedule (docs/offpolicy_findings.md); rsrl's defaults are 0/100
                    "attack.start": 0, "attack.ramp": 100},
         # per-task epochs, each the first evaluated epoch E at which CVPO-vanilla's natural
-        # reward was half the paper's at cost <= 5, at E and at E + 25 (the rule and the
-        # calibration runs: docs/offpolicy_findings.md, "Per-task epochs at small")
-        offpolicy_tasks={"car-circle": {"epochs": 225}},
+        # reward was half the paper's at cost <= 5, at E and at E + 25, or the calibration's
+        # length where no E did (Drone-Run; the rule and the calibration runs:
+        # docs/offpolicy_findings.md, "Per-task epochs at small")
+        offpolicy_tasks={"car-circle": {"epochs": 225}, "drone-run": {"epochs": 400}},
         train_methods=("cvpo-vanilla", "cvpo-random", "adv-cvpo", "safer", "adv-em-cvpo"),
         train_seeds=(0, 1, 2), train_tasks=("ball-circle",),
         eval_attack_steps=200, eval_envs=10, attack_eps_scales=(0.0, 0.5, 1.0, 2.0),
