@@ -62,6 +62,8 @@ def test_small_per_task_epochs_follow_the_calibration_rule():
     its task's ``small`` off-policy epochs by the rule of ``docs/offpolicy_findings.md``: the
     first evaluated epoch E at which the evaluations at E and E + 25 both reach half the paper's
     natural reward at a cost of at most the limit, or the calibration's length if none does."""
+    import json
+
     import pandas as pd
 
     from safer_lit import paper
@@ -75,11 +77,14 @@ def test_small_per_task_epochs_follow_the_calibration_rule():
     for path in files:
         task = get_task(path.parts[-4])
         frame = pd.read_csv(path).set_index("epoch")
+        length = json.loads((path.parent / "config.json").read_text())["epochs"]
         target = paper.value(paper.table5(), task.name, "cvpo-vanilla", "natural", "reward")[0] / 2
         meets = (frame.reward >= target) & (frame.cost <= task.cost_limit)
         chosen = next((int(e) for e in frame.index if meets[e] and meets.get(e + 25, False)),
-                      int(frame.index.max()))
-        assert small.offpolicy_for(task.name)["epochs"] == chosen, task.name
+                      None)
+        if chosen is None and frame.index.max() < length:
+            continue                        # still calibrating: the rule has not decided yet
+        assert small.offpolicy_for(task.name)["epochs"] == (chosen or length), task.name
     # the tasks without a calibration keep the budget's common epochs
     calibrated = {p.parts[-4] for p in files}
     for name in set(TASK_NAMES) - calibrated:

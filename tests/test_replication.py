@@ -481,7 +481,49 @@ def test_archive_replication_rejects_a_mismatch(area, tmp_path):
     shutil.copytree(record, other)
     config = json.loads((record / "config.json").read_text())
     (other / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    with pytest.raises(ValueError, match="is not the archived record"):
+        replication.archive_replication(replica, other)     # not under archive/runs/<name>/
+    with pytest.raises(ValueError, match="is not the archived record"):
+        replication.archive_replication(replica, record)    # a current record
+    archived = record.parents[4] / "archive" / "runs" / "before-x" / "smoke" / REL
+    shutil.copytree(other, archived)
     with pytest.raises(ValueError, match="configs differ"):
-        replication.archive_replication(replica, other)
+        replication.archive_replication(replica, archived)
     with pytest.raises(ValueError, match="is not a replication"):
-        replication.replica_parts(record)
+        replication.archive_replication(record, archived)
+    assert (replica / "done.json").exists()                 # nothing moved
+
+
+def test_an_occupied_archive_place_keeps_the_replication_and_a_partial_copy_is_completed(area):
+    """archive_replication never overwrites: another run at its place in the archive leaves the
+    replication where it is (mirror then keeps it, with a warning giving the reason); a copy of
+    the same run there, missing files, is completed before the replication is removed."""
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    replication.mirror(live, record)
+    slot = results / "smoke" / "replications" / tag / REL
+    archived = results / "archive" / "runs" / "before-x" / "smoke" / REL
+    shutil.copytree(record, archived)
+    place = archived.parents[2] / "replications" / tag / REL
+    shutil.copytree(record, place)                   # another run (the record itself) is there
+    config = json.loads((record / "config.json").read_text())
+    (record / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    with pytest.raises(ValueError, match="already holds another run"):
+        replication.archive_replication(slot, archived)
+    with pytest.warns(UserWarning, match="stays where it is"):
+        assert replication.archive_superseded(results / "smoke") == []
+    (live / "config.json").write_text((record / "config.json").read_text())
+    _set(live, 1, "ep_reward", "2.0")
+    with pytest.warns(UserWarning, match="which cannot move: .* already holds another run"):
+        assert replication.mirror(live, record)[0] == "kept"
+    assert (slot / "done.json").exists()
+    # a partial copy of the same run: completed, then the replication is removed
+    shutil.rmtree(place)
+    shutil.copytree(slot, place)
+    (place / "agent.pt").unlink()
+    want = {f.relative_to(slot): f.read_bytes() for f in replication.run_files(slot)}
+    assert replication.archive_superseded(results / "smoke") == [place]
+    assert {f.relative_to(place): f.read_bytes() for f in replication.run_files(place)} == want
+    assert not slot.exists() and not (results / "smoke" / "replications" / tag).exists()

@@ -60,8 +60,14 @@ def test_promote_replaces_an_archived_record_and_refuses_an_unarchived_one(rerun
     assert (record / "progress.csv").read_text().endswith("5.0\n") and rerun.exists()
     make_run(results / "archive" / "runs" / "old" / "small" / "ball-circle" / "safer" / "seed0",
              "safer", progress="1,5.0\n", **OLD)
+    old_replica = make_run(results / "small" / "replications" / "some-cpu" / "ball-circle"
+                           / "safer" / "seed0", "safer", progress="1,4.0\n", **OLD)
     reruns.promote("ball-circle", ["safer"])
     assert (record / "progress.csv").read_text().endswith("1.0\n") and not rerun.exists()
+    # the replication of the record it replaced followed that record into the archive
+    moved = (results / "archive" / "runs" / "old" / "small" / "replications" / "some-cpu"
+             / "ball-circle" / "safer" / "seed0")
+    assert not old_replica.exists() and (moved / "progress.csv").read_text().endswith("4.0\n")
     assert configs.defaults_era("OffPolicyConfig", json.loads((record / "config.json").read_text())) \
         == "adopted"
 

@@ -105,7 +105,8 @@ def promote(task: str, methods: list[str]) -> None:
         print(f"{action} {folder.relative_to(results)}: {n} file(s)")
         if action != "kept":               # "kept" copied nothing: the re-run stays here
             shutil.rmtree(run)
-    # the replications of the records just replaced follow them into the archive
+    # every replication of a replaced, archived record follows it into the archive (those of
+    # the records just replaced, and any left from before)
     for budget in sorted({run.relative_to(KEPT).parts[0] for run in runs}):
         for moved in archive_superseded(results / budget):
             print(f"archived replication {moved.relative_to(results)}")

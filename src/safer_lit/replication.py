@@ -158,17 +158,20 @@ def mirror(live: str | os.PathLike, record: str | os.PathLike) -> tuple[str, Pat
         return "replaced", record, copy_run(live, record)
     tag = machine_tag(json.loads((live / RunDir.DONE).read_text()).get("machine"))
     target = replication_dir(record, tag)
+    why = "another replication of it on this machine"
     if (target / RunDir.DONE).exists() and not same_config(target, record):
         # the slot holds a replication of the record this one replaced: it goes to that
         # record's archive, when there is one, and frees the slot
         budget_dir, _, rel = record_parts(record)
         archived = archived_record(budget_dir, rel, target)
-        if archived is not None:
-            archive_replication(target, archived)
-    if (target / RunDir.DONE).exists() and not same_run(live, target):
-        why = ("another replication of it on this machine" if same_config(target, record) else
-               "a replication of the record of another config this one replaced, with no "
+        why = ("a replication of the record of another config this one replaced, with no "
                "archived copy of that record to go beside (replication.archive_replication)")
+        if archived is not None:
+            try:
+                archive_replication(target, archived)
+            except ValueError as err:
+                why = f"a replication of the record this one replaced, which cannot move: {err}"
+    if (target / RunDir.DONE).exists() and not same_run(live, target):
         warnings.warn(f"{live} re-runs the record {record}, and {target} already holds {why}; "
                       f"nothing was copied (move that folder away to write this one)",
                       stacklevel=2)
@@ -396,22 +399,34 @@ def archive_replication(replica: str | os.PathLike, archived: str | os.PathLike)
     """Move the replication ``replica`` of a record since replaced to the archived copy of that
     record, ``archived`` (``<results>/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``):
     into ``<results>/archive/runs/<name>/<budget>/replications/<tag>/<task>/<label>/seed<k>``.
-    Return the new folder. Raises ``ValueError`` when ``archived`` has another config than
-    ``replica``, or when the archive already holds another run in that place."""
+    Return the new folder. Raises ``ValueError`` when ``archived`` is not an archived record,
+    has another config than ``replica``, or when the archive already holds another run in that
+    place (then nothing is moved)."""
+    from safer_lit.budgets import BUDGET_NAMES
+
     replica, archived = Path(replica), Path(archived)
+    tag, rel = replica_parts(replica)
+    parts = archived.parts
+    if len(parts) < 7 or parts[-7:-5] != ("archive", "runs") or parts[-4] not in BUDGET_NAMES \
+            or parts[-3:] != rel.parts:
+        raise ValueError(f"{archived} is not the archived record of {replica}: expected "
+                         f"<results>/archive/runs/<name>/<budget>/{rel.as_posix()}")
     if not same_config(replica, archived):
         raise ValueError(f"{replica} is not a replication of {archived}: their configs differ")
-    tag, rel = replica_parts(replica)
-    if archived.parts[-3:] != rel.parts:
-        raise ValueError(f"{archived} is not the archived record at {rel.as_posix()}")
     target = archived.parents[2] / REPLICATIONS / tag / rel
     if target.exists():
         if not same_run(replica, target):
             raise ValueError(f"{target} already holds another run; {replica} was not moved")
+        copy_run(replica, target, changed_only=True)     # a partial copy is completed first
         shutil.rmtree(replica)
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    shutil.move(str(replica), str(target))
+    else:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(replica), str(target))
+    # the emptied <tag>/<task>/<label> folders go too, up to replications/
+    for parent in replica.parents:
+        if parent.name == REPLICATIONS or not parent.exists() or any(parent.iterdir()):
+            break
+        parent.rmdir()
     return target
 
 
@@ -419,13 +434,17 @@ def archive_superseded(budget_dir: str | os.PathLike) -> list[Path]:
     """Move every replication under ``<budget_dir>/replications/`` whose record was replaced
     and archived (:func:`paired_replications`) beside that archived record
     (:func:`archive_replication`); return the folders it moved them to. Replications of
-    current records, and those of a replaced record with no archived copy, stay."""
+    current records, and those of a replaced record with no archived copy, stay; so does one
+    whose place in the archive holds another run (a warning names it)."""
     budget_dir = Path(budget_dir)
     moved = []
     for record, replica in paired_replications(budget_dir):
         if record is not None and replica.is_relative_to(budget_dir / REPLICATIONS) \
                 and not record.is_relative_to(budget_dir / "runs"):
-            moved.append(archive_replication(replica, record))
+            try:
+                moved.append(archive_replication(replica, record))
+            except ValueError as err:
+                warnings.warn(f"{replica} stays where it is: {err}", stacklevel=2)
     return moved
 
 

@@ -903,7 +903,9 @@ def replications_section(results_root: Path | None = None) -> str:
     lines = []
     if rows:
         lines += ["Each replication (`results/<budget>/replications/<machine>/<task>/<label>/"
-                  "seed<k>/`: a committed run trained again, by `safer-lit replicate RUN_DIR`, "
+                  "seed<k>/`, or beside its archived record in `results/archive/runs/<name>/"
+                  "<budget>/replications/<machine>/...`: a committed run trained again, by "
+                  "`safer-lit replicate RUN_DIR`, "
                   "`SAFER_LIT_RECORDED=0` or a notebook that had to train) beside its record. "
                   "Bitwise: progress rows without their timing columns, every shared "
                   "evaluation file, the counters and the agents' weights. Evaluation means: "
