@@ -38,25 +38,34 @@ def discounted(x: np.ndarray, gamma: float) -> np.ndarray:
     return out
 
 
+def _episode(agent, env, i: int, deterministic: bool):
+    """One episode from ``reset(seed=i)``, actions from a generator seeded by ``i``:
+    (observations, executed actions, rewards, costs)."""
+    obs, _ = env.reset(seed=i)
+    gen = torch.Generator().manual_seed(i)
+    o, a, r, c = [], [], [], []
+    done = False
+    while not done:
+        act = np.clip(agent.actor.act(obs, deterministic=deterministic, generator=gen),
+                      -1.0, 1.0)                       # what the env executes
+        o.append(obs), a.append(act)
+        obs, rew, term, trunc, info = env.step(act)
+        r.append(rew), c.append(info.get("cost", 0.0))
+        done = term or trunc
+    return o, a, r, c
+
+
 def check(run: str, episodes: int, first: int, deterministic: bool = False) -> dict[str, float | str]:
     agent = load_run(run)
     cfg = agent.config
     gamma = cfg.gamma
     q_r, q_c, g_r, g_c, ep_cost = [], [], [], [], []
-    for i in range(episodes):
-        env = envs.make_env(cfg.task, seed=i)
-        obs, _ = env.reset(seed=i)
-        gen = torch.Generator().manual_seed(i)
-        o, a, r, c = [], [], [], []
-        done = False
-        while not done:
-            act = agent.actor.act(obs, deterministic=deterministic, generator=gen)
-            act = np.clip(act, -1.0, 1.0)           # what the env executes
-            o.append(obs), a.append(act)
-            obs, rew, term, trunc, info = env.step(act)
-            r.append(rew), c.append(info.get("cost", 0.0))
-            done = term or trunc
+    env = envs.make_env(cfg.task)       # reset(seed=i) makes each episode reproducible
+    try:
+        episodes_data = [_episode(agent, env, i, deterministic) for i in range(episodes)]
+    finally:
         env.close()
+    for o, a, r, c in episodes_data:
         o_t = torch.as_tensor(np.asarray(o), dtype=torch.float32)
         a_t = torch.as_tensor(np.asarray(a), dtype=torch.float32)
         with torch.no_grad():

@@ -3,7 +3,7 @@
     .venv/bin/python tools/progress_stats.py results/archive/runs/safer-max-policy-std-0.6-seed2 \\
         --from-epoch 40 --columns beta_tilde mstep_kl_adv ep_reward
 
-For each run and column: the epochs counted, min, median, max, and the fraction of those
+For each run and column: the epochs counted, min, median, mean, max, and the fraction of those
 epochs at the column's maximum (how often a capped multiplier sits at its cap). Used to
 read a run's phase after the eps ramp (Eq. 67) without plotting it.
 """
@@ -34,7 +34,8 @@ def main() -> None:
         for c in args.columns:
             x = d[c].dropna()
             rows.append({"run": run.name, "column": c, "epochs": f"{args.from_epoch}-{last}",
-                         "n": len(x), "min": x.min(), "median": x.median(), "max": x.max(),
+                         "n": len(x), "min": x.min(), "median": x.median(), "mean": x.mean(),
+                         "max": x.max(),
                          "at max": (x == x.max()).mean() if len(x) else float("nan")})
     print(pd.DataFrame(rows).to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
