@@ -527,3 +527,54 @@ def test_an_occupied_archive_place_keeps_the_replication_and_a_partial_copy_is_c
     assert replication.archive_superseded(results / "smoke") == [place]
     assert {f.relative_to(place): f.read_bytes() for f in replication.run_files(place)} == want
     assert not slot.exists() and not (results / "smoke" / "replications" / tag).exists()
+
+
+def test_promote_replication_archives_the_record_and_keeps_the_pair(area):
+    """A record that ships no agent (trained on another CPU, before runs wrote agents) is
+    replaced by its replication: the record goes to the archive as it was, the replication's
+    files (its agent too) become the record, and the replication moves beside the archived
+    record, where the two are still compared."""
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    (record / AGENT).unlink()                       # an old record: no agent.pt
+    old = {f.name: f.read_bytes() for f in record.rglob("*") if f.is_file()}
+    _set(live, 2, "ep_reward", "1.0")
+    assert replication.mirror(live, record)[0] == "replication"
+    slot = results / "smoke" / "replications" / tag / REL
+    new_progress = (slot / "progress.csv").read_bytes()
+    with pytest.raises(ValueError, match="one folder name"):
+        replication.promote_replication(slot, "a/b")
+    got, moved = replication.promote_replication(slot, "intel-x")
+    archived = results / "archive" / "runs" / "intel-x" / "smoke" / REL
+    assert got == record and moved == archived.parents[2] / "replications" / tag / REL
+    assert (record / "progress.csv").read_bytes() == new_progress and (record / AGENT).exists()
+    assert {f.name: f.read_bytes() for f in archived.rglob("*") if f.is_file()} == old
+    assert not slot.exists() and (moved / "progress.csv").read_bytes() == new_progress
+    assert replication.paired_replications(results / "smoke") == [(archived, moved)]
+
+
+def test_promote_replication_rejects_what_it_must_not_replace(area):
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    _set(live, 2, "ep_reward", "1.0")
+    replication.mirror(live, record)
+    slot = results / "smoke" / "replications" / tag / REL
+    before = snapshot(results)
+    with pytest.raises(ValueError, match="already ships agent.pt"):
+        replication.promote_replication(slot, "intel-x")      # the record has its own agent
+    with pytest.raises(ValueError, match="is not a replication:"):
+        replication.promote_replication(record, "intel-x")
+    (record / AGENT).unlink()
+    config = json.loads((record / "config.json").read_text())
+    (record / "config.json").write_text(json.dumps({**config, "anchor": "update"}))
+    with pytest.raises(ValueError, match="configs differ"):
+        replication.promote_replication(slot, "intel-x")
+    (record / "config.json").write_text(json.dumps(config))
+    archived = results / "archive" / "runs" / "intel-x" / "smoke" / REL
+    shutil.copytree(slot, archived)                          # another run at the archive place
+    with pytest.raises(ValueError, match="already holds another run"):
+        replication.promote_replication(slot, "intel-x")
+    assert (slot / "done.json").exists() and (record / "done.json").exists()
+    assert set(before) - set(snapshot(results)) == {str((record / AGENT).relative_to(results))}

@@ -100,3 +100,26 @@ def test_promote_keeps_a_rerun_that_mirror_did_not_copy(reruns, tmp_path):
     with pytest.warns(UserWarning, match="nothing was copied"):
         reruns.promote("ball-circle", ["safer"])
     assert rerun.exists()
+
+
+def test_promote_replications_copies_a_worktrees_replication_in_and_promotes_it(reruns, tmp_path,
+                                                                                 capsys):
+    results = tmp_path / "results"
+    rel = Path("ball-circle") / "ppol" / "seed1"
+    record = make_run(results / "small" / "runs" / rel, "ppol", progress="1,5.0\n")
+    worktree = tmp_path / "wt" / "results" / "small" / "replications" / "amd-x" / rel
+    make_run(worktree, "ppol", progress="1,6.0\n")
+    (worktree / "agent.pt").write_bytes(b"weights")
+    with pytest.raises(SystemExit):
+        reruns.main(["promote-replications", str(worktree)])          # no --archive
+    reruns.main(["promote-replications", "--archive", "old-cpu", str(worktree)])
+    assert (record / "progress.csv").read_text().endswith("6.0\n")
+    assert (record / "agent.pt").read_bytes() == b"weights"
+    archived = results / "archive" / "runs" / "old-cpu" / "small"
+    assert (archived / rel / "progress.csv").read_text().endswith("5.0\n")
+    assert (archived / "replications" / "amd-x" / rel / "progress.csv").read_text().endswith("6.0\n")
+    assert not (results / "small" / "replications" / "amd-x" / rel).exists()
+    assert "promoted results/small/runs/ball-circle/ppol/seed1" in capsys.readouterr().out
+    # a second time: the record ships an agent now, so nothing is replaced
+    with pytest.raises(SystemExit, match="already ships agent.pt"):
+        reruns.main(["promote-replications", "--archive", "old-cpu", str(worktree)])

@@ -4,6 +4,7 @@
     .venv/bin/python tools/reruns.py restore RUNS_ROOT   # results/reruns/ -> live runs (finished)
     .venv/bin/python tools/reruns.py list
     .venv/bin/python tools/reruns.py promote TASK METHOD [METHOD ...]   # a table's seeds are done
+    .venv/bin/python tools/reruns.py promote-replications --archive NAME REPLICATION [...]
 
 The re-runs at the adopted defaults (``safer_lit.configs.ADOPTED``) take many sessions, and a
 machine restart loses ``runs/``. Each run is committed the minute it finishes, under
@@ -18,6 +19,13 @@ once, and this folder is emptied. ``promote`` does that for one task's methods b
 refuses while a record it would replace has no copy in ``results/archive/runs/``; the
 replications of the records it replaced follow them into the archive
 (``replication.archive_superseded``).
+
+``promote-replications`` is for records that ship no agent and cannot be re-trained bit for bit
+here (trained on another CPU before runs wrote agents): each finished replication given
+(``.../<budget>/replications/<tag>/<task>/<label>/seed<k>``, in this repository's ``results/``
+or in a worktree's, which is copied in first) replaces its record, the record archived under
+``results/archive/runs/NAME/`` with the replication beside it
+(``replication.promote_replication``).
 """
 
 from __future__ import annotations
@@ -28,8 +36,8 @@ from pathlib import Path
 
 from safer_lit.budgets import BUDGET_NAMES
 from safer_lit.paths import repo_root
-from safer_lit.replication import (archive_superseded, copy_run, mirror, record_of, same_config,
-                                   same_run)
+from safer_lit.replication import (archive_superseded, copy_run, mirror, promote_replication,
+                                   record_of, replica_parts, same_config, same_run)
 
 KEPT = repo_root() / "results" / "reruns"
 
@@ -41,11 +49,22 @@ def _finished(root: Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("action", choices=["keep", "restore", "list", "promote"])
+    ap.add_argument("action", choices=["keep", "restore", "list", "promote", "promote-replications"])
     ap.add_argument("runs_root", nargs="?", help="a live runs root (holds <budget>/); for "
-                    "promote, the task")
-    ap.add_argument("methods", nargs="*", help="promote: the method folders to move")
-    args = ap.parse_args(argv)
+                    "promote, the task; for promote-replications, a replication folder")
+    ap.add_argument("methods", nargs="*", help="promote: the method folders to move; "
+                    "promote-replications: more replication folders")
+    ap.add_argument("--archive", help="promote-replications: the archive folder name of the "
+                    "replaced records (results/archive/runs/NAME/)")
+    args = ap.parse_intermixed_args(argv)
+    if args.action == "promote-replications":
+        if args.runs_root is None or not args.archive:
+            ap.error("promote-replications needs --archive NAME and at least one REPLICATION")
+        for replica in [args.runs_root, *args.methods]:
+            record, moved = promote_replications_one(Path(replica), args.archive)
+            print(f"promoted {record.relative_to(repo_root())}; replication beside its archived "
+                  f"record: {moved.relative_to(repo_root())}")
+        return
     if args.action == "promote":
         if args.runs_root is None or not args.methods:
             ap.error("promote needs TASK and at least one METHOD")
@@ -76,6 +95,26 @@ def main(argv: list[str] | None = None) -> None:
             rel = run.relative_to(KEPT)
             n = copy_run(run, live / rel.parts[0] / Path(*rel.parts[2:]), changed_only=True)
             print(f"restored {rel}: {n} file(s)")
+
+
+def promote_replications_one(replica: Path, archive: str) -> tuple[Path, Path]:
+    """Copy ``replica`` into this repository's replication area when it lies elsewhere (a
+    pinned worktree's ``results/``), then :func:`~safer_lit.replication.promote_replication`."""
+    tag, rel = replica_parts(replica)
+    budget = replica.parents[4].name
+    if budget not in BUDGET_NAMES:
+        raise SystemExit(f"{replica}: {budget!r} is not a budget ({list(BUDGET_NAMES)})")
+    here = repo_root() / "results" / budget / "replications" / tag / rel
+    if replica.resolve() != here.resolve():
+        if not (replica / "done.json").exists():
+            raise SystemExit(f"{replica} is not a finished replication (no done.json)")
+        if (here / "done.json").exists() and not same_run(replica, here):
+            raise SystemExit(f"{here} already holds another replication; {replica} not copied")
+        copy_run(replica, here, changed_only=True)
+    try:
+        return promote_replication(here, archive)
+    except ValueError as err:
+        raise SystemExit(str(err)) from err
 
 
 def promote(task: str, methods: list[str]) -> None:

@@ -51,7 +51,8 @@ __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", 
            "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
            "replications", "archived_record", "superseded_replications", "paired_replications",
-           "replica_parts", "archive_replication", "archive_superseded", "replicate"]
+           "replica_parts", "archive_replication", "archive_superseded", "promote_replication",
+           "replicate"]
 
 REPLICATIONS = "replications"
 """Folder of ``results/<budget>/`` that holds the replications, one folder per machine tag."""
@@ -458,6 +459,47 @@ def archived_record(budget_dir: str | os.PathLike, rel: str | os.PathLike,
         if (run / RunDir.DONE).exists() and same_config(run, replica):
             return run
     return None
+
+
+def promote_replication(replica: str | os.PathLike, name: str) -> tuple[Path, Path]:
+    """Make the finished replication ``replica`` its record: for a record that ships no agent
+    and cannot be re-trained bit for bit here (trained on another CPU before runs wrote their
+    agents), so that its row ships one (issue 22). Return ``(record, moved replication)``.
+
+    The record is archived first, as it is, at
+    ``<results>/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``; then the replication's
+    files replace it in ``<results>/<budget>/runs/``; then the replication moves beside the
+    archived record (:func:`archive_replication`), where ``paired_replications`` still sets the
+    two side by side. Raises ``ValueError``, with nothing changed, when ``replica`` is not a
+    finished replication of a record of its config, when the record already ships an agent
+    (it needs no replacing), or when the archive place holds another run.
+    """
+    replica = Path(replica)
+    _, rel = replica_parts(replica)
+    if not isinstance(name, str) or not name or "/" in name or name in (".", "..", REPLICATIONS):
+        raise ValueError(f"archive name must be one folder name; got {name!r}")
+    if not (replica / RunDir.DONE).exists():
+        raise ValueError(f"{replica} is not finished (no {RunDir.DONE}); only a finished "
+                         f"replication can become a record")
+    budget_dir = replica.parents[4]
+    record = budget_dir / "runs" / rel
+    if not (record / RunDir.DONE).exists():
+        raise ValueError(f"{replica} has no record at {record}")
+    if not same_config(replica, record):
+        raise ValueError(f"{replica} is not a replication of {record}: their configs differ")
+    if (record / RunDir.AGENT).exists():
+        raise ValueError(f"{record} already ships {RunDir.AGENT}; it is kept, and {replica} "
+                         f"stays a replication")
+    archived = budget_dir.parent / "archive" / "runs" / name / budget_dir.name / rel
+    if archived.exists() and not same_run(record, archived):
+        raise ValueError(f"{archived} already holds another run; nothing was changed")
+    place = archived.parents[2] / REPLICATIONS / replica_parts(replica)[0] / rel
+    if place.exists() and not same_run(replica, place):
+        raise ValueError(f"{place} already holds another run; nothing was changed")
+    copy_run(record, archived, changed_only=True)
+    shutil.rmtree(record)
+    copy_run(replica, record)
+    return record, archive_replication(replica, archived)
 
 
 def replicate(record: str | os.PathLike, *, settings: tuple[str, ...] | None = None
