@@ -121,8 +121,11 @@ def test_grids_as_data(runs):
     assert [(j.task, j.method, j.seed) for j in main] == [
         (t, m, s) for t in small.train_tasks for m in small.train_methods for s in small.train_seeds]
     assert all(not j.overrides for j in main)
-    # Table 7: xi-tilde from the paper's table; Table 4's own value is the plain SAFER run.
-    t7 = sweep.grid("table7", "small", tasks=["ball-circle", "car-circle"], seeds=[0])
+    # Table 7 under the literal Eq. (65) (beta_tilde_schedule "dual"): xi-tilde from the paper's
+    # table; Table 4's own value is the plain run of that schedule.
+    dual = {"mstep.beta_tilde_schedule": "dual"}
+    t7 = sweep.grid("table7", "small", tasks=["ball-circle", "car-circle"], seeds=[0],
+                    overrides=dual)
     t7_paper = paper.table7()
     for task in ("ball-circle", "car-circle"):
         xis = sorted(set(t7_paper[t7_paper.task == task].xi_adv))
@@ -130,12 +133,17 @@ def test_grids_as_data(runs):
                                            offpolicy.make_config("safer", task).mstep.xi_adv)
                      for j in t7 if j.task == task)
         assert got == xis
-    plain = [j for j in t7 if not j.overrides]
-    assert [(j.task, j.label) for j in plain] == [("ball-circle", "safer")]  # Table 4: 0.05
+    assert all(dict(j.overrides)["mstep.beta_tilde_schedule"] == "dual" for j in t7)
+    plain = [j for j in t7 if dict(j.overrides) == dual]
+    assert [(j.task, j.label) for j in plain] == [("ball-circle", "safer+mstep.beta_tilde_schedule=dual")]
     job = next(j for j in t7 if dict(j.overrides).get("mstep.xi_adv") == 0.03)
-    assert job.label == "safer+mstep.xi_adv=0.03" and job.config().mstep.xi_adv == 0.03
+    assert job.label == "safer+mstep.beta_tilde_schedule=dual+mstep.xi_adv=0.03"
+    assert job.config().mstep.xi_adv == 0.03
+    assert sweep.job_dir(job, runs) == runs / "ball-circle" / job.label / "seed0"
+    # an override label: a bare name of one nested field is its path, the same job and folder
+    job = Job("ball-circle", "safer", 0, "small", {"mstep.xi_adv": 0.03})
+    assert job.label == "safer+mstep.xi_adv=0.03"
     assert sweep.job_dir(job, runs) == runs / "ball-circle" / "safer+mstep.xi_adv=0.03" / "seed0"
-    # a bare name of one nested field is its path: the same job, the same folder
     assert Job("ball-circle", "safer", 0, "small", {"xi_adv": 0.03}) == job
     # No overrides: notebook 05's directory, offpolicy.run_path.
     for j in main[:3]:
@@ -144,6 +152,79 @@ def test_grids_as_data(runs):
     t3 = sweep.grid("table3", "small", seeds=[0])
     assert {j.method for j in t3} == set(paper.table8().method)
     assert len(sweep.validate([main[0], main[0], Job(**main[0].to_dict())])) == 1
+
+
+def test_table7_grid_at_a_fixed_beta_tilde_sweeps_it():
+    """At the adopted defaults (beta-tilde fixed) xi-tilde enters no gradient: Table 7's jobs are
+    SAFER at each beta-tilde of TABLE7_BETA_TILDE, the adopted 0.64 being the plain SAFER job."""
+    assert sweep.TABLE7_BETA_TILDE == (0.16, 0.32, 0.64, 1.28, 2.56)
+    cfg = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"))
+    assert (cfg.mstep.beta_tilde_schedule, cfg.mstep.beta_tilde_value) == ("fixed", 0.64)
+    t7 = sweep.grid("table7", "small")
+    small = get_budget("small")
+    expected = [Job(task, "safer", seed, "small",
+                    {} if v == 0.64 else {"mstep.beta_tilde_value": v})
+                for task in small.train_tasks for seed in small.train_seeds
+                for v in sweep.TABLE7_BETA_TILDE]
+    assert t7 == expected and len(t7) == 15
+    assert [j.label for j in t7[:5]] == [
+        "safer+mstep.beta_tilde_value=0.16", "safer+mstep.beta_tilde_value=0.32", "safer",
+        "safer+mstep.beta_tilde_value=1.28", "safer+mstep.beta_tilde_value=2.56"]
+    assert [j.config().mstep.beta_tilde_value for j in t7[:5]] == list(sweep.TABLE7_BETA_TILDE)
+    assert {j.config().mstep.xi_adv for j in t7} == {cfg.mstep.xi_adv}       # not varied
+    # the 0.64 column is grid main's SAFER job, the same record
+    main = sweep.grid("main", "small", methods=["safer"])
+    assert [j for j in t7 if not j.overrides] == main
+    # smoke trains a small Table 7: five jobs, one seed
+    assert len(sweep.grid("table7", "smoke")) == len(sweep.TABLE7_BETA_TILDE)
+    # an override for every job that is not the knob stays beside it
+    t7 = sweep.grid("table7", "small", seeds=[0], overrides={"epochs": 3})
+    assert [dict(j.overrides) for j in t7] == [
+        {"epochs": 3, **({} if v == 0.64 else {"mstep.beta_tilde_value": v})}
+        for v in sweep.TABLE7_BETA_TILDE]
+
+
+def test_table7_grid_jobs_are_the_cli_set_jobs(runs, capsys):
+    """A beta-tilde job of grid table7 is exactly the job `safer-lit sweep --grid main --methods
+    safer --set mstep.beta_tilde_value=V` builds (same label, run folder and config), so runs
+    started from the command line before the grid existed are its runs."""
+    from safer_lit.notebooks import parse_parameter
+
+    t7 = sweep.grid("table7", "small", tasks=["ball-circle"], seeds=[1])
+    for v in sweep.TABLE7_BETA_TILDE:
+        if v == 0.64:
+            continue
+        text = f"mstep.beta_tilde_value={v:g}"
+        # what cli._cmd_sweep builds from these arguments
+        (cli_job,) = sweep.grid("main", "small", tasks=["ball-circle"], methods=["safer"],
+                                seeds=[1], overrides=dict([parse_parameter(text)]))
+        (grid_job,) = [j for j in t7 if dict(j.overrides).get("mstep.beta_tilde_value") == v]
+        assert grid_job == cli_job == Job("ball-circle", "safer", 1, "small",
+                                          {"mstep.beta_tilde_value": v})
+        assert grid_job.label == cli_job.label == f"safer+{text}"
+        assert sweep.job_dir(grid_job, runs) == sweep.job_dir(cli_job, runs) \
+            == runs / "ball-circle" / f"safer+{text}" / "seed1"
+        assert grid_job.config() == cli_job.config()
+        assert cli.main(["sweep", "--budget", "small", "--grid", "main", "--tasks", "ball-circle",
+                         "--methods", "safer", "--seeds", "1", "--set", text, "--plan"]) == 0
+        assert f"safer+{text} " in capsys.readouterr().out
+    assert cli.main(["sweep", "--budget", "small", "--grid", "table7", "--plan"]) == 0
+    out = capsys.readouterr().out
+    assert "15 jobs at budget small" in out
+    assert all(f"safer+mstep.beta_tilde_value={v:g} " in out for v in (0.16, 0.32, 1.28, 2.56))
+
+
+def test_table7_grid_rejects_a_set_knob_and_an_unknown_schedule():
+    with pytest.raises(ValueError, match=r"sets mstep\.beta_tilde_value itself.*--set "
+                                         r"mstep\.beta_tilde_value=VALUE"):
+        sweep.grid("table7", "small", overrides={"beta_tilde_value": 1.0})
+    with pytest.raises(ValueError, match=r"sets mstep\.xi_adv itself"):
+        sweep.grid("table7", "small", overrides={"mstep.beta_tilde_schedule": "dual",
+                                                 "xi_adv": 0.03})
+    with pytest.raises(ValueError, match=r"beta_tilde_schedule in \['fixed', 'dual'\].*'step'"):
+        sweep.grid("table7", "small", overrides={"mstep.beta_tilde_schedule": "step"})
+    with pytest.raises(ValueError, match=r"ppol/seed0 has no such field"):
+        sweep.grid("table7", "small", methods=["ppol"])
 
 
 def test_every_method_maps_to_its_learner_statically():

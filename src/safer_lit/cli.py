@@ -416,7 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--budget", type=_budget, default=DEFAULT_BUDGET,
                     help=f"one of {', '.join(BUDGET_NAMES)} (default {DEFAULT_BUDGET})")
     sw.add_argument("--grid", default="main", help="main (notebook 05), table2, table3 "
-                    "(ablations) or table7 (xi_adv); default main")
+                    "(ablations) or table7 (SAFER at each fixed mstep.beta_tilde_value of "
+                    "sweep.TABLE7_BETA_TILDE, the adopted defaults; at each xi_adv of the paper's "
+                    "Table 7 with --set mstep.beta_tilde_schedule=dual); default main")
     sw.add_argument("--tasks", nargs="+", metavar="TASK", help="replace the grid's tasks")
     sw.add_argument("--methods", nargs="+", metavar="METHOD", help="replace the grid's methods")
     sw.add_argument("--seeds", nargs="+", type=int, metavar="K", help="replace the grid's seeds")

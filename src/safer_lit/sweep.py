@@ -4,7 +4,7 @@ pool or on a Dask cluster.
 
 A **job** (:class:`Job`) is ``(task, method, seed, budget, overrides)``. ``overrides`` are
 config fields set on top of the method's Table 4 preset and the budget, e.g.
-``{"mstep.xi_adv": 0.03}`` for a Table 7 run (keys are field paths,
+``{"mstep.beta_tilde_value": 0.16}`` for a Table 7 run (keys are field paths,
 :mod:`safer_lit.configs`; a bare name of one nested field is read as its path). One job does exactly what notebook 05 does for
 one run, so the notebooks and reports read the same files:
 
@@ -25,8 +25,8 @@ each override in field order: SAFER with ``xi_adv=0.03`` is
 ``runs/<budget>/ball-circle/safer+mstep.xi_adv=0.03/seed0/`` (:attr:`Job.label`). The
 ``method`` column of its evaluation CSVs still says ``safer``; its ``config.json``
 holds ``mstep.xi_adv``. An override equal to the value the preset and budget already give is
-dropped (:meth:`Job.canonical`), so Table 7's ``xi_adv=0.05`` on Ball-Circle (Table 4's
-value) *is* the main SAFER run and is not trained twice.
+dropped (:meth:`Job.canonical`), so Table 7's ``beta_tilde_value=0.64`` (the adopted value)
+*is* the main SAFER run and is not trained twice.
 
 Idempotence and failures
 ------------------------
@@ -60,8 +60,11 @@ Grids
 -----
 :data:`GRIDS`: ``main`` is notebook 05's grid (the budget's ``train_methods``); ``table2``
 every method of the paper's Table 2 that is registered; ``table3`` SAFER and its
-ablations (Tables 3 / 8); ``table7`` SAFER at each $\tilde\xi$ (``xi_adv``) of the
-paper's Table 7 for its task. Tasks and seeds are the budget's ``train_tasks`` and
+ablations (Tables 3 / 8); ``table7`` SAFER along Table 7's knob (:data:`TABLE7_KNOB`): at a
+fixed $\tilde\beta$ (the adopted defaults) each ``mstep.beta_tilde_value`` of
+:data:`TABLE7_BETA_TILDE`, where $\tilde\xi$ enters no gradient; under
+``mstep.beta_tilde_schedule=dual`` each $\tilde\xi$ (``xi_adv``) of the paper's Table 7 for
+its task. Tasks and seeds are the budget's ``train_tasks`` and
 ``train_seeds`` (for ``table3`` / ``table7``: those of them the paper's table has);
 any axis can be replaced.
 
@@ -104,7 +107,7 @@ from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
 from safer_lit.progress import progress
 
 __all__ = ["Job", "JobResult", "SweepSummary", "LEARNERS", "SETTINGS", "GRIDS", "config_class",
-           "grid", "validate", "job_dir", "eval_files", "is_finished", "parse_label",
+           "TABLE7_BETA_TILDE", "TABLE7_KNOB", "grid", "validate", "job_dir", "eval_files", "is_finished", "parse_label",
            "canonical_label", "record_folder", "recorded_dir",
            "finished_dir", "job_agent", "collect", "collect_if_finished", "run_job", "run_sweep"]
 
@@ -118,6 +121,15 @@ TABLE3_METHODS: tuple[str, ...] = ("safer-without-vm", "safer-without-kl", "safe
 FAILED = "failed.json"
 """File a failed job leaves in its run directory."""
 DONE, SKIPPED = "done", "skipped"
+TABLE7_BETA_TILDE: tuple[float, ...] = (0.16, 0.32, 0.64, 1.28, 2.56)
+"""Table 7 under a fixed beta-tilde (the adopted defaults): SAFER at these values of
+``mstep.beta_tilde_value``, factors of 2 around the adopted 0.64. There xi-tilde enters no
+gradient, so beta-tilde is the knob and the xi-tilde a run meets is measured
+(:func:`safer_lit.tables.measured_xi_adv`; docs/offpolicy_findings.md, "Table 7 at the adopted
+defaults: the reading, decided before its runs")."""
+TABLE7_KNOB: dict[str, str] = {"fixed": "mstep.beta_tilde_value", "dual": "mstep.xi_adv"}
+"""The field grid ``table7`` varies, by ``mstep.beta_tilde_schedule``: the fixed beta-tilde, or
+the xi-tilde of Eq. (8) where beta-tilde follows Eq. (65) and xi-tilde acts."""
 
 # -----------------------------------------------------------------------------
 # Jobs
@@ -271,13 +283,49 @@ def _seeds(seeds: Any) -> tuple[int, ...]:
     return seeds
 
 
+def _table7_axis(task: str, method: str, seed: int, budget: str,
+                 extra: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Table 7's per-job overrides for ``method`` on ``task``: the knob of
+    :data:`TABLE7_KNOB` for the jobs' own ``mstep.beta_tilde_schedule`` (``overrides``
+    included), at :data:`TABLE7_BETA_TILDE` or the paper's xi-tilde values; the value the config
+    already has is the plain job (no override), so it is the record of ``--grid main``."""
+    from safer_lit import paper
+
+    (plain,) = validate([Job(task, method, seed, budget, extra)])
+    flat = configs.flatten(plain.config())
+    schedule = flat.get("mstep.beta_tilde_schedule")
+    if schedule not in TABLE7_KNOB:
+        raise ValueError(f"grid 'table7' varies beta-tilde or xi-tilde of SAFER's M-step, so it "
+                         f"needs mstep.beta_tilde_schedule in {list(TABLE7_KNOB)}; job "
+                         f"{plain.name} has " + ("no such field (no SAFER M-step)"
+                                                 if schedule is None else repr(schedule)))
+    knob = TABLE7_KNOB[schedule]
+    # the grid sets the knob per job; a value for every job would make them one job
+    given = {configs.resolve(config_class(method), k) for k in extra}
+    if knob in given:
+        raise ValueError(f"grid 'table7' sets {knob} itself (beta_tilde_schedule "
+                         f"{schedule!r}); remove it from the overrides, or use grid 'main' "
+                         f"with --set {knob}=VALUE for one value")
+    if schedule == "fixed":
+        values = TABLE7_BETA_TILDE
+    else:
+        t7 = paper.table7()
+        values = tuple(float(x) for x in dict.fromkeys(t7[t7.task == task].xi_adv))
+    return [{} if v == flat[knob] else {knob: v} for v in values]
+
+
 def grid(name: str = "main", budget: str = "small", *, tasks: Sequence[str] | None = None,
          methods: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
          overrides: Mapping[str, Any] | None = None) -> list[Job]:
     """The jobs of grid ``name`` (:data:`GRIDS`) at ``budget``, validated (:func:`validate`).
 
     ``tasks``, ``methods`` and ``seeds`` replace the grid's axes; ``overrides`` are added
-    to every job (Table 7's ``xi_adv`` stays per job).
+    to every job. Table 7's knob stays per job (:data:`TABLE7_KNOB`): under a fixed
+    beta-tilde (the adopted defaults) ``mstep.beta_tilde_value`` at each value of
+    :data:`TABLE7_BETA_TILDE`, under ``overrides={"mstep.beta_tilde_schedule": "dual"}`` (the
+    literal Eq. 65) ``mstep.xi_adv`` at each xi-tilde of the paper's Table 7 for the task; the
+    value the config already has is the plain job, shared with grid ``main``. Setting the
+    knob itself in ``overrides`` is a ``ValueError``.
     """
     from safer_lit import paper
     from safer_lit.envs import TASK_NAMES
@@ -303,13 +351,11 @@ def grid(name: str = "main", budget: str = "small", *, tasks: Sequence[str] | No
                    "table2": [m for m in dict.fromkeys(paper.table5().method) if m in registry]
                    }[name]
     methods = _names("methods", methods, tuple(registry))
-    per_job: list[dict[str, Any]] = [{}]
     jobs = []
     for task in tasks:
-        if name == "table7":
-            t7 = paper.table7()
-            per_job = [{"mstep.xi_adv": float(x)} for x in dict.fromkeys(t7[t7.task == task].xi_adv)]
         for method in methods:
+            per_job = _table7_axis(task, method, seeds[0], budget, extra) if name == "table7" \
+                else [{}]
             for seed in seeds:
                 for o in per_job:
                     jobs.append(Job(task, method, seed, budget, {**o, **extra}))
