@@ -189,12 +189,14 @@ def plan(jobs: Iterable[Job], speeds: list[dict[str, Any]] | None = None) -> lis
 
 def format_plan(rows: list[dict[str, Any]], workers: int = 1) -> str:
     """The plan as a text table with totals, and the wall time on ``workers`` cores."""
-    head = (f"{'task':12s} {'method':28s} {'jobs':>4s} {'to run':>6s} {'env steps':>10s} "
+    # as wide as the longest label (safer+mstep.beta_tilde_value=0.16), so columns line up
+    width = max([28, *(len(r["method"]) for r in rows)])
+    head = (f"{'task':12s} {'method':{width}s} {'jobs':>4s} {'to run':>6s} {'env steps':>10s} "
             f"{'steps/s':>8s} {'CPU-h':>8s}  basis")
     lines = [head, "-" * len(head)]
     for r in rows:
         steps = "?" if r["env_steps"] is None else f"{r['env_steps']:,}"
-        lines.append(f"{r['task']:12s} {r['method']:28s} {r['jobs']:4d} {r['to_run']:6d} "
+        lines.append(f"{r['task']:12s} {r['method']:{width}s} {r['jobs']:4d} {r['to_run']:6d} "
                      f"{steps:>10s} {r['steps_per_s']:8.1f} {r['cpu_hours']:8.2f}  {r['basis']}")
     jobs, to_run = sum(r["jobs"] for r in rows), sum(r["to_run"] for r in rows)
     hours = sum(r["cpu_hours"] for r in rows)
