@@ -153,6 +153,16 @@ def test_defaults_era_tells_adopted_from_predated_and_from_a_mix():
     xi = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"),
                                overrides={"mstep.xi_adv": 0.03})
     assert configs.defaults_era("OffPolicyConfig", json.loads(json.dumps(xi.to_dict()))) == "adopted"
+    # Table 7 at the adopted defaults varies an adopted default, beta-tilde: ignored, it is
+    # the adopted era, else neither
+    beta = offpolicy.make_config("safer", "ball-circle", 0, get_budget("small"),
+                                 overrides={"mstep.beta_tilde_value": 1.28})
+    beta = json.loads(json.dumps(beta.to_dict()))
+    assert configs.defaults_era("OffPolicyConfig", beta) == "neither"
+    assert configs.defaults_era("OffPolicyConfig", beta, ("mstep.beta_tilde_value",)) == "adopted"
+    assert configs.defaults_era("OffPolicyConfig", beta, "mstep.beta_tilde_value") == "adopted"
+    with pytest.raises(ValueError, match=r"\['mstep.xi_adv'\], not paths of ADOPTED"):
+        configs.defaults_era("OffPolicyConfig", beta, ("mstep.xi_adv",))
     on = onpolicy.make_config("ppol", "ball-circle", 0, get_budget("small"))
     assert configs.defaults_era("OnPolicyConfig", json.loads(json.dumps(on.to_dict()))) is None
     with pytest.raises(ValueError, match="'OffpolicyConfig' is not one of"):

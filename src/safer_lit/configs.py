@@ -348,19 +348,28 @@ here: such records carry the value in their ``config.json`` (``results/archive/R
 A behaviour that changed without a field is in no record."""
 
 
-def defaults_era(cls_name: str, values: Mapping[str, Any]) -> str | None:
+def defaults_era(cls_name: str, values: Mapping[str, Any], ignore: Sequence[str] = ()
+                 ) -> str | None:
     """Which defaults a config in today's shape (``values``, e.g. :func:`safer_lit.runs.read_config`)
     was trained at: ``"adopted"`` when every path of :data:`ADOPTED` holds its adopted value,
     ``"predated"`` when every one holds its :data:`PREDATED` value, else ``"neither"``; None for a
-    config class that :data:`ADOPTED` does not cover (the on-policy learner)."""
+    config class that :data:`ADOPTED` does not cover (the on-policy learner). Paths of
+    ``ignore`` (of :data:`ADOPTED`) are not compared: the knob a table varies, such as
+    ``mstep.beta_tilde_value`` in Table 7 at the adopted defaults."""
     if cls_name not in PREDATED:
         raise ValueError(f"config class {cls_name!r} is not one of {sorted(PREDATED)}")
+    if isinstance(ignore, str):
+        ignore = (ignore,)
+    unknown = [p for p in ignore if p not in ADOPTED]
+    if unknown:
+        raise ValueError(f"ignore names {unknown}, not paths of ADOPTED: {list(ADOPTED)}")
     old = PREDATED[cls_name]
     if not all(path in old for path in ADOPTED):
         return None
-    if all(get(values, path) == value for path, value in ADOPTED.items()):
+    paths = [p for p in ADOPTED if p not in ignore]
+    if all(get(values, path) == ADOPTED[path] for path in paths):
         return "adopted"
-    if all(get(values, path) == old[path] for path in ADOPTED):
+    if all(get(values, path) == old[path] for path in paths):
         return "predated"
     return "neither"
 
