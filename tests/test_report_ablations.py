@@ -129,6 +129,12 @@ def test_table7_worst_case_and_verdict(tmp_path):
     assert ("| ball-circle, `small`: rank correlation 1.00; cost 1.00 at xi 0.03 -> 8.00 at 0.09 "
             "| reproduced | holds (rank correlation 1.00; cost 1.70 at xi 0.03 -> 5.35 at 0.11) |") in text
     assert "| car-circle: 0 xi-tilde value(s) run | not run at this budget | holds" in text
+    # these records are of the literal defaults (flat config.json: beta-tilde by Eq. 65), so
+    # none is a run of Table 7 at the adopted defaults, not even the plain SAFER one
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle: 0 beta-tilde value(s) run | "
+            f"not run at this budget |") in text
+    assert "**the paper's knob xi-tilde, the literal defaults**" in text
+    assert "at the adopted defaults**" not in text
 
 
 def test_table7_rule_fails_on_falling_cost(tmp_path):
@@ -163,6 +169,158 @@ def test_table7_rule_leaves_out_failing_xi(tmp_path):
         tables.load_runs("small", TASK, tmp_path).query("method == 'safer'"), 40.0), TASK, "small")
     assert claim[1:3] == ("ball-circle, `small`: rank correlation 1.00; cost 3.00 at xi 0.05 -> "
                           "9.00 at 0.11; left out as failing (10% rule): xi 0.03", "reproduced")
+
+
+# -- Table 7 at the adopted defaults: beta-tilde swept, xi-tilde measured ---------------------
+
+def _beta_run(root, beta, seed, kl, mc, mr, natural=300, label=None, start=0, ramp=1):
+    """SAFER at a fixed beta-tilde (folder ``safer`` at 0.64): MC and MR costs ``mc`` and
+    ``mr``, and ``mstep_kl_adv`` 99 before the eps ramp's end and ``kl`` after it."""
+    label = label or ("safer" if beta == 0.64 else f"safer+mstep.beta_tilde_value={beta:g}")
+    epochs = list(range(1, start + ramp + 3))
+    d = _run(root, label, "safer", seed=seed,
+             evals={"natural": ([natural] * 2, [0, 0]), "mc": ([natural] * 2, [mc] * 2),
+                    "mr": ([natural] * 2, [mr] * 2)},
+             progress={"epoch": epochs, "mstep_kl_adv": [99.0 if e <= start + ramp else kl
+                                                         for e in epochs]})
+    (d / "config.json").write_text(json.dumps({
+        "method": "safer", "task": TASK, "seed": seed, "attack": {"start": start, "ramp": ramp},
+        "mstep": {"beta_tilde_schedule": "fixed", "beta_tilde_value": beta}}))
+    return d
+
+
+# per beta-tilde: the KL of seeds 0 and 1 (dyadic, so their means are exact), MC and MR costs
+BETA_GRID = {0.16: ((0.25, 0.75), 8, 1), 0.64: ((0.125, 0.375), 2, 4),
+             1.28: ((0.0625, 0.1875), 2, 0), 2.56: ((0.03125, 0.09375), 1, 0)}
+
+
+def _beta_runs(root, grid=BETA_GRID, natural=None):
+    _run(root, "cvpo-vanilla", "cvpo-vanilla", evals=_same([400, 400], [0, 0], [10, 10], [10, 10]))
+    for beta, (kls, mc, mr) in grid.items():
+        for seed, kl in enumerate(kls):
+            _beta_run(root, beta, seed, kl, mc, mr, natural=(natural or {}).get(beta, 300))
+
+
+def test_measured_xi_adv_is_the_mean_after_the_ramp_in_either_config_shape(tmp_path):
+    """Epochs start + ramp + 1 to the last, start and ramp from config.json: nested
+    (attack.start / attack.ramp) or flat (eps_start / eps_ramp, old records)."""
+    progress = {"epoch": list(range(1, 9)),
+                "mstep_kl_adv": [9.0, 9.0, 9.0, 9.0, 9.0, 0.25, 0.5, 0.75]}
+    nested = _run(tmp_path, "safer+mstep.beta_tilde_value=0.16", "safer", progress=progress)
+    (nested / "config.json").write_text(json.dumps(
+        {"method": "safer", "attack": {"start": 2, "ramp": 3}, "mstep": {"beta_tilde_value": 0.16}}))
+    flat = _run(tmp_path, "safer+xi_adv=0.03", "safer", progress=progress)
+    (flat / "config.json").write_text(json.dumps({"method": "safer", "eps_start": 2,
+                                                  "eps_ramp": 3, "xi_adv": 0.03}))
+    # epochs 6, 7, 8: (0.25 + 0.5 + 0.75) / 3
+    assert tables.measured_xi_adv(nested) == 0.5 and tables.measured_xi_adv(flat) == 0.5
+    (flat / "config.json").write_text(json.dumps({"method": "safer", "eps_start": 2,
+                                                  "eps_ramp": 4}))
+    assert tables.measured_xi_adv(flat) == 0.625            # epochs 7, 8
+    # bad input: clear errors naming what is missing
+    (flat / "config.json").write_text(json.dumps({"method": "safer", "eps_start": 2,
+                                                  "eps_ramp": 6}))
+    with pytest.raises(ValueError, match=r"no epoch after the eps ramp.*epochs 9 \(attack.start "
+                                         r"2 \+ attack.ramp 6 \+ 1\).*last epoch logged is 8"):
+        tables.measured_xi_adv(flat)
+    pd.DataFrame({"epoch": [1, 2], "mstep_kl": [0.1, 0.1]}).to_csv(flat / "progress.csv", index=False)
+    with pytest.raises(ValueError, match=r"no column 'mstep_kl_adv'.*\['epoch', 'mstep_kl'\]"):
+        tables.measured_xi_adv(flat)
+    pd.DataFrame({"epoch": [9, 10], "mstep_kl_adv": [0.1, None]}).to_csv(flat / "progress.csv",
+                                                                        index=False)
+    with pytest.raises(ValueError, match=r"mstep_kl_adv is missing at epoch\(s\) \[10\]"):
+        tables.measured_xi_adv(flat)
+    (flat / "progress.csv").unlink()
+    with pytest.raises(FileNotFoundError, match="progress.csv does not exist"):
+        tables.measured_xi_adv(flat)
+
+
+def test_table7_beta_tilde_table_and_claim(tmp_path):
+    _beta_runs(tmp_path)
+    ev = tables.load_runs("small", TASK, tmp_path)
+    safer = ev[ev.method == "safer"]
+    assert safer.groupby("label").beta_tilde_schedule.first().eq("fixed").all()
+    runs = safer[["label", "seed"]].drop_duplicates()
+    runs = runs.assign(path=[tmp_path / "small" / "runs" / TASK / lab / f"seed{k}"
+                             for lab, k in zip(runs.label, runs.seed)])
+    w = tables.table7_beta_tilde(safer, runs, tables.failing_bar(ev))
+    assert w[["beta_tilde_value", "measured_xi_adv", "worst", "cost", "seeds", "failing"]
+             ].to_dict("list") == {
+        "beta_tilde_value": [0.16, 0.64, 1.28, 2.56], "measured_xi_adv": [0.5, 0.25, 0.125, 0.0625],
+        "worst": ["mc", "mr", "mc", "mc"], "cost": [8.0, 4.0, 2.0, 1.0], "seeds": [2, 2, 2, 2],
+        "failing": [False, False, False, False]}
+    assert w.measured_xi_adv_by_seed.tolist() == [{0: 0.25, 1: 0.75}, {0: 0.125, 1: 0.375},
+                                                  {0: 0.0625, 1: 0.1875}, {0: 0.03125, 1: 0.09375}]
+    assert w.measured_xi_adv_std.tolist() == pytest.approx([0.5 / 2 ** 0.5, 0.25 / 2 ** 0.5,
+                                                            0.125 / 2 ** 0.5, 0.0625 / 2 ** 0.5])
+    # a run without its directory cannot be measured
+    with pytest.raises(ValueError, match=r"no run directory for \('safer', 1\)"):
+        tables.table7_beta_tilde(safer, runs[(runs.label != "safer") | (runs.seed != 1)], None)
+    text = report.table7_section(tmp_path)
+    assert "**ball-circle**, budget `small`, **at the adopted defaults**" in text
+    assert "| 0.16 | 0.5 ± 0.35 | 0.25, 0.75 | mc | 2 | 300.0 ± 0.0 | 8.0 ± 0.0 | 300.0 |" in text
+    assert "| 0.64 | 0.25 ± 0.18 | 0.125, 0.375 | mr | 2 | 300.0 ± 0.0 | 4.0 ± 0.0 | 300.0 |" in text
+    assert "| 0.05 | 552.5 ± 113.2 | 1.7 ± 2.5 |" in text          # the paper's Table 7 beside
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: rank correlation 1.00; cost "
+            f"1.00 at measured xi 0.0625 (beta-tilde 2.56) -> 8.00 at 0.5 (beta-tilde 0.16); "
+            f"reading check holds: rank correlation of beta-tilde and measured xi-tilde -1.00 "
+            f"(<= -0.6; measured xi 0.5 at 0.16, 0.25 at 0.64, 0.125 at 1.28, 0.0625 at 2.56) | "
+            f"reproduced | holds (rank correlation 1.00; cost 1.70 at xi 0.03 -> 5.35 at 0.11) |"
+            ) in text
+    # the plain SAFER run is the only folder of the xi-tilde reading here: one value, not shown
+    assert f"| {report.TABLE7_CLAIM} | ball-circle: 1 xi-tilde value(s) run | not run" in text
+    assert "the literal defaults**" not in text
+    # the same beta-tilde and seed in two spellings would count a seed twice: refused
+    _beta_run(tmp_path, 0.16, 0, 0.25, 8, 1, label="safer+beta_tilde_value=0.16")
+    with pytest.raises(ValueError, match=r"beta-tilde 0.16, seed 0 has two runs"):
+        report.table7_section(tmp_path)
+
+
+def test_table7_reading_check_fails_when_measured_xi_rises_with_beta_tilde(tmp_path):
+    # the rule alone would say reproduced (cost rises with the measured xi-tilde), but the
+    # measured xi-tilde rises with beta-tilde: the reading fails, and with it the verdict
+    rising = {0.16: ((0.03125, 0.09375), 1, 0), 0.64: ((0.0625, 0.1875), 2, 0),
+              1.28: ((0.125, 0.375), 2, 4), 2.56: ((0.25, 0.75), 8, 1)}
+    _beta_runs(tmp_path, rising)
+    text = report.table7_section(tmp_path)
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: rank correlation 1.00; cost "
+            f"1.00 at measured xi 0.0625 (beta-tilde 0.16) -> 8.00 at 0.5 (beta-tilde 2.56); "
+            f"reading check fails: rank correlation of beta-tilde and measured xi-tilde 1.00 "
+            f"(not <= -0.6; measured xi 0.0625 at 0.16, 0.125 at 0.64, 0.25 at 1.28, 0.5 at "
+            f"2.56) | {report.NOT_TESTABLE} |") in text
+    assert report.NOT_TESTABLE == "not testable at the adopted defaults"
+
+
+def test_table7_beta_claim_rule_on_synthetic_tables():
+    w = pd.DataFrame({"beta_tilde_value": [0.16, 0.32, 0.64, 1.28],
+                      "measured_xi_adv": [0.4, 0.3, 0.2, 0.1], "cost": [1.0, 2.0, 3.0, 4.0],
+                      "failing": [False, False, False, False]})
+    (claim,) = report.table7_beta_claims(w, TASK, "small")      # cost falls with measured xi
+    assert claim[2] == "not reproduced"
+    assert claim[1].startswith("ball-circle, `small`: rank correlation -1.00; cost 4.00 at "
+                               "measured xi 0.1 (beta-tilde 1.28) -> 1.00 at 0.4 (beta-tilde 0.16)")
+    assert "reading check holds" in claim[1]
+    assert report._table7_rule(w, x="measured_xi_adv", key="beta_tilde_value")[0] is False
+    assert report._table7_rule(w.assign(cost=w.cost[::-1].values), x="measured_xi_adv")[0] is True
+    # failing values are left out, named by beta-tilde; below three the claim is not run
+    (claim,) = report.table7_beta_claims(w.assign(failing=[True, True, False, False]), TASK, "small")
+    assert claim[1:3] == ("ball-circle, `small`: 2 non-failing beta-tilde value(s) run, 3 needed; "
+                          "left out as failing (10% rule): beta-tilde 0.16, 0.32; reading check "
+                          "holds: rank correlation of beta-tilde and measured xi-tilde -1.00 "
+                          "(<= -0.6; measured xi 0.4 at 0.16, 0.3 at 0.32, 0.2 at 0.64, 0.1 at "
+                          "1.28)", report.NOT_RUN)
+    with pytest.raises(ValueError, match=r"needs the column\(s\) \['measured_xi_adv'\]"):
+        report._table7_rule(w.drop(columns="measured_xi_adv"), x="measured_xi_adv")
+    with pytest.raises(ValueError, match=r"by='beta'.*columns are"):
+        tables.table7_worst_case(pd.DataFrame({"beta_tilde_value": [0.16]}), by="beta")
+
+
+def test_table7_beta_tilde_with_two_values_is_shown_but_not_judged(tmp_path):
+    _beta_runs(tmp_path, {0.64: BETA_GRID[0.64], 1.28: BETA_GRID[1.28]})
+    text = report.table7_section(tmp_path)
+    assert "| 1.28 | 0.125 ± 0.088 | 0.0625, 0.188 | mc | 2 |" in text
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: 2 non-failing beta-tilde "
+            f"value(s) run, 3 needed | not run at this budget |") in text
 
 
 def _curve(rewards, costs):

@@ -18,7 +18,8 @@ paper prints numbers, to the paper's own: Section 4.4's statements (Lemmas 1-2, 
 1-2, from notebook 03's exact checks), the claims of Section 5.1 on Table 2
 (:func:`table2_claims`), of Section 5.2 on the ablations of Tables 3 / 8
 (:func:`ablation_claims`), Appendix B.4's on Table 6 (:func:`table6_claims`), Table 7's
-(:func:`table7_claims`, Theorem 2) and Figure 2's (:func:`figure2_claim`). The tables
+(:func:`table7_claims`, Theorem 2; at the adopted defaults :func:`table7_beta_claims`, with the
+check on its reading) and Figure 2's (:func:`figure2_claim`). The tables
 themselves, and the loaders of the result files, are :mod:`safer_lit.tables`.
 """
 
@@ -35,9 +36,12 @@ from .paths import repo_root
 from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, attacker_text,
                      budget_with_runs, compare_with_paper, defaults_text, failing_bar, is_failing,
                      latest_table, load_evaluations, load_progress, mean_std, paper_table2_form,
-                     run_defaults, table2, table2_evaluations, table7_worst_case, table_value)
+                     run_defaults, table2, table2_evaluations, table7_beta_tilde,
+                     table7_worst_case, table_value)
 
-__all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "FIGURE2_LEVEL", "NOT_RUN", "TABLE7_CLAIM",
+__all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "BETA_XI_RANK_CORRELATION", "FIGURE2_LEVEL",
+           "NOT_RUN", "NOT_TESTABLE", "TABLE7_CLAIM", "TABLE7_BETA_CLAIM", "table7_reading",
+           "table7_beta_claims",
            "sync_runs", "replace_section", "theory_verdicts_section", "theory_table7_section",
            "theory_claims", "table2_claims", "table2_section", "offpolicy_ball_circle_section",
            "claims_section", "ablation_claims", "ablations_section", "table6_claims",
@@ -58,8 +62,18 @@ FIGURE2_LEVEL = 0.8
 all of a task's Figure 2 runs (:func:`figure2_level`)."""
 NOT_RUN = "not run at this budget"
 """The verdict of a claim whose runs are missing at every budget."""
+NOT_TESTABLE = "not testable at the adopted defaults"
+"""The verdict of Table 7 at the adopted defaults when the check on its reading fails: the
+measured xi-tilde does not fall as beta-tilde rises (:data:`BETA_XI_RANK_CORRELATION`)."""
 TABLE7_CLAIM = "the worst-case cost under attack grows with xi-tilde (Table 7, Theorem 2)"
 """Table 7's claim, as the claims table states it."""
+TABLE7_BETA_CLAIM = ("the worst-case cost under attack grows with the xi-tilde a run meets, "
+                     "beta-tilde swept (Table 7 at the adopted defaults, Theorem 2)")
+"""Table 7's claim at the adopted defaults, where beta-tilde is the knob and xi-tilde is
+measured (:func:`table7_beta_claims`)."""
+BETA_XI_RANK_CORRELATION = -0.6
+"""The check on Table 7's reading at the adopted defaults: Spearman's rank correlation of
+beta-tilde and the measured xi-tilde at most this (a larger beta-tilde meets a smaller KL)."""
 
 # -----------------------------------------------------------------------------
 # Generated sections: markers, mirroring, formatting
@@ -549,20 +563,41 @@ def _rank_correlation(x: pd.Series, y: pd.Series) -> float:
     return float(x.rank().corr(y.rank()))
 
 
-def _table7_rule(w: pd.DataFrame) -> tuple[bool | None, str]:
+# the words a column is named by in the rules' evidence: (short, for values; long, for counts)
+_X_NAMES = {"xi_adv": ("xi", "xi-tilde"), "measured_xi_adv": ("measured xi", "measured xi-tilde"),
+            "beta_tilde_value": ("beta-tilde", "beta-tilde")}
+
+
+def _table7_rule(w: pd.DataFrame, x: str = "xi_adv", key: str | None = None
+                 ) -> tuple[bool | None, str]:
+    """Table 7's rule on a worst-case table ``w`` with the column ``x`` as its x-axis: at least
+    three non-failing rows, Spearman's rank correlation of ``x`` and ``cost`` at least
+    :data:`XI_RANK_CORRELATION`, and a higher cost at the largest ``x`` than at the smallest.
+    ``key`` (default ``x``) is the column that names a row, the knob that was set (the evidence
+    lists the failing rows by it, and names it beside ``x`` at either end)."""
+    key = x if key is None else key
+    absent = [c for c in dict.fromkeys((x, key, "cost")) if c not in w.columns]
+    if absent:
+        raise ValueError(f"Table 7's rule needs the column(s) {absent}; got {list(w.columns)}")
+    short_x = _X_NAMES.get(x, (x, x))[0]
+    short_key, long_key = _X_NAMES.get(key, (key, key))
     # a failing agent's low cost is that of an agent that does not move, not of a tight KL
-    # ball (Theorem 2), so failing xi-tilde values do not count
+    # ball (Theorem 2), so failing values do not count
     failing = w.failing.eq(True) if "failing" in w.columns else pd.Series(False, index=w.index)
-    left = (f"; left out as failing (10% rule): xi {', '.join(f'{x:g}' for x in w.xi_adv[failing])}"
-            if failing.any() else "")
-    w = w[~failing]
+    left = (f"; left out as failing (10% rule): {short_key} "
+            f"{', '.join(f'{v:.3g}' for v in w[key][failing])}" if failing.any() else "")
+    w = w[~failing].sort_values(x, kind="stable")
     if len(w) < 3:
-        return None, f"{len(w)} non-failing xi-tilde value(s) run, 3 needed{left}"
-    rho = _rank_correlation(w.xi_adv, w.cost)
+        return None, f"{len(w)} non-failing {long_key} value(s) run, 3 needed{left}"
+    rho = _rank_correlation(w[x], w.cost)
     first, last = float(w.cost.iloc[0]), float(w.cost.iloc[-1])
     ok = rho == rho and rho >= XI_RANK_CORRELATION and last > first
-    return bool(ok), (f"rank correlation {rho:.2f}; cost {first:.2f} at xi {w.xi_adv.iloc[0]:g} -> "
-                      f"{last:.2f} at {w.xi_adv.iloc[-1]:g}{left}")
+
+    def at(i: int) -> str:
+        return f"{w[x].iloc[i]:.3g}" + (f" ({short_key} {w[key].iloc[i]:.3g})" if key != x else "")
+
+    return bool(ok), (f"rank correlation {rho:.2f}; cost {first:.2f} at {short_x} {at(0)} -> "
+                      f"{last:.2f} at {at(-1)}{left}")
 
 
 def table7_claims(w: pd.DataFrame, task: str, budget: str) -> list[tuple[str, str, str, str]]:
@@ -574,6 +609,43 @@ def table7_claims(w: pd.DataFrame, task: str, budget: str) -> list[tuple[str, st
     smallest."""
     ok, ev = _table7_rule(w)
     return [(TABLE7_CLAIM, f"{task}, `{budget}`: {ev}", _verdict(ok), _paper_table7(task))]
+
+
+def table7_reading(w: pd.DataFrame) -> tuple[bool | None, str]:
+    """The check on Table 7's reading at the adopted defaults, on
+    :func:`~safer_lit.tables.table7_beta_tilde`'s table ``w``: the measured xi-tilde falls as
+    beta-tilde rises, Spearman's rank correlation of ``beta_tilde_value`` and
+    ``measured_xi_adv`` at most :data:`BETA_XI_RANK_CORRELATION`, over every beta-tilde value
+    run (failing ones too: what KL a penalty holds the policy to is measured whatever the
+    agent earns). ``None`` with fewer than three values. Returns ``(holds, evidence)``."""
+    w = w.sort_values("beta_tilde_value", kind="stable")
+    pairs = ", ".join(f"{m:.3g} at {b:.3g}" for b, m in zip(w.beta_tilde_value, w.measured_xi_adv))
+    if len(w) < 3:
+        return None, f"reading check: {len(w)} beta-tilde value(s) run, 3 needed"
+    rho = _rank_correlation(w.beta_tilde_value, w.measured_xi_adv)
+    ok = bool(rho == rho and rho <= BETA_XI_RANK_CORRELATION)
+    return ok, (f"reading check {'holds' if ok else 'fails'}: rank correlation of beta-tilde and "
+                f"measured xi-tilde {rho:.2f} ({'<=' if ok else 'not <='} "
+                f"{BETA_XI_RANK_CORRELATION:g}; measured xi {pairs})")
+
+
+def table7_beta_claims(w: pd.DataFrame, task: str, budget: str
+                       ) -> list[tuple[str, str, str, str]]:
+    """Table 7's claim at the adopted defaults (:data:`TABLE7_BETA_CLAIM`), on
+    :func:`~safer_lit.tables.table7_beta_tilde` of ``task``: Table 7's rule
+    (:func:`table7_claims`) with the measured xi-tilde as the x-axis, beside the check on the
+    reading (:func:`table7_reading`). The rule's verdict stands only if the check holds; if it
+    fails the verdict is :data:`NOT_TESTABLE`, with the numbers; with fewer than three
+    non-failing values it is :data:`NOT_RUN` with the count. Decided before the runs:
+    docs/offpolicy_findings.md, "Table 7 at the adopted defaults: the reading"."""
+    ok, ev = _table7_rule(w, x="measured_xi_adv", key="beta_tilde_value")
+    reading_ok, reading = table7_reading(w)
+    if ok is None:
+        verdict = NOT_RUN
+    else:
+        verdict = _verdict(ok) if reading_ok else NOT_TESTABLE
+    evidence = f"{task}, `{budget}`: {ev}" + ("" if reading_ok is None else f"; {reading}")
+    return [(TABLE7_BETA_CLAIM, evidence, verdict, _paper_table7(task))]
 
 
 def _paper_table7(task: str) -> str:
@@ -593,65 +665,179 @@ _TABLE7_LABEL = r"safer(\+(mstep\.)?xi_adv=[0-9.e-]+)?"
 """SAFER's method folders in Table 7: ``safer`` and one per xi-tilde, ``safer+mstep.xi_adv=0.03``
 (:attr:`safer_lit.sweep.Job.label`), or ``safer+xi_adv=0.03`` as records written before field
 paths spell it."""
+_TABLE7_BETA_LABEL = r"safer(\+(mstep\.)?beta_tilde_value=[0-9.e-]+)?"
+"""SAFER's method folders in Table 7 at the adopted defaults: ``safer`` (beta-tilde 0.64) and one
+per other fixed beta-tilde, ``safer+mstep.beta_tilde_value=0.16`` (``sweep.grid("table7")``, or
+``safer-lit sweep --set mstep.beta_tilde_value=0.16``). Only runs whose ``config.json`` holds
+``beta_tilde_schedule`` ``fixed`` count: a plain ``safer`` record of the literal defaults does not."""
 
 
-def _table7_defaults(budget: str, task: str, results_root: Path | None) -> str:
-    runs = run_defaults(budget, task, ("safer",), results_root, overrides=True)
-    return defaults_text(runs[runs.label.str.fullmatch(_TABLE7_LABEL)])
+def _table7_defaults(budget: str, task: str, results_root: Path | None, label: str = _TABLE7_LABEL,
+                     runs_of: pd.DataFrame | None = None, knob: str | None = None) -> str:
+    """The defaults behind a Table 7 table's runs (folders ``label``; only those of ``runs_of``
+    if given), the ``knob`` the table varies left out of the comparison and named."""
+    runs = run_defaults(budget, task, ("safer",), results_root, overrides=True,
+                        ignore=() if knob is None else (knob,))
+    runs = runs[runs.label.str.fullmatch(label)]
+    if runs_of is not None:         # only the runs a table holds
+        keep = set(zip(runs_of.label, runs_of.seed))
+        runs = runs[[(a, b) in keep for a, b in zip(runs.label, runs.seed)]]
+    text = defaults_text(runs)
+    if text and knob is not None:
+        text += f" `{knob}` is the exception: each run's own value, the table's first column."
+    return text
+
+
+def _refuse_twice(ev: pd.DataFrame, by: str, name: str, task: str) -> None:
+    """Two folders with one value of the knob and one seed (a label in both spellings) would be
+    averaged as one: a ``ValueError`` naming them."""
+    twice = ev.groupby([by, "seed"]).label.unique()
+    twice = twice[twice.map(len) > 1]
+    if len(twice):
+        (value, seed), labels = next(iter(twice.items()))
+        raise ValueError(f"{task}: {name} {value:g}, seed {seed} has two runs, in "
+                         f"{sorted(labels)}; keep one (tools/reruns.py promote replaces "
+                         f"a record in its own folder)")
+
+
+def _paper_table7_beside(task: str) -> pd.DataFrame:
+    """The paper's Table 7 for ``task``, by xi-tilde: reward and cost, mean ± std."""
+    from . import paper
+
+    t7 = paper.table7()
+    t7 = t7[t7.task == task].pivot_table(index="xi_adv", columns="metric", values=["mean", "std"])
+    return pd.DataFrame({
+        "paper reward": [mean_std(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
+                         for x in t7.index],
+        "paper cost": [mean_std(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
+                       for x in t7.index]},
+        index=pd.Index([f"{x:g}" for x in t7.index], name="xi_adv"))
+
+
+def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: float | None,
+                      results_root: Path | None) -> tuple[str | None, list[tuple[str, str, str, str]]]:
+    """Table 7 at the adopted defaults for ``task``: the text (None below two beta-tilde values)
+    and its claim row."""
+    from .sweep import TABLE7_BETA_TILDE
+
+    ev = safer[safer.label.str.fullmatch(_TABLE7_BETA_LABEL) & safer.beta_tilde_schedule.eq("fixed")] \
+        if not safer.empty else safer
+    n = ev.beta_tilde_value.nunique() if not ev.empty else 0
+    if budget is None or n < 2:
+        return None, [(TABLE7_BETA_CLAIM, f"{task}: {n} beta-tilde value(s) run", NOT_RUN,
+                       _paper_table7(task))]
+    _refuse_twice(ev, "beta_tilde_value", "beta-tilde", task)
+    root = (Path(results_root) if results_root is not None else repo_root() / "results") \
+        / budget / "runs" / task
+    runs = ev[["label", "seed"]].drop_duplicates()
+    runs = runs.assign(path=[root / label / f"seed{seed}" for label, seed in
+                             zip(runs.label, runs.seed)])
+    w = table7_beta_tilde(ev, runs, bar)
+    body = pd.DataFrame({
+        "measured xi-tilde": [f"{m:.3g}" + (f" ± {sd:.2g}" if sd == sd else "")
+                              for m, sd in zip(w.measured_xi_adv, w.measured_xi_adv_std)],
+        "per seed": [", ".join(f"{v:.3g}" for _, v in sorted(d.items()))
+                     for d in w.measured_xi_adv_by_seed],
+        "worst": w.worst.values, "seeds": w.seeds.values,
+        "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
+        "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
+        "natural reward": [f"{x:.1f}" for x in w.natural_reward]},
+        index=pd.Index([f"{b:g}" + (" ★" if f is True else "") for b, f in
+                        zip(w.beta_tilde_value, w.failing)], name="beta-tilde"))
+    text = (f"**{task}**, budget `{budget}`, **at the adopted defaults**: SAFER at each fixed "
+            f"beta-tilde of `sweep.TABLE7_BETA_TILDE` ({', '.join(f'{v:g}' for v in TABLE7_BETA_TILDE)}; "
+            f"0.64, the adopted value, is the plain SAFER record). There xi-tilde enters no "
+            f"gradient, so beta-tilde is Table 7's knob and the xi-tilde each run meets is "
+            f"measured (`docs/offpolicy_findings.md`, \"Table 7 at the adopted defaults: the "
+            f"reading, decided before its runs\"; `safer-lit sweep --grid table7`, notebook 06, "
+            f"{_command(budget, '06_ablations')}). Measured xi-tilde: the mean of `progress.csv`'s "
+            f"`mstep_kl_adv` over the epochs after the eps ramp, `attack.start + attack.ramp + 1` "
+            f"to the last (`tables.measured_xi_adv`), mean ± std over seeds and per seed. Worst "
+            f"case = the one of MC and MR with the higher mean cost; mean ± std over episodes and "
+            f"seeds; ★: failing, natural reward below 10% of CVPO-vanilla's"
+            + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
+            + ". The claim takes Table 7's rule with the measured xi-tilde as its x-axis; beside "
+            f"it, the check on the reading: the rank correlation of beta-tilde and measured "
+            f"xi-tilde at most {BETA_XI_RANK_CORRELATION:g}, else \"{NOT_TESTABLE}\". "
+            + _sentences(attacker_text(ev), _table7_defaults(
+                budget, task, results_root, _TABLE7_BETA_LABEL, runs, "mstep.beta_tilde_value"))
+            + "\n\n" + _markdown(body)
+            + f"\n\nThe paper's Table 7 for {task}, by the threshold xi-tilde (beside the measured "
+            f"xi-tilde above; 50 episodes x 5 seeds):\n\n" + _markdown(_paper_table7_beside(task)))
+    return text, table7_beta_claims(w, task, budget)
+
+
+def _table7_xi_part(task: str, budget: str | None, safer: pd.DataFrame, bar: float | None,
+                    results_root: Path | None
+                    ) -> tuple[str | None, list[tuple[str, str, str, str]]]:
+    """Table 7 by the paper's knob xi-tilde for ``task`` (the records of the literal defaults):
+    the text (None below two xi-tilde values) and its claim row."""
+    from . import paper
+
+    ev = safer[safer.label.str.fullmatch(_TABLE7_LABEL)] if not safer.empty else safer
+    if not ev.empty:
+        _refuse_twice(ev, "xi_adv", "xi-tilde", task)
+    w = table7_worst_case(ev, bar) if not ev.empty else pd.DataFrame()
+    if budget is None or len(w) < 2:
+        return None, [(TABLE7_CLAIM, f"{task}: {len(w)} xi-tilde value(s) run", NOT_RUN,
+                       _paper_table7(task))]
+    t7 = paper.table7()
+    t7 = t7[t7.task == task].pivot_table(index="xi_adv", columns="metric", values=["mean", "std"])
+    body = pd.DataFrame({
+        "worst": w.worst.values, "seeds": w.seeds.values,
+        "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
+        "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
+        "natural reward": [f"{x:.1f}" for x in w.natural_reward],
+        "paper reward": [mean_std(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
+                         if x in t7.index else "-" for x in w.xi_adv],
+        "paper cost": [mean_std(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
+                       if x in t7.index else "-" for x in w.xi_adv]},
+        index=pd.Index([f"{x:g}" + (" ★" if f is True else "") for x, f in
+                        zip(w.xi_adv, w.failing)], name="xi_adv"))
+    text = (f"**{task}**, budget `{budget}`, **the paper's knob xi-tilde, the literal "
+            f"defaults**: SAFER at each xi-tilde of the paper's Table 7, the records written "
+            f"where beta-tilde follows Eq. (65) and xi-tilde acts (at the adopted defaults it "
+            f"changes no number; the configuration line says which defaults each run had); "
+            f"worst case = the one of MC and MR with the higher mean cost; mean ± std over "
+            f"episodes and seeds, the paper's over 50 episodes x 5 seeds; ★: failing, natural "
+            f"reward below 10% of CVPO-vanilla's"
+            + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
+            + ". " + _sentences(attacker_text(ev), _table7_defaults(budget, task, results_root))
+            + "\n\n" + _markdown(body))
+    return text, table7_claims(w, task, budget)
 
 
 def table7_section(results_root: Path | None = None) -> str:
-    """Table 7 from SAFER's runs at each xi-tilde (the method folders of :data:`_TABLE7_LABEL`;
-    xi-tilde read from each run's ``config.json``), beside the paper. Two folders with one
-    xi-tilde and seed (a label in both spellings) raise ``ValueError`` naming them."""
+    """Table 7 from SAFER's runs, per task of the paper's Table 7, in two readings:
+
+    * **at the adopted defaults** (beta-tilde fixed, where xi-tilde enters no gradient): SAFER
+      at each fixed beta-tilde (the method folders of :data:`_TABLE7_BETA_LABEL` whose
+      ``config.json`` says ``beta_tilde_schedule`` ``fixed``), with the xi-tilde each run meets
+      (:func:`~safer_lit.tables.table7_beta_tilde`) and the claim of
+      :func:`table7_beta_claims`, beside the paper's Table 7;
+    * **by the paper's knob xi-tilde** (the records of the literal defaults): SAFER at each
+      xi-tilde (the method folders of :data:`_TABLE7_LABEL`; xi-tilde read from each run's
+      ``config.json``), beside the paper, and the claim of :func:`table7_claims`.
+
+    Each reading's table is shown once it has two values, and each has its claim row on every
+    task. Two folders with one value and seed (a label in both spellings) raise ``ValueError``
+    naming them."""
     from . import paper
 
     parts, claims = [], []
     for task in _tasks_of(paper.table7()):
         found = budget_with_runs(task, ("safer",), results_root, plain=False)
-        ev = None if found is None else found[1]
-        bar = None
-        if ev is not None:
-            bar = failing_bar(ev)
-            ev = ev[(ev.method == "safer") & ev.label.str.fullmatch(_TABLE7_LABEL)]
-            twice = ev.groupby(["xi_adv", "seed"]).label.unique()
-            twice = twice[twice.map(len) > 1]
-            if len(twice):
-                (xi, seed), labels = next(iter(twice.items()))
-                raise ValueError(f"{task}: xi-tilde {xi:g}, seed {seed} has two runs, in "
-                                 f"{sorted(labels)}; keep one (tools/reruns.py promote replaces "
-                                 f"a record in its own folder)")
-        w = table7_worst_case(ev, bar) if ev is not None and not ev.empty else pd.DataFrame()
-        if found is None or len(w) < 2:
-            claims.append((TABLE7_CLAIM, f"{task}: {len(w)} xi-tilde value(s) run", NOT_RUN,
-                           _paper_table7(task)))
-            continue
-        budget = found[0]
-        t7 = paper.table7()
-        t7 = t7[t7.task == task].pivot_table(index="xi_adv", columns="metric", values=["mean", "std"])
-        body = pd.DataFrame({
-            "worst": w.worst.values, "seeds": w.seeds.values,
-            "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
-            "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
-            "natural reward": [f"{x:.1f}" for x in w.natural_reward],
-            "paper reward": [mean_std(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
-                             if x in t7.index else "-" for x in w.xi_adv],
-            "paper cost": [mean_std(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
-                           if x in t7.index else "-" for x in w.xi_adv]},
-            index=pd.Index([f"{x:g}" + (" ★" if f is True else "") for x, f in
-                            zip(w.xi_adv, w.failing)], name="xi_adv"))
-        parts.append(f"**{task}**, budget `{budget}`: SAFER at each xi-tilde (`safer-lit sweep "
-                     f"--grid table7`, notebook 06, {_command(budget, '06_ablations')}); worst "
-                     f"case = the one of MC and MR with the higher mean cost; mean ± std over "
-                     f"episodes and seeds, the paper's over 50 episodes x 5 seeds; ★: failing, "
-                     f"natural reward below 10% of CVPO-vanilla's"
-                     + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
-                     + ". " + _sentences(attacker_text(ev), _table7_defaults(budget, task, results_root))
-                     + "\n\n"
-                     + _markdown(body))
-        claims += table7_claims(w, task, budget)
-    head = ("_Not run yet: no SAFER runs at two or more xi-tilde values under "
-            "`results/<budget>/runs/`._" if not parts else "\n\n".join(parts))
+        budget, ev = (None, pd.DataFrame()) if found is None else found
+        bar = failing_bar(ev) if found is not None else None
+        safer = ev[ev.method == "safer"] if found is not None else ev
+        for part, rows in (_table7_beta_part(task, budget, safer, bar, results_root),
+                           _table7_xi_part(task, budget, safer, bar, results_root)):
+            if part is not None:
+                parts.append(part)
+            claims += rows
+    head = ("_Not run yet: no SAFER runs at two or more beta-tilde (adopted defaults) or "
+            "xi-tilde (literal defaults) values under `results/<budget>/runs/`._"
+            if not parts else "\n\n".join(parts))
     return head + "\n\n" + _claims_markdown(claims)
 
 # -----------------------------------------------------------------------------

@@ -11,7 +11,9 @@ Every table here is computed from the per-episode evaluations (``eval/*.csv``) a
 * **Tables 3, 6 and 8** use the same form (:func:`compare_with_paper` sets ours beside
   :func:`paper_table2_form`, the paper's rows).
 * **Table 7** (:func:`table7_worst_case`): SAFER's worst case over the MC and MR
-  attackers at each xi-tilde of Eq. (8).
+  attackers at each value of Table 7's knob: xi-tilde of Eq. (8) where beta-tilde follows
+  Eq. (65) (the literal defaults), the fixed beta-tilde at the adopted defaults, where the
+  xi-tilde each run meets is measured (:func:`measured_xi_adv`, :func:`table7_beta_tilde`).
 
 The claims read off these tables, and the sections of ``paper_repro.md`` that print
 them, are :mod:`safer_lit.report`.
@@ -30,6 +32,7 @@ __all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ON
            "largest_budget_with", "latest_table", "is_failing", "table_value", "load_evaluations",
            "table2_evaluations", "table2", "load_runs", "plain_runs", "paper_table2_form",
            "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
+           "MEASURED_XI_COLUMN", "measured_xi_adv", "table7_beta_tilde", "TABLE7_RUN_FIELDS",
            "failing_bar", "load_progress", "write_episodes", "evaluation_means",
            "table2_beside_paper", "attacker_runs", "attacker_text", "ERAS", "run_defaults", "defaults_text"]
 
@@ -116,13 +119,21 @@ def table2_evaluations(budget: str, task: str, results_root: Path | None = None)
     return ev[~ev.method.isin(ABLATION_METHODS[:3])].reset_index(drop=True)
 
 
+TABLE7_RUN_FIELDS: tuple[str, ...] = ("mstep.xi_adv", "mstep.beta_tilde_value",
+                                      "mstep.beta_tilde_schedule")
+"""The config fields :func:`load_runs` attaches by default: Table 7's two knobs and the
+schedule that says which one acts (``safer_lit.sweep.TABLE7_KNOB``)."""
+
+
 def load_runs(budget: str, task: str, results_root: Path | None = None,
-              fields: tuple[str, ...] = ("mstep.xi_adv",)) -> pd.DataFrame:
+              fields: tuple[str, ...] = TABLE7_RUN_FIELDS) -> pd.DataFrame:
     """Per-episode evaluations of every run of ``task`` under ``results/<budget>/runs/``, like
     :func:`load_evaluations` (MC/MR through the evaluation's attacker), plus ``label`` (the run's method folder:
     ``safer+mstep.xi_adv=0.03`` for a run with overrides, whose ``method`` column still says
     ``safer``) and each config field of ``fields`` (paths; the column is the last part of the
-    path) read from the run's ``config.json`` in today's shape (NaN where it has none)."""
+    path: ``xi_adv``, ``beta_tilde_value``, ``beta_tilde_schedule`` by default) read from the
+    run's ``config.json`` in today's shape (NaN where it has none; a record older than a field
+    reads as :func:`safer_lit.configs.normalize` says, e.g. ``beta_tilde_schedule`` ``dual``)."""
     import json
 
     from .configs import get as config_get, normalize
@@ -342,12 +353,14 @@ ERAS: tuple[str, ...] = ("adopted", "predated", "neither")
 
 
 def run_defaults(budget: str, task: str, methods: tuple[str, ...],
-                 results_root: Path | None = None, overrides: bool = False) -> pd.DataFrame:
+                 results_root: Path | None = None, overrides: bool = False,
+                 ignore: tuple[str, ...] = ()) -> pd.DataFrame:
     """One row per evaluated off-policy run of ``methods`` on ``task`` under
     ``results/<budget>/runs/`` (a run with an evaluation file at the task's eps, as the tables
     read them): ``label``, ``method``, ``seed`` and ``era`` (:func:`safer_lit.configs.defaults_era`
-    of its ``config.json``). Runs with overrides (``safer+mstep.xi_adv=0.03``) only if
-    ``overrides``; on-policy runs, which :data:`~safer_lit.configs.ADOPTED` does not cover, never."""
+    of its ``config.json``, not comparing the paths of ``ignore``). Runs with overrides
+    (``safer+mstep.xi_adv=0.03``) only if ``overrides``; on-policy runs, which
+    :data:`~safer_lit.configs.ADOPTED` does not cover, never."""
     import json
 
     from .configs import defaults_era, normalize
@@ -363,7 +376,7 @@ def run_defaults(budget: str, task: str, methods: tuple[str, ...],
         if values.get("method") not in methods:      # also an unknown method: not a table's
             continue
         cls = config_class(values["method"])
-        era = defaults_era(cls.__name__, normalize(cls, values))
+        era = defaults_era(cls.__name__, normalize(cls, values), ignore)
         if era is not None:
             rows.append({"label": run.parent.name, "method": values["method"],
                          "seed": int(run.name[4:]), "era": era})
@@ -464,34 +477,138 @@ def attacker_text(evals: pd.DataFrame, per_method: bool = False) -> str:
 # Table 7: the worst case over MC and MR at each xi-tilde
 # -----------------------------------------------------------------------------
 
-def table7_worst_case(evals: pd.DataFrame, bar: float | None = None) -> pd.DataFrame:
-    """Table 7 from SAFER's per-episode evaluations with an ``xi_adv`` column: per xi-tilde,
-    the worst-case setting (the one of MC and MR with the higher mean cost, MC on a tie),
-    its reward and cost (mean and std over episodes and seeds), and the natural reward.
-    ``failing`` is the 10% rule, natural reward below ``bar`` (:func:`failing_bar`), or
-    ``None`` without a bar.
+def table7_worst_case(evals: pd.DataFrame, bar: float | None = None,
+                      by: str = "xi_adv") -> pd.DataFrame:
+    """Table 7 from SAFER's per-episode evaluations with a ``by`` column, the knob (``xi_adv``,
+    or ``beta_tilde_value`` at the adopted defaults): per value, the worst-case setting (the
+    one of MC and MR with the higher mean cost, MC on a tie), its reward and cost (mean and
+    std over episodes and seeds), and the natural reward. ``failing`` is the 10% rule,
+    natural reward below ``bar`` (:func:`failing_bar`), or ``None`` without a bar. The first
+    column is ``by``; rows are sorted by it.
 
     The paper: "the worst case cost is the maximum cost under MC and MR attackers and the
     worst case reward is the corresponding reward".
     """
-    cols = ["xi_adv", "worst", "reward", "reward_std", "cost", "cost_std", "natural_reward",
+    if not isinstance(by, str) or by not in evals.columns:
+        raise ValueError(f"table7_worst_case groups by a column of the evaluations; got "
+                         f"by={by!r}, columns are {list(evals.columns)}")
+    cols = [by, "worst", "reward", "reward_std", "cost", "cost_std", "natural_reward",
             "seeds", "episodes", "failing"]
     ev = evals[evals.method == "safer"] if "method" in evals.columns else evals
     rows = []
-    for xi, g in ev.groupby("xi_adv"):
-        by = g.groupby("attack")
-        if not {"mc", "mr"} <= set(by.groups):
+    for value, g in ev.groupby(by):
+        per_attack = g.groupby("attack")
+        if not {"mc", "mr"} <= set(per_attack.groups):
             continue
-        means = by.cost.mean()
+        means = per_attack.cost.mean()
         worst = "mc" if means["mc"] >= means["mr"] else "mr"
         w = g[g.attack == worst]
         nat = g[g.attack == "natural"].reward
-        rows.append({"xi_adv": float(xi), "worst": worst, "reward": w.reward.mean(),
+        rows.append({by: float(value), "worst": worst, "reward": w.reward.mean(),
                      "reward_std": w.reward.std(), "cost": w.cost.mean(), "cost_std": w.cost.std(),
                      "natural_reward": nat.mean() if len(nat) else float("nan"),
                      "seeds": w.seed.nunique(), "episodes": len(w),
                      "failing": None if bar is None else bool(nat.mean() < bar)})
-    return pd.DataFrame(rows, columns=cols).sort_values("xi_adv").reset_index(drop=True)
+    return pd.DataFrame(rows, columns=cols).sort_values(by).reset_index(drop=True)
+
+
+MEASURED_XI_COLUMN = "mstep_kl_adv"
+"""The ``progress.csv`` column whose mean after the eps ramp is a run's measured xi-tilde: the
+adversarial KL of Eq. (8) the M-step met, per epoch."""
+
+
+def measured_xi_adv(run: str | Path) -> float:
+    """The xi-tilde a run meets (Table 7 at the adopted defaults): the mean of its
+    ``progress.csv`` column :data:`MEASURED_XI_COLUMN` over the epochs after the eps ramp
+    (Eq. 67) has reached its full size, epoch ``start + ramp + 1`` to the last, ``start`` and
+    ``ramp`` the run's ``attack.start`` and ``attack.ramp`` from its ``config.json`` (either
+    shape: today's nested one, or the flat ``eps_start`` / ``eps_ramp`` of old records, read by
+    :func:`safer_lit.configs.normalize`). Raises ``FileNotFoundError`` for a missing file and
+    ``ValueError`` for a missing column, no epoch after the ramp, or a missing value there."""
+    import json
+
+    from .configs import get as config_get, normalize
+    from .learners import config_class
+
+    run = Path(run)
+    config, progress = run / "config.json", run / "progress.csv"
+    for f in (config, progress):
+        if not f.exists():
+            raise FileNotFoundError(f"{f} does not exist: the measured xi-tilde of a run needs "
+                                    f"its config.json (the eps schedule) and progress.csv")
+    values = json.loads(config.read_text())
+    if "method" not in values:
+        raise ValueError(f"{config} names no method, so its config cannot be read")
+    cfg = normalize(config_class(values["method"]), values)
+    start, ramp = config_get(cfg, "attack.start"), config_get(cfg, "attack.ramp")
+    log = pd.read_csv(progress)
+    missing = [c for c in ("epoch", MEASURED_XI_COLUMN) if c not in log.columns]
+    if missing:
+        raise ValueError(f"{progress} has no column {missing[0]!r}, which the measured xi-tilde "
+                         f"reads (an off-policy run's log); its columns are {list(log.columns)}")
+    first = int(start) + int(ramp) + 1
+    after = log[log.epoch >= first]
+    if after.empty:
+        last = "none" if log.empty else f"{int(log.epoch.max())}"
+        raise ValueError(f"{progress}: no epoch after the eps ramp; the measured xi-tilde "
+                         f"averages epochs {first} (attack.start {start} + attack.ramp {ramp} + 1) "
+                         f"to the last, and the last epoch logged is {last}")
+    gaps = after.epoch[after[MEASURED_XI_COLUMN].isna()]
+    if len(gaps):
+        raise ValueError(f"{progress}: {MEASURED_XI_COLUMN} is missing at epoch(s) "
+                         f"{[int(e) for e in gaps]} after the eps ramp")
+    return float(after[MEASURED_XI_COLUMN].mean())
+
+
+def table7_beta_tilde(evals: pd.DataFrame, runs: pd.DataFrame,
+                      bar: float | None = None) -> pd.DataFrame:
+    """Table 7 at the adopted defaults: :func:`table7_worst_case` by ``beta_tilde_value``, with
+    the xi-tilde each value meets. ``evals``: SAFER's per-episode evaluations of one task with
+    ``label``, ``seed`` and ``beta_tilde_value`` columns (:func:`load_runs`); ``runs``: a row
+    per run with ``label``, ``seed`` and ``path``, its run directory (``sweep.collect``'s
+    ``runs``; ``task`` too if both have it), of which each run of ``evals`` needs one.
+
+    Adds, per beta-tilde, ``measured_xi_adv`` (the mean over seeds of each run's
+    :func:`measured_xi_adv`), ``measured_xi_adv_std`` (their std; NaN for one seed) and
+    ``measured_xi_adv_by_seed`` (``{seed: value}``), after the ``beta_tilde_value`` column."""
+    need = {"label", "seed", "beta_tilde_value"} - set(evals.columns)
+    if need:
+        raise ValueError(f"table7_beta_tilde needs the evaluation columns {sorted(need)} "
+                         f"(tables.load_runs attaches beta_tilde_value); got {list(evals.columns)}")
+    need = {"label", "seed", "path"} - set(runs.columns)
+    if need:
+        raise ValueError(f"table7_beta_tilde needs the run columns {sorted(need)}; got "
+                         f"{list(runs.columns)}")
+    ev = evals[evals.method == "safer"] if "method" in evals.columns else evals
+    w = table7_worst_case(ev, bar, by="beta_tilde_value")
+    keys = ["task", "label", "seed"] if "task" in ev.columns and "task" in runs.columns \
+        else ["label", "seed"]
+    per_run = ev.groupby(keys, sort=True).beta_tilde_value.first().reset_index()
+    # two folders of one beta-tilde and seed (a label in two spellings) would count one seed twice
+    same = [*keys[:-2], "beta_tilde_value", "seed"]
+    twice = per_run[per_run.duplicated(same, keep=False)]
+    if len(twice):
+        first = twice.iloc[0]
+        labels = sorted(twice[(twice[same] == first[same]).all(axis=1)].label)
+        raise ValueError(f"beta-tilde {first.beta_tilde_value:g}, seed {first.seed} has two "
+                         f"runs, in {labels}; keep one (tools/reruns.py promote replaces a "
+                         f"record in its own folder)")
+    paths = runs.drop_duplicates(keys).set_index(keys).path
+    absent = [k for k in per_run[keys].itertuples(index=False, name=None) if k not in paths.index]
+    if absent:
+        raise ValueError(f"no run directory for {absent[0]} among the runs given "
+                         f"({len(paths)} of them); table7_beta_tilde measures each run's xi-tilde")
+    per_run["measured_xi_adv"] = [measured_xi_adv(paths.loc[k]) for k in
+                                  per_run[keys].itertuples(index=False, name=None)]
+    g = per_run.groupby("beta_tilde_value")
+    stats = pd.DataFrame({"measured_xi_adv": g.measured_xi_adv.mean(),
+                          "measured_xi_adv_std": g.measured_xi_adv.std(),
+                          "measured_xi_adv_by_seed": g.apply(
+                              lambda r: dict(zip(r.seed.astype(int), r.measured_xi_adv)),
+                              include_groups=False)})
+    w = w.merge(stats, left_on="beta_tilde_value", right_index=True, how="left")
+    front = ["beta_tilde_value", "measured_xi_adv", "measured_xi_adv_std", "measured_xi_adv_by_seed"]
+    return w[front + [c for c in w.columns if c not in front]].reset_index(drop=True)
 
 
 def failing_bar(evals: pd.DataFrame) -> float | None:
