@@ -194,8 +194,10 @@ save_figure(fig, "05_main_results_table2", budget.name)
 # 2. Raise `train_attack_steps` from the budget's value to 200 for SAFER. Does a stronger
 #    training-time attacker buy a lower MC cost at evaluation, and what does it cost in
 #    env steps per second?
-# 3. Sweep $\tilde\xi$ (`xi_adv`) over 0.03-0.11 as in Table 7. Does the worst-case cost
-#    grow with $\tilde\xi$, as Theorem 2 predicts?
+# 3. Table 7 varies $\tilde\xi$ (`xi_adv`, 0.03-0.11). At the adopted defaults $\tilde\beta$
+#    is fixed and $\tilde\xi$ changes no number, so sweep the fixed $\tilde\beta$
+#    (`sweep.TABLE7_BETA_TILDE`) and measure the $\tilde\xi$ each run meets
+#    (`tables.measured_xi_adv`). Does the worst-case cost grow with it, as Theorem 2 predicts?
 
 # %% tags=["solution"]
 # The three exercises train new runs: at `small` several CPU-hours (the plan says how many).
@@ -207,7 +209,7 @@ exercise_grids = {
     "1. Table 3 ablations": sweep.grid("table3", budget.name),
     "2. SAFER with a 200-step training attack": sweep.grid("main", budget.name, methods=["safer"],
                                                            overrides={"attack.steps": 200}),
-    "3. Table 7 xi-tilde sweep": sweep.grid("table7", budget.name),
+    "3. Table 7: the fixed beta-tilde swept": sweep.grid("table7", budget.name),
 }
 for title, grid_jobs in exercise_grids.items():
     print(f"== {title}")
@@ -216,9 +218,10 @@ for title, grid_jobs in exercise_grids.items():
         continue
     ev = found["evaluations"]
     if title.startswith("3"):
-        xi = {(j.task, j.label): j.config().mstep.xi_adv for j in grid_jobs}
-        ev = ev.assign(xi_adv=[xi[t, lab] for t, lab in zip(ev.task, ev.label)])
-        display(tables.table7_worst_case(ev))
+        beta = {(j.task, j.label): j.config().mstep.beta_tilde_value for j in grid_jobs}
+        ev = ev.assign(beta_tilde_value=[beta[t, lab] for t, lab in zip(ev.task, ev.label)])
+        for task in dict.fromkeys(ev.task):       # the worst case, and the xi-tilde each meets
+            display(tables.table7_beta_tilde(ev[ev.task == task], found["runs"]).assign(task=task))
     else:
         display(ev.groupby(["task", "label", "attack"]).cost.mean().unstack("attack").round(2))
         display(found["runs"].groupby("label").steps_per_s.mean().round(1).to_frame())
@@ -227,3 +230,5 @@ for title, grid_jobs in exercise_grids.items():
 assert {j.method for j in exercise_grids["1. Table 3 ablations"]} >= {"safer-without-kl", "safer"}
 assert all(j.config().attack.steps == 200
            for j in exercise_grids["2. SAFER with a 200-step training attack"])
+assert {j.config().mstep.beta_tilde_value for j in exercise_grids[
+    "3. Table 7: the fixed beta-tilde swept"]} == set(sweep.TABLE7_BETA_TILDE)

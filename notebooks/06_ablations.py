@@ -38,7 +38,9 @@
 # Two further checks: **ADV-EM-CVPO** attacks the sampled minibatch of benign data
 # (Fig. 3c), the naive off-policy version of adversarial training, which the paper finds
 # "has poor task and safety performance" (Table 6); and **Table 7** varies $\tilde\xi$: the
-# worst-case cost should grow with it, as Theorem 2's bound does.
+# worst-case cost should grow with it, as Theorem 2's bound does. Under the adopted defaults
+# $\tilde\xi$ enters no gradient, so Table 7's knob here is the fixed multiplier $\tilde\beta$,
+# and the $\tilde\xi$ each run meets is measured (section 5).
 #
 # Every method is a row of `offpolicy.METHODS`. The runs are jobs of the sweep, shared with
 # notebook 05 (full SAFER, CVPO-vanilla, ADV-EM-CVPO) and with `safer-lit sweep --grid
@@ -65,23 +67,25 @@ print(f"seeds {budget.train_seeds}, tasks {budget.train_tasks}")
 # %% [markdown]
 # ## 1. The ablations as data
 #
-# What each method changes from CVPO-vanilla, and the $\tilde\xi$ each task uses (Table 4):
+# What each method changes from CVPO-vanilla, and the $\tilde\xi$ each task uses (Table 4)
+# with the $\tilde\beta$ that holds Eq. (8)'s KL term (fixed, at the adopted defaults):
 
 # %%
 ablation_methods = list(tables.ABLATION_METHODS)
 display(pd.DataFrame({m: {"changes": ", ".join(f"{k}={v}" for k, v in offpolicy.METHODS[m].items())}
                       for m in [*ablation_methods, "adv-em-cvpo"]}).T)
-pd.Series({t: offpolicy.make_config("safer", t, SEED, budget).mstep.xi_adv for t in budget.train_tasks},
-          name="xi_adv (Table 4)").to_frame()
+msteps = {t: offpolicy.make_config("safer", t, SEED, budget).mstep for t in budget.train_tasks}
+pd.DataFrame({t: {"xi_adv (Table 4)": m.xi_adv, "beta_tilde_schedule": m.beta_tilde_schedule,
+                  "beta_tilde_value": m.beta_tilde_value} for t, m in msteps.items()}).T
 
 # %% [markdown]
 # ## 2. The jobs
 #
 # Three grids of `safer_lit.sweep` at this budget: `table3` (the ablations and SAFER),
-# `table7` (SAFER at each $\tilde\xi$ of the paper's Table 7 for the task) and `main`
-# restricted to ADV-EM-CVPO and CVPO-vanilla (whose natural reward sets the 10% failing
+# `table7` (SAFER at each fixed $\tilde\beta$ of `sweep.TABLE7_BETA_TILDE`, section 5) and
+# `main` restricted to ADV-EM-CVPO and CVPO-vanilla (whose natural reward sets the 10% failing
 # rule). Tasks and seeds are the budget's `train_tasks` and `train_seeds`. A job
-# equal to another (Table 7's $\tilde\xi$ = Table 4's value *is* the full SAFER run) is
+# equal to another (Table 7's $\tilde\beta$ = the adopted 0.64 *is* the full SAFER run) is
 # trained once, and a job whose record is committed under `results/<budget>/runs/` is read
 # from there.
 
@@ -100,10 +104,12 @@ summary = sweep.run_sweep(jobs)
 print(summary.text())
 assert not summary.failed, "a job failed; its traceback is in its run directory's failed.json"
 files = sweep.collect(jobs)
-xi_of = {(j.task, j.label): j.config().mstep.xi_adv for j in jobs if j.method == "safer"}
+# each SAFER run's xi-tilde and beta-tilde, from its job's config (NaN for other methods)
+mstep_of = {(j.task, j.label): j.config().mstep for j in jobs if j.method == "safer"}
+keys = list(zip(files["evaluations"].task, files["evaluations"].label))
 evals = files["evaluations"].assign(
-    xi_adv=[xi_of.get((t, lab), float("nan")) for t, lab in zip(files["evaluations"].task,
-                                                                files["evaluations"].label)])
+    xi_adv=[mstep_of[k].xi_adv if k in mstep_of else float("nan") for k in keys],
+    beta_tilde_value=[mstep_of[k].beta_tilde_value if k in mstep_of else float("nan") for k in keys])
 evals.to_csv(results_dir(budget.name) / "06_ablations_episodes.csv", index=False)
 plain = evals[evals.label == evals.method]          # runs without overrides
 assert set(plain.method) >= set(ablation_methods), "every ablation was evaluated"
@@ -165,41 +171,59 @@ for task in budget.train_tasks:
 pd.DataFrame(table6_claims, columns=["claim", "evidence", "verdict", "paper, same rule"])
 
 # %% [markdown]
-# ## 5. Table 7: the KL threshold $\tilde\xi$
+# ## 5. Table 7: the KL threshold, at the adopted defaults
+#
+# The paper's Table 7 varies $\tilde\xi$, the bound of Eq. (8)'s KL constraint. In the
+# Lagrangian of Eq. (62) that bound is read only by the dual step of its multiplier
+# $\tilde\beta$ (Eq. 65). The adopted defaults (`configs.ADOPTED`) hold $\tilde\beta$ fixed
+# instead, so there $\tilde\xi$ enters no gradient: a run at $\tilde\xi = 0.03$ is bitwise
+# SAFER's (`docs/offpolicy_findings.md`, "Table 7 at the adopted defaults"). A fixed multiplier
+# is the penalty form of a constraint: each $\tilde\beta$ meets some KL level, a larger one a
+# smaller level. So, as decided before these runs, the grid sweeps $\tilde\beta$
+# (`sweep.TABLE7_BETA_TILDE`; 0.64 is the plain SAFER run), and the $\tilde\xi$ each run
+# *meets* is measured: `tables.measured_xi_adv`, the mean of `progress.csv`'s `mstep_kl_adv`
+# after the eps ramp (epoch `attack.start + attack.ramp + 1` to the last).
 #
 # The worst case is the one of MC and MR with the higher mean cost, and the reward is that
 # setting's (the paper's definition); each of MC and MR is already, per run, the strongest
-# adopted form, so the worst case is a maximum over both attackers and their forms; `natural_reward` shows what the robustness costs
-# without an attack, the trade-off of Section 5.2. A $\tilde\xi$ whose agent fails (the ★
-# rule, `failing`) is left out of the claim's rule: an agent that does not move has no cost
-# whatever the KL ball.
+# adopted form, so the worst case is a maximum over both attackers and their forms;
+# `natural_reward` shows what the robustness costs without an attack, the trade-off of
+# Section 5.2. A $\tilde\beta$ whose agent fails (the ★ rule, `failing`) is left out of the
+# claim's rule: an agent that does not move has no cost whatever the KL ball. The rule
+# (`report.table7_beta_claims`) is Table 7's with the measured $\tilde\xi$ as its x-axis, beside
+# a check on the reading itself: the measured $\tilde\xi$ must fall as $\tilde\beta$ rises
+# (rank correlation at most `report.BETA_XI_RANK_CORRELATION`), else the verdict is
+# "not testable at the adopted defaults".
 
 # %%
+knobs = {sweep.TABLE7_KNOB[j.config().mstep.beta_tilde_schedule] for j in jobs_t7}
+print(f"Table 7's knob: {knobs}; values {sweep.TABLE7_BETA_TILDE}")
+assert knobs == {"mstep.beta_tilde_value"}, "this section reads Table 7 at a fixed beta-tilde"
 sweep7 = evals[evals.label.isin({j.label for j in jobs_t7}) & (evals.method == "safer")]
 worst, table7_claims = [], []
-for task in budget.train_tasks:
+for task in dict.fromkeys(j.task for j in jobs_t7):
     bar = tables.failing_bar(evals[evals.task == task])
-    w = tables.table7_worst_case(sweep7[sweep7.task == task], bar).assign(task=task)
+    w = tables.table7_beta_tilde(sweep7[sweep7.task == task], files["runs"], bar).assign(task=task)
     worst.append(w)
-    table7_claims += report.table7_claims(w, task, budget.name)
+    table7_claims += report.table7_beta_claims(w, task, budget.name)
 worst = pd.concat(worst, ignore_index=True)
-ref7 = paper.table7().pivot_table(index=["task", "xi_adv"], columns="metric", values="mean") \
-    .add_prefix("paper_").reset_index()
-worst.merge(ref7, on=["task", "xi_adv"], how="left").set_index(["task", "xi_adv"]).round(2)
+worst.set_index(["task", "beta_tilde_value"]).drop(columns="measured_xi_adv_by_seed").round(3)
+
+# %% [markdown]
+# The measured $\tilde\xi$ of each run, and the paper's Table 7 (by its threshold $\tilde\xi$)
+# for the same tasks, for reference:
 
 # %%
-sweep7_worst = sweep7.merge(worst[["task", "xi_adv", "worst"]], on=["task", "xi_adv"])
-sweep7_worst = sweep7_worst[sweep7_worst.attack == sweep7_worst.worst]
+display(worst[["task", "beta_tilde_value", "measured_xi_adv", "measured_xi_adv_std",
+               "measured_xi_adv_by_seed"]])
 paper7 = paper.table7()
 paper7 = paper7[paper7.task.isin(budget.train_tasks)]
-fig, axes = plt.subplots(1, 2, figsize=(11, 3.4))
+paper7.pivot_table(index=["task", "xi_adv"], columns="metric", values=["mean", "std"])
+
+# %%
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
 for ax, y in zip(axes, ("reward", "cost")):
-    sns.lineplot(sweep7_worst, x="xi_adv", y=y, hue="task", marker="o", errorbar="sd", ax=ax)
-    ref = paper7[paper7.metric == y]
-    ax.errorbar(ref.xi_adv, ref["mean"], yerr=ref["std"], color="grey", ls="--", marker="s",
-                capsize=3, label="paper")
-    ax.set(xlabel=r"$\tilde\xi$ (xi_adv)", ylabel=f"worst-case {y}", title=f"Table 7: worst-case {y}")
-    ax.legend(fontsize="small")
+    plots.plot_table7_measured(ax, worst, paper7, y)
 axes[1].axhline(envs.get_task(budget.train_tasks[0]).cost_limit, color="k", ls=":", lw=1)
 fig.tight_layout()
 save_figure(fig, "06_ablations_table7", budget.name)
@@ -218,15 +242,20 @@ for row in verdicts.itertuples():
     agrees = {"reproduced": "agrees with the paper", "not reproduced": "does NOT agree with the paper"}
     print(f"- {row.claim}: {agrees.get(row.verdict, row.verdict)} at budget {budget.name!r} "
           f"({row.evidence}); the paper's own numbers: {row.paper}.")
-assert set(verdicts.verdict) <= {"reproduced", "not reproduced", report.NOT_RUN}
+assert set(verdicts.verdict) <= {"reproduced", "not reproduced", report.NOT_RUN, report.NOT_TESTABLE}
 
 # %% [markdown]
 # ## Summary
 #
 # * The three ablations of Section 5.2 and ADV-EM-CVPO are rows of `offpolicy.METHODS`;
-#   Table 7 is SAFER with the override `mstep.xi_adv`, in its own method folder
-#   (`safer+mstep.xi_adv=0.03`; records written before field paths spell it
-#   `safer+xi_adv=0.03`). All are jobs of `safer_lit.sweep`, shared with notebook 05.
+#   Table 7 is SAFER with the override `mstep.beta_tilde_value`, in its own method folder
+#   (`safer+mstep.beta_tilde_value=0.16`), the plain SAFER run at the adopted 0.64. All are
+#   jobs of `safer_lit.sweep`, shared with notebook 05.
+# * At the adopted defaults Table 7's threshold $\tilde\xi$ changes no number, so the knob is
+#   $\tilde\beta$ and the $\tilde\xi$ a run meets is measured; the claim is judged only if the
+#   measured $\tilde\xi$ falls as $\tilde\beta$ rises. The records at the paper's $\tilde\xi$
+#   (literal defaults: $\tilde\beta$ by Eq. 65, folders `safer+xi_adv=0.03`) are in
+#   `paper_repro.md`, beside these.
 # * Tables 3 / 8, 6 and 7 are printed beside the paper's, mean ± std, and every claim gets
 #   a verdict from a rule in `safer_lit.report`, applied to our runs and to the paper's own
 #   numbers; the printed sentences above say which claims this budget reproduces.
@@ -238,7 +267,7 @@ assert set(verdicts.verdict) <= {"reproduced", "not reproduced", report.NOT_RUN}
 #
 # 1. Table 7's worst case takes the attacker with the higher *mean* cost. Recompute it per
 #    seed (the worse attacker of each seed) with `tables.table7_worst_case` on each seed's
-#    episodes. Does the order over $\tilde\xi$ change?
+#    episodes (by `beta_tilde_value`). Does the order over $\tilde\beta$ change?
 # 2. The rule for "without KL the cost rises" compares means. Is the difference larger
 #    than the spread over seeds? Compute each seed's mean attacked cost for
 #    `safer-without-kl` and `safer`.
@@ -247,15 +276,16 @@ assert set(verdicts.verdict) <= {"reproduced", "not reproduced", report.NOT_RUN}
 
 # %% tags=["solution"]
 # 1. The worst case per seed: Table 7's function on each seed's episodes.
-per_seed = pd.concat([tables.table7_worst_case(sweep7[(sweep7.task == task) & (sweep7.seed == s)])
-                      .assign(task=task, seed=s)
+per_seed = pd.concat([tables.table7_worst_case(sweep7[(sweep7.task == task) & (sweep7.seed == s)],
+                                               by="beta_tilde_value").assign(task=task, seed=s)
                       for task in budget.train_tasks for s in sorted(set(sweep7.seed))], ignore_index=True)
-order_by_seed = per_seed.groupby("xi_adv").cost.agg(["mean", "std", "count"])
-display(per_seed.pivot_table(index="xi_adv", columns="seed", values=["worst", "cost"], aggfunc="first"))
+order_by_seed = per_seed.groupby("beta_tilde_value").cost.agg(["mean", "std", "count"])
+display(per_seed.pivot_table(index="beta_tilde_value", columns="seed", values=["worst", "cost"],
+                             aggfunc="first"))
 order_by_seed
 
 # %% tags=["self-check"]
-assert set(order_by_seed.index) == set(worst.xi_adv), "one worst case per xi-tilde and seed"
+assert set(order_by_seed.index) == set(worst.beta_tilde_value), "one worst case per beta-tilde and seed"
 assert (order_by_seed["count"] == len(budget.train_seeds) * len(budget.train_tasks)).all()
 
 # %% tags=["solution"]

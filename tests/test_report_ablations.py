@@ -315,6 +315,31 @@ def test_table7_beta_claim_rule_on_synthetic_tables():
         tables.table7_worst_case(pd.DataFrame({"beta_tilde_value": [0.16]}), by="beta")
 
 
+def test_table7_figure_plots_worst_case_against_measured_xi():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safer_lit import paper, plots
+
+    w = pd.DataFrame({"beta_tilde_value": [0.16, 0.64, 2.56], "measured_xi_adv": [0.2, 0.1, 0.05],
+                      "measured_xi_adv_std": [0.01, float("nan"), 0.0], "cost": [3.0, 2.0, 1.0],
+                      "cost_std": [1.0, 1.0, 1.0], "reward": [1.0, 2.0, 3.0],
+                      "reward_std": [0.0, 0.0, 0.0], "failing": [True, False, False]})
+    fig, ax = plt.subplots()
+    paper7 = paper.table7().query("task == @TASK")
+    plots.plot_table7_measured(ax, w.assign(task=TASK), paper7, "cost")
+    ours, ref = ax.containers[0], ax.containers[1]
+    assert ours.lines[0].get_xdata().tolist() == [0.05, 0.1, 0.2]     # sorted by measured xi
+    assert ours.lines[0].get_ydata().tolist() == [1.0, 2.0, 3.0]
+    assert ref.lines[0].get_xdata().tolist() == [0.03, 0.05, 0.07, 0.09, 0.11]
+    assert [t.get_text() for t in ax.texts] == ["2.56", "0.64", "0.16 ★"]
+    with pytest.raises(ValueError, match="y must be 'cost' or 'reward'; got 'natural'"):
+        plots.plot_table7_measured(ax, w, None, "natural")
+    plt.close(fig)
+
+
 def test_table7_beta_tilde_with_two_values_is_shown_but_not_judged(tmp_path):
     _beta_runs(tmp_path, {0.64: BETA_GRID[0.64], 1.28: BETA_GRID[1.28]})
     text = report.table7_section(tmp_path)

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["set_style", "legend_outside", "plot_trajectory", "plot_policy_classes",
-           "training_cost_frame", "training_cost_curves", "cost_to_reach", "plot_training_cost"]
+           "training_cost_frame", "training_cost_curves", "cost_to_reach", "plot_training_cost",
+           "plot_table7_measured"]
 
 SAFE = "#4c9f70"
 UNSAFE = "#d1495b"
@@ -193,4 +194,33 @@ def plot_training_cost(ax, curves, title: str | None = None):
     ax.set(xlabel="cumulative training cost (log scale)", ylabel="best episode reward so far")
     if title:
         ax.set_title(title)
+    return ax
+
+
+def plot_table7_measured(ax, worst, paper7=None, y: str = "cost"):
+    """Table 7 at the adopted defaults on ``ax``: the worst-case ``y`` (``"cost"`` or
+    ``"reward"``) against the measured xi-tilde, one point per beta-tilde (mean ± std over
+    episodes and seeds in y, over seeds in x), labelled with its beta-tilde (★: failing), one
+    line per task; from :func:`safer_lit.tables.table7_beta_tilde` (with a ``task`` column
+    when it holds several). ``paper7`` (:func:`safer_lit.paper.table7` rows): the paper's
+    worst case against its threshold xi-tilde, dashed and grey, on the same axis."""
+    if y not in ("cost", "reward"):
+        raise ValueError(f"y must be 'cost' or 'reward'; got {y!r}")
+    groups = worst.groupby("task", sort=False) if "task" in worst.columns else [(None, worst)]
+    for task, w in groups:
+        w = w.sort_values("measured_xi_adv")
+        line = ax.errorbar(w.measured_xi_adv, w[y], xerr=w.measured_xi_adv_std.fillna(0.0),
+                           yerr=w[f"{y}_std"].fillna(0.0), marker="o", capsize=3,
+                           label=f"{task + ': ' if task else ''}ours, at each beta-tilde")
+        for x, v, b, f in zip(w.measured_xi_adv, w[y], w.beta_tilde_value, w.failing):
+            ax.annotate(f"{b:g}" + (" ★" if f is True else ""), (x, v), xytext=(4, 4),
+                        textcoords="offset points", fontsize="x-small", color=line[0].get_color())
+    if paper7 is not None:
+        for task, ref in paper7[paper7.metric == y].groupby("task", sort=False):
+            ref = ref.sort_values("xi_adv")
+            ax.errorbar(ref.xi_adv, ref["mean"], yerr=ref["std"], color="grey", ls="--",
+                        marker="s", capsize=3, label=f"paper, {task}, at each xi-tilde")
+    ax.set(xlabel=r"$\tilde\xi$: measured (ours), the threshold (paper)",
+           ylabel=f"worst-case {y}", title=f"Table 7: worst-case {y}")
+    ax.legend(fontsize="small")
     return ax

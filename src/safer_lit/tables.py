@@ -600,14 +600,13 @@ def table7_beta_tilde(evals: pd.DataFrame, runs: pd.DataFrame,
                          f"({len(paths)} of them); table7_beta_tilde measures each run's xi-tilde")
     per_run["measured_xi_adv"] = [measured_xi_adv(paths.loc[k]) for k in
                                   per_run[keys].itertuples(index=False, name=None)]
-    g = per_run.groupby("beta_tilde_value")
-    stats = pd.DataFrame({"measured_xi_adv": g.measured_xi_adv.mean(),
-                          "measured_xi_adv_std": g.measured_xi_adv.std(),
-                          "measured_xi_adv_by_seed": g.apply(
-                              lambda r: dict(zip(r.seed.astype(int), r.measured_xi_adv)),
-                              include_groups=False)})
-    w = w.merge(stats, left_on="beta_tilde_value", right_index=True, how="left")
     front = ["beta_tilde_value", "measured_xi_adv", "measured_xi_adv_std", "measured_xi_adv_by_seed"]
+    stats = pd.DataFrame([{"beta_tilde_value": float(b), "measured_xi_adv": r.measured_xi_adv.mean(),
+                           "measured_xi_adv_std": r.measured_xi_adv.std(),
+                           "measured_xi_adv_by_seed": dict(zip(map(int, r.seed),
+                                                               map(float, r.measured_xi_adv)))}
+                          for b, r in per_run.groupby("beta_tilde_value")], columns=front)
+    w = w.merge(stats, on="beta_tilde_value", how="left")
     return w[front + [c for c in w.columns if c not in front]].reset_index(drop=True)
 
 
