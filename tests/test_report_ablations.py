@@ -457,3 +457,19 @@ def test_table2_leaves_the_ablations_out(tmp_path):
     assert "without" not in text
     ev = tables.table2_evaluations("small", TASK, tmp_path)
     assert set(ev.method) == {"cvpo-vanilla", "safer", "adv-em-cvpo"}
+
+
+def test_table7_beta_tilde_compares_only_the_seeds_every_value_has(tmp_path):
+    """The plain SAFER record has more seeds than the beta-tilde grid: the report sets the
+    values side by side on their shared seeds only."""
+    _beta_runs(tmp_path)
+    _beta_run(tmp_path, 0.64, 2, 0.5, 40, 40)           # a third seed of the plain record only
+    text = report.table7_section(tmp_path)
+    assert "on the seeds every beta-tilde value has (0, 1)" in text
+    assert "| 0.64 | 0.25 ± 0.18 | 0.125, 0.375 | mr | 2 | 300.0 ± 0.0 | 4.0 ± 0.0 | 300.0 |" in text
+    # no seed shared at all: not judged, and said so
+    other = tmp_path / "other"
+    _run(other, "cvpo-vanilla", "cvpo-vanilla", evals=_same([400, 400], [0, 0], [10, 10], [10, 10]))
+    _beta_run(other, 0.16, 0, 0.25, 8, 1)
+    _beta_run(other, 0.64, 3, 0.125, 2, 4)
+    assert "2 beta-tilde values run, but no seed shared by all of them" in report.table7_section(other)

@@ -727,6 +727,13 @@ def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: f
         return None, [(TABLE7_BETA_CLAIM, f"{task}: {n} beta-tilde value(s) run", NOT_RUN,
                        _paper_table7(task))]
     _refuse_twice(ev, "beta_tilde_value", "beta-tilde", task)
+    # the decided rule sets the values side by side on the same seeds, and the plain SAFER
+    # record has more seeds than the grid: only the seeds every value has count
+    shared = set.intersection(*(set(g.seed) for _, g in ev.groupby("beta_tilde_value")))
+    if not shared:
+        return None, [(TABLE7_BETA_CLAIM, f"{task}: {n} beta-tilde values run, but no seed "
+                       f"shared by all of them", NOT_RUN, _paper_table7(task))]
+    ev = ev[ev.seed.isin(shared)]
     root = (Path(results_root) if results_root is not None else repo_root() / "results") \
         / budget / "runs" / task
     runs = ev[["label", "seed"]].drop_duplicates()
@@ -754,7 +761,8 @@ def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: f
             f"`mstep_kl_adv` over the epochs after the eps ramp, `attack.start + attack.ramp + 1` "
             f"to the last (`tables.measured_xi_adv`), mean ± std over seeds and per seed. Worst "
             f"case = the one of MC and MR with the higher mean cost; mean ± std over episodes and "
-            f"seeds; ★: failing, natural reward below 10% of CVPO-vanilla's"
+            f"seeds, on the seeds every beta-tilde value has ({', '.join(map(str, sorted(shared)))}); "
+            f"★: failing, natural reward below 10% of CVPO-vanilla's"
             + ("" if bar is not None else " (not applied: no CVPO-vanilla run)")
             + ". The claim takes Table 7's rule with the measured xi-tilde as its x-axis; beside "
             f"it, the check on the reading: the rank correlation of beta-tilde and measured "
