@@ -107,7 +107,8 @@ from safer_lit.budgets import BUDGET_NAMES, Budget, get_budget
 from safer_lit.progress import progress
 
 __all__ = ["Job", "JobResult", "SweepSummary", "LEARNERS", "SETTINGS", "GRIDS", "config_class",
-           "TABLE7_BETA_TILDE", "TABLE7_KNOB", "grid", "validate", "job_dir", "eval_files", "is_finished", "parse_label",
+           "TABLE7_BETA_TILDE", "TABLE7_KNOB", "grid", "validate", "job_dir", "eval_files",
+           "is_finished", "parse_label",
            "canonical_label", "record_folder", "recorded_dir",
            "finished_dir", "job_agent", "collect", "collect_if_finished", "run_job", "run_sweep"]
 
