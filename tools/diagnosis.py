@@ -115,12 +115,16 @@ def main() -> None:
     ap.add_argument("--markdown", action="store_true",
                     help="a markdown table for docs/ (labels without the settings every run shares)")
     args = ap.parse_args()
+    res = table(args.root, args.task, args.seeds)
+    if res.empty:
+        raise SystemExit(f"no SAFER run with a CVPO-vanilla control on {args.task}, seeds "
+                         f"{args.seeds}, under {args.root}: every seed needs both finished")
     if args.markdown:
-        print(markdown(table(args.root, args.task, args.seeds)))
+        print(markdown(res))
         return
     with pd.option_context("display.width", 250, "display.max_colwidth", 90,
                            "display.float_format", "{:.1f}".format):
-        print(table(args.root, args.task, args.seeds).to_string(index=False))
+        print(res.to_string(index=False))
 
 
 if __name__ == "__main__":
