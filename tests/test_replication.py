@@ -578,3 +578,26 @@ def test_promote_replication_rejects_what_it_must_not_replace(area):
         replication.promote_replication(slot, "intel-x")
     assert (slot / "done.json").exists() and (record / "done.json").exists()
     assert set(before) - set(snapshot(results)) == {str((record / AGENT).relative_to(results))}
+
+
+def test_promote_replication_refuses_extra_files_and_finishes_a_promotion_cut_short(area):
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    (record / AGENT).unlink()
+    _set(live, 2, "ep_reward", "1.0")
+    replication.mirror(live, record)
+    slot = results / "smoke" / "replications" / tag / REL
+    (record / "NOTES.md").write_text("a file the archive would not keep")
+    with pytest.raises(ValueError, match=r"holds files a record does not \(NOTES.md"):
+        replication.promote_replication(slot, "intel-x")
+    (record / "NOTES.md").unlink()
+    # cut short between removing the old record and renaming the new one into its place
+    staged = record.with_name(record.name + replication.PROMOTING)
+    replication.copy_run(slot, staged)
+    archived = results / "archive" / "runs" / "intel-x" / "smoke" / REL
+    replication.copy_run(record, archived)
+    shutil.rmtree(record)
+    got, moved = replication.promote_replication(slot, "intel-x")
+    assert got == record and not staged.exists() and (record / AGENT).exists()
+    assert replication.paired_replications(results / "smoke") == [(archived, moved)]

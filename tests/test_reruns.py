@@ -120,6 +120,26 @@ def test_promote_replications_copies_a_worktrees_replication_in_and_promotes_it(
     assert (archived / "replications" / "amd-x" / rel / "progress.csv").read_text().endswith("6.0\n")
     assert not (results / "small" / "replications" / "amd-x" / rel).exists()
     assert "promoted results/small/runs/ball-circle/ppol/seed1" in capsys.readouterr().out
-    # a second time: the record ships an agent now, so nothing is replaced
-    with pytest.raises(SystemExit, match="already ships agent.pt"):
-        reruns.main(["promote-replications", "--archive", "old-cpu", str(worktree)])
+    # a second time it only finishes what is done already: nothing changes
+    before = sorted((p.relative_to(tmp_path), p.read_bytes()) for p in results.rglob("*") if p.is_file())
+    reruns.main(["promote-replications", "--archive", "old-cpu", str(worktree)])
+    assert sorted((p.relative_to(tmp_path), p.read_bytes())
+                  for p in results.rglob("*") if p.is_file()) == before
+    # --archive belongs to promote-replications; a bad path is a clear exit, not a traceback
+    with pytest.raises(SystemExit):
+        reruns.main(["list", "--archive", "x"])
+    with pytest.raises(SystemExit, match="is not a replication"):
+        reruns.main(["promote-replications", "--archive", "old-cpu", str(tmp_path / "foo")])
+
+
+def test_promote_replications_checks_every_replication_before_changing_any(reruns, tmp_path):
+    results = tmp_path / "results"
+    area = tmp_path / "wt" / "results" / "small" / "replications" / "amd-x" / "ball-circle"
+    good, bad = area / "ppol" / "seed0", area / "sa-ppol" / "seed0"
+    for rel, replica in (("ppol", good), ("sa-ppol", bad)):
+        make_run(results / "small" / "runs" / "ball-circle" / rel / "seed0", rel)
+        make_run(replica, rel)
+    (good / "agent.pt").write_bytes(b"weights")          # the second ships no agent
+    with pytest.raises(SystemExit, match="has no agent.pt"):
+        reruns.main(["promote-replications", "--archive", "old-cpu", str(good), str(bad)])
+    assert not (results / "archive").exists() and not (results / "small" / "replications").exists()

@@ -37,7 +37,8 @@ from pathlib import Path
 from safer_lit.budgets import BUDGET_NAMES
 from safer_lit.paths import repo_root
 from safer_lit.replication import (archive_superseded, copy_run, mirror, promote_replication,
-                                   record_of, replica_parts, same_config, same_run)
+                                   promotion_places, record_of, replica_parts, same_config,
+                                   same_run)
 
 KEPT = repo_root() / "results" / "reruns"
 
@@ -57,11 +58,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--archive", help="promote-replications: the archive folder name of the "
                     "replaced records (results/archive/runs/NAME/)")
     args = ap.parse_intermixed_args(argv)
+    if args.archive is not None and args.action != "promote-replications":
+        ap.error(f"--archive is an option of promote-replications, not of {args.action}")
     if args.action == "promote-replications":
         if args.runs_root is None or not args.archive:
             ap.error("promote-replications needs --archive NAME and at least one REPLICATION")
-        for replica in [args.runs_root, *args.methods]:
-            record, moved = promote_replications_one(Path(replica), args.archive)
+        for record, moved in promote_replications([Path(r) for r in [args.runs_root, *args.methods]],
+                                                  args.archive):
             print(f"promoted {record.relative_to(repo_root())}; replication beside its archived "
                   f"record: {moved.relative_to(repo_root())}")
         return
@@ -97,24 +100,31 @@ def main(argv: list[str] | None = None) -> None:
             print(f"restored {rel}: {n} file(s)")
 
 
-def promote_replications_one(replica: Path, archive: str) -> tuple[Path, Path]:
-    """Copy ``replica`` into this repository's replication area when it lies elsewhere (a
-    pinned worktree's ``results/``), then :func:`~safer_lit.replication.promote_replication`."""
-    tag, rel = replica_parts(replica)
-    budget = replica.parents[4].name
-    if budget not in BUDGET_NAMES:
-        raise SystemExit(f"{replica}: {budget!r} is not a budget ({list(BUDGET_NAMES)})")
-    here = repo_root() / "results" / budget / "replications" / tag / rel
-    if replica.resolve() != here.resolve():
-        if not (replica / "done.json").exists():
-            raise SystemExit(f"{replica} is not a finished replication (no done.json)")
-        if (here / "done.json").exists() and not same_run(replica, here):
-            raise SystemExit(f"{here} already holds another replication; {replica} not copied")
-        copy_run(replica, here, changed_only=True)
-    try:
-        return promote_replication(here, archive)
-    except ValueError as err:
-        raise SystemExit(str(err)) from err
+def promote_replications(replicas: list[Path], archive: str) -> list[tuple[Path, Path]]:
+    """Promote each of ``replicas`` (:func:`~safer_lit.replication.promote_replication`), all
+    checked before any is changed; one that lies outside this repository's replication area (a
+    pinned worktree's ``results/``) is copied in first."""
+    results = repo_root() / "results"
+    plan = []
+    for replica in replicas:
+        try:
+            tag, rel = replica_parts(replica)
+            budget = replica.parents[4].name
+            if budget not in BUDGET_NAMES:
+                raise ValueError(f"{replica}: {budget!r} is not a budget ({list(BUDGET_NAMES)})")
+            here = results / budget / "replications" / tag / rel
+            if (here / "done.json").exists() and not same_run(replica, here):
+                raise ValueError(f"{here} already holds another replication; {replica} not copied")
+            promotion_places(replica, archive, record=results / budget / "runs" / rel)
+        except ValueError as err:
+            raise SystemExit(str(err)) from err
+        plan.append((replica, here))
+    done = []
+    for replica, here in plan:
+        if replica.resolve() != here.resolve():
+            copy_run(replica, here, changed_only=True)
+        done.append(promote_replication(here, archive))
+    return done
 
 
 def promote(task: str, methods: list[str]) -> None:

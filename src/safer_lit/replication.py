@@ -51,7 +51,8 @@ __all__ = ["REPLICATIONS", "TIMING_COLUMNS", "record_parts", "replication_dir", 
            "run_files", "copy_run",
            "same_config", "same_run", "mirror", "tables_dir", "Comparison", "compare",
            "replications", "archived_record", "superseded_replications", "paired_replications",
-           "replica_parts", "archive_replication", "archive_superseded", "promote_replication",
+           "replica_parts", "archive_replication", "archive_superseded", "promotion_places",
+           "promote_replication",
            "replicate"]
 
 REPLICATIONS = "replications"
@@ -461,44 +462,76 @@ def archived_record(budget_dir: str | os.PathLike, rel: str | os.PathLike,
     return None
 
 
+PROMOTING = ".promoting"
+"""Suffix of the folder :func:`promote_replication` builds the new record in, beside the old."""
+
+
+def promotion_places(replica: str | os.PathLike, name: str,
+                     record: str | os.PathLike | None = None) -> tuple[Path, Path, Path]:
+    """``(record, archived record, archived replication)`` of :func:`promote_replication`,
+    after its checks (nothing is changed here). ``record`` defaults to the one beside
+    ``replica`` (``<budget>/runs/<task>/<label>/seed<k>``); give it for a replication that lies
+    in another tree (a worktree's). Raises ``ValueError`` naming the problem."""
+    replica = Path(replica)
+    tag, rel = replica_parts(replica)
+    if not isinstance(name, str) or not name or "/" in name or name in (".", "..", REPLICATIONS):
+        raise ValueError(f"archive name must be one folder name; got {name!r}")
+    for f in (RunDir.DONE, RunDir.AGENT):
+        if not (replica / f).exists():
+            raise ValueError(f"{replica} has no {f}: only a finished replication that ships its "
+                             f"agent can become a record")
+    record = replica.parents[4] / "runs" / rel if record is None else Path(record)
+    budget_dir = record.parents[3]
+    archived = budget_dir.parent / "archive" / "runs" / name / budget_dir.name / rel
+    place = archived.parents[2] / REPLICATIONS / tag / rel
+    staged = record.with_name(record.name + PROMOTING)
+    swapped = same_run(record, replica) or (not record.exists() and same_run(staged, replica))
+    # a promotion cut short after the swap needs no checks of the record: it only finishes
+    if not (swapped and (archived / RunDir.DONE).exists()):
+        if not (record / RunDir.DONE).exists():
+            raise ValueError(f"{replica} has no record at {record}")
+        if not same_config(replica, record):
+            raise ValueError(f"{replica} is not a replication of {record}: their configs differ")
+        if (record / RunDir.AGENT).exists():
+            raise ValueError(f"{record} already ships {RunDir.AGENT}; it is kept, and {replica} "
+                             f"stays a replication")
+        # the archive keeps the record's mirrored files; anything else would be lost
+        extra = sorted(set(f for f in record.rglob("*") if f.is_file()) - set(run_files(record)))
+        if extra:
+            raise ValueError(f"{record} holds files a record does not ({extra[0].name}, ...); "
+                             f"move them away first")
+        if archived.exists() and not same_run(record, archived):
+            raise ValueError(f"{archived} already holds another run; nothing was changed")
+    if place.exists() and not same_run(replica, place):
+        raise ValueError(f"{place} already holds another run; nothing was changed")
+    return record, archived, place
+
+
 def promote_replication(replica: str | os.PathLike, name: str) -> tuple[Path, Path]:
     """Make the finished replication ``replica`` its record: for a record that ships no agent
     and cannot be re-trained bit for bit here (trained on another CPU before runs wrote their
     agents), so that its row ships one (issue 22). Return ``(record, moved replication)``.
 
-    The record is archived first, as it is, at
-    ``<results>/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``; then the replication's
-    files replace it in ``<results>/<budget>/runs/``; then the replication moves beside the
-    archived record (:func:`archive_replication`), where ``paired_replications`` still sets the
-    two side by side. Raises ``ValueError``, with nothing changed, when ``replica`` is not a
-    finished replication of a record of its config, when the record already ships an agent
-    (it needs no replacing), or when the archive place holds another run.
+    The record is copied to ``<results>/archive/runs/<name>/<budget>/<task>/<label>/seed<k>``
+    as it is; the replication's files, copied beside it first, then take its place in
+    ``<results>/<budget>/runs/``; last, the replication moves beside the archived record
+    (:func:`archive_replication`), where ``paired_replications`` still sets the two side by
+    side. A promotion cut short is finished by calling again. Raises ``ValueError`` with
+    nothing changed (:func:`promotion_places`): not a finished replication shipping an agent,
+    no record of its config, a record that ships its own agent or holds other files, or an
+    archive place that holds another run.
     """
     replica = Path(replica)
-    _, rel = replica_parts(replica)
-    if not isinstance(name, str) or not name or "/" in name or name in (".", "..", REPLICATIONS):
-        raise ValueError(f"archive name must be one folder name; got {name!r}")
-    if not (replica / RunDir.DONE).exists():
-        raise ValueError(f"{replica} is not finished (no {RunDir.DONE}); only a finished "
-                         f"replication can become a record")
-    budget_dir = replica.parents[4]
-    record = budget_dir / "runs" / rel
-    if not (record / RunDir.DONE).exists():
-        raise ValueError(f"{replica} has no record at {record}")
-    if not same_config(replica, record):
-        raise ValueError(f"{replica} is not a replication of {record}: their configs differ")
-    if (record / RunDir.AGENT).exists():
-        raise ValueError(f"{record} already ships {RunDir.AGENT}; it is kept, and {replica} "
-                         f"stays a replication")
-    archived = budget_dir.parent / "archive" / "runs" / name / budget_dir.name / rel
-    if archived.exists() and not same_run(record, archived):
-        raise ValueError(f"{archived} already holds another run; nothing was changed")
-    place = archived.parents[2] / REPLICATIONS / replica_parts(replica)[0] / rel
-    if place.exists() and not same_run(replica, place):
-        raise ValueError(f"{place} already holds another run; nothing was changed")
-    copy_run(record, archived, changed_only=True)
-    shutil.rmtree(record)
-    copy_run(replica, record)
+    record, archived, _ = promotion_places(replica, name)
+    staged = record.with_name(record.name + PROMOTING)
+    if not same_run(record, replica):
+        if record.exists():
+            if staged.exists():
+                shutil.rmtree(staged)
+            copy_run(replica, staged)                    # the new record, whole, beside the old
+            copy_run(record, archived, changed_only=True)
+            shutil.rmtree(record)
+        os.replace(staged, record)
     return record, archive_replication(replica, archived)
 
 
