@@ -419,8 +419,9 @@ def test_table7_reads_the_sweeps_field_path_labels_as_well_as_the_old_ones(tmp_p
         for s in ("natural", "mc", "mr"):
             _episodes("safer", s, [100, 100], [cost, cost]).to_csv(
                 d / f"{s}_eps0.05_n2_k200_srun.csv", index=False)
-        _config(tmp_path, label, 0, **{"mstep.xi_adv": xi})
-    _config(tmp_path, "safer", 0)
+        _config(tmp_path, label, 0, **{"mstep.xi_adv": xi, "mstep.beta_tilde_schedule": "dual"})
+    # xi-tilde acts only where beta-tilde follows Eq. (65): records of the literal defaults
+    _config(tmp_path, "safer", 0, **{"mstep.beta_tilde_schedule": "dual"})
     text = report.table7_section(tmp_path)
     for xi in ("0.03", "0.05", "0.07"):
         assert f"| {xi} |" in text
@@ -428,7 +429,8 @@ def test_table7_reads_the_sweeps_field_path_labels_as_well_as_the_old_ones(tmp_p
     # the same xi-tilde and seed in both spellings would be averaged as one: refused
     d = tmp_path / "small" / "runs" / "ball-circle" / "safer+mstep.xi_adv=0.03" / "seed0" / "eval"
     shutil.copytree(tmp_path / "small" / "runs" / "ball-circle" / "safer+xi_adv=0.03" / "seed0" / "eval", d)
-    _config(tmp_path, "safer+mstep.xi_adv=0.03", 0, **{"mstep.xi_adv": 0.03})
+    _config(tmp_path, "safer+mstep.xi_adv=0.03", 0, **{"mstep.xi_adv": 0.03,
+                                                       "mstep.beta_tilde_schedule": "dual"})
     with pytest.raises(ValueError, match=r"xi-tilde 0.03, seed 0 has two runs"):
         report.table7_section(tmp_path)
 

@@ -2,6 +2,7 @@
 known numbers (exact rows and verdicts), and the claims' rules on the paper's own numbers."""
 
 import json
+import shutil
 
 import pandas as pd
 import pytest
@@ -189,9 +190,10 @@ def _beta_run(root, beta, seed, kl, mc, mr, natural=300, label=None, start=0, ra
     return d
 
 
-# per beta-tilde: the KL of seeds 0 and 1 (dyadic, so their means are exact), MC and MR costs
-BETA_GRID = {0.16: ((0.25, 0.75), 8, 1), 0.64: ((0.125, 0.375), 2, 4),
-             1.28: ((0.0625, 0.1875), 2, 0), 2.56: ((0.03125, 0.09375), 1, 0)}
+# per beta-tilde: the KL of seeds 0-2, the grid's seeds at `small` (a, 2a, 3a: dyadic, so their
+# means are exact and their std is a), MC and MR costs
+BETA_GRID = {0.16: ((0.25, 0.5, 0.75), 8, 1), 0.64: ((0.125, 0.25, 0.375), 2, 4),
+             1.28: ((0.0625, 0.125, 0.1875), 2, 0), 2.56: ((0.03125, 0.0625, 0.09375), 1, 0)}
 
 
 def _beta_runs(root, grid=BETA_GRID, natural=None):
@@ -247,19 +249,20 @@ def test_table7_beta_tilde_table_and_claim(tmp_path):
     assert w[["beta_tilde_value", "measured_xi_adv", "worst", "cost", "seeds", "failing"]
              ].to_dict("list") == {
         "beta_tilde_value": [0.16, 0.64, 1.28, 2.56], "measured_xi_adv": [0.5, 0.25, 0.125, 0.0625],
-        "worst": ["mc", "mr", "mc", "mc"], "cost": [8.0, 4.0, 2.0, 1.0], "seeds": [2, 2, 2, 2],
+        "worst": ["mc", "mr", "mc", "mc"], "cost": [8.0, 4.0, 2.0, 1.0], "seeds": [3, 3, 3, 3],
         "failing": [False, False, False, False]}
-    assert w.measured_xi_adv_by_seed.tolist() == [{0: 0.25, 1: 0.75}, {0: 0.125, 1: 0.375},
-                                                  {0: 0.0625, 1: 0.1875}, {0: 0.03125, 1: 0.09375}]
-    assert w.measured_xi_adv_std.tolist() == pytest.approx([0.5 / 2 ** 0.5, 0.25 / 2 ** 0.5,
-                                                            0.125 / 2 ** 0.5, 0.0625 / 2 ** 0.5])
+    assert w.measured_xi_adv_by_seed.tolist() == [{0: 0.25, 1: 0.5, 2: 0.75},
+                                                  {0: 0.125, 1: 0.25, 2: 0.375},
+                                                  {0: 0.0625, 1: 0.125, 2: 0.1875},
+                                                  {0: 0.03125, 1: 0.0625, 2: 0.09375}]
+    assert w.measured_xi_adv_std.tolist() == pytest.approx([0.25, 0.125, 0.0625, 0.03125])
     # a run without its directory cannot be measured
     with pytest.raises(ValueError, match=r"no run directory for \('safer', 1\)"):
         tables.table7_beta_tilde(safer, runs[(runs.label != "safer") | (runs.seed != 1)], None)
     text = report.table7_section(tmp_path)
     assert "**ball-circle**, budget `small`, **at the adopted defaults**" in text
-    assert "| 0.16 | 0.5 ± 0.35 | 0.25, 0.75 | mc | 2 | 300.0 ± 0.0 | 8.0 ± 0.0 | 300.0 |" in text
-    assert "| 0.64 | 0.25 ± 0.18 | 0.125, 0.375 | mr | 2 | 300.0 ± 0.0 | 4.0 ± 0.0 | 300.0 |" in text
+    assert "| 0.16 | 0.5 ± 0.25 | 0.25, 0.5, 0.75 | mc | 3 | 300.0 ± 0.0 | 8.0 ± 0.0 | 300.0 |" in text
+    assert "| 0.64 | 0.25 ± 0.12 | 0.125, 0.25, 0.375 | mr | 3 | 300.0 ± 0.0 | 4.0 ± 0.0 | 300.0 |" in text
     assert "| 0.05 | 552.5 ± 113.2 | 1.7 ± 2.5 |" in text          # the paper's Table 7 beside
     assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: rank correlation 1.00; cost "
             f"1.00 at measured xi 0.0625 (beta-tilde 2.56) -> 8.00 at 0.5 (beta-tilde 0.16); "
@@ -267,8 +270,8 @@ def test_table7_beta_tilde_table_and_claim(tmp_path):
             f"(<= -0.6; measured xi 0.5 at 0.16, 0.25 at 0.64, 0.125 at 1.28, 0.0625 at 2.56) | "
             f"reproduced | holds (rank correlation 1.00; cost 1.70 at xi 0.03 -> 5.35 at 0.11) |"
             ) in text
-    # the plain SAFER run is the only folder of the xi-tilde reading here: one value, not shown
-    assert f"| {report.TABLE7_CLAIM} | ball-circle: 1 xi-tilde value(s) run | not run" in text
+    # the plain SAFER run has a fixed beta-tilde, so it is no point of the xi-tilde curve
+    assert f"| {report.TABLE7_CLAIM} | ball-circle: 0 xi-tilde value(s) run | not run" in text
     assert "the literal defaults**" not in text
     # the same beta-tilde and seed in two spellings would count a seed twice: refused
     _beta_run(tmp_path, 0.16, 0, 0.25, 8, 1, label="safer+beta_tilde_value=0.16")
@@ -279,8 +282,8 @@ def test_table7_beta_tilde_table_and_claim(tmp_path):
 def test_table7_reading_check_fails_when_measured_xi_rises_with_beta_tilde(tmp_path):
     # the rule alone would say reproduced (cost rises with the measured xi-tilde), but the
     # measured xi-tilde rises with beta-tilde: the reading fails, and with it the verdict
-    rising = {0.16: ((0.03125, 0.09375), 1, 0), 0.64: ((0.0625, 0.1875), 2, 0),
-              1.28: ((0.125, 0.375), 2, 4), 2.56: ((0.25, 0.75), 8, 1)}
+    rising = {0.16: ((0.03125, 0.0625, 0.09375), 1, 0), 0.64: ((0.0625, 0.125, 0.1875), 2, 0),
+              1.28: ((0.125, 0.25, 0.375), 2, 4), 2.56: ((0.25, 0.5, 0.75), 8, 1)}
     _beta_runs(tmp_path, rising)
     text = report.table7_section(tmp_path)
     assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: rank correlation 1.00; cost "
@@ -343,7 +346,7 @@ def test_table7_figure_plots_worst_case_against_measured_xi():
 def test_table7_beta_tilde_with_two_values_is_shown_but_not_judged(tmp_path):
     _beta_runs(tmp_path, {0.64: BETA_GRID[0.64], 1.28: BETA_GRID[1.28]})
     text = report.table7_section(tmp_path)
-    assert "| 1.28 | 0.125 ± 0.088 | 0.0625, 0.188 | mc | 2 |" in text
+    assert "| 1.28 | 0.125 ± 0.062 | 0.0625, 0.125, 0.188 | mc | 3 |" in text
     assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: 2 non-failing beta-tilde "
             f"value(s) run, 3 needed | not run at this budget |") in text
 
@@ -463,10 +466,17 @@ def test_table7_beta_tilde_compares_only_the_seeds_every_value_has(tmp_path):
     """The plain SAFER record has more seeds than the beta-tilde grid: the report sets the
     values side by side on their shared seeds only."""
     _beta_runs(tmp_path)
-    _beta_run(tmp_path, 0.64, 2, 0.5, 40, 40)           # a third seed of the plain record only
+    _beta_run(tmp_path, 0.64, 3, 0.5, 40, 40)           # a fourth seed of the plain record only
+    text = report.table7_section(tmp_path)
+    assert "on the seeds every beta-tilde value has (0, 1, 2)" in text
+    assert "| 0.64 | 0.25 ± 0.12 | 0.125, 0.25, 0.375 | mr | 3 | 300.0 ± 0.0 | 4.0 ± 0.0 | 300.0 |" in text
+    # a value without one of the grid's seeds: shown on the shared ones, but not judged
+    shutil.rmtree(tmp_path / "small" / "runs" / TASK / "safer+mstep.beta_tilde_value=1.28" / "seed2")
     text = report.table7_section(tmp_path)
     assert "on the seeds every beta-tilde value has (0, 1)" in text
-    assert "| 0.64 | 0.25 ± 0.18 | 0.125, 0.375 | mr | 2 | 300.0 ± 0.0 | 4.0 ± 0.0 | 300.0 |" in text
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: incomplete, beta-tilde 1.28 "
+            f"lacks seed(s) 2; so far: rank correlation") in text
+    assert text.count(f"| {report.NOT_RUN} |") >= 1
     # no seed shared at all: not judged, and said so
     other = tmp_path / "other"
     _run(other, "cvpo-vanilla", "cvpo-vanilla", evals=_same([400, 400], [0, 0], [10, 10], [10, 10]))

@@ -225,6 +225,10 @@ def test_table7_grid_rejects_a_set_knob_and_an_unknown_schedule():
         sweep.grid("table7", "small", overrides={"mstep.beta_tilde_schedule": "step"})
     with pytest.raises(ValueError, match=r"ppol/seed0 has no such field"):
         sweep.grid("table7", "small", methods=["ppol"])
+    # an off-policy method without Eq. (8)'s KL would get five copies of one job
+    for method in ("cvpo-vanilla", "safer-without-kl"):
+        with pytest.raises(ValueError, match=rf"which '{method}' does not have.*--methods safer"):
+            sweep.grid("table7", "small", methods=[method])
 
 
 def test_every_method_maps_to_its_learner_statically():

@@ -31,7 +31,7 @@ from typing import Callable, Sequence
 
 import pandas as pd
 
-from .budgets import BUDGET_NAMES
+from .budgets import BUDGET_NAMES, get_budget
 from .paths import repo_root
 from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, attacker_text,
                      budget_with_runs, compare_with_paper, defaults_text, failing_bar, is_failing,
@@ -629,19 +629,26 @@ def table7_reading(w: pd.DataFrame) -> tuple[bool | None, str]:
                 f"{BETA_XI_RANK_CORRELATION:g}; measured xi {pairs})")
 
 
-def table7_beta_claims(w: pd.DataFrame, task: str, budget: str
+def table7_beta_claims(w: pd.DataFrame, task: str, budget: str, missing: str = ""
                        ) -> list[tuple[str, str, str, str]]:
     """Table 7's claim at the adopted defaults (:data:`TABLE7_BETA_CLAIM`), on
     :func:`~safer_lit.tables.table7_beta_tilde` of ``task``: Table 7's rule
     (:func:`table7_claims`) with the measured xi-tilde as the x-axis, beside the check on the
     reading (:func:`table7_reading`). The rule's verdict stands only if the check holds; if it
     fails the verdict is :data:`NOT_TESTABLE`, with the numbers; with fewer than three
-    non-failing values it is :data:`NOT_RUN` with the count. Decided before the runs:
-    docs/offpolicy_findings.md, "Table 7 at the adopted defaults: the reading"."""
+    non-failing values it is :data:`NOT_TESTABLE` with the count once every value of
+    ``sweep.TABLE7_BETA_TILDE`` has run, :data:`NOT_RUN` before. ``missing`` names the seeds of
+    the grid some value still lacks (then :data:`NOT_RUN`: the rule compares every value on the
+    grid's seeds). Decided before the runs: docs/offpolicy_findings.md, "Table 7 at the adopted
+    defaults: the reading"."""
+    from .sweep import TABLE7_BETA_TILDE
+
     ok, ev = _table7_rule(w, x="measured_xi_adv", key="beta_tilde_value")
     reading_ok, reading = table7_reading(w)
-    if ok is None:
-        verdict = NOT_RUN
+    if missing:
+        verdict, ev = NOT_RUN, f"incomplete, {missing}; so far: {ev}"
+    elif ok is None:
+        verdict = NOT_TESTABLE if set(TABLE7_BETA_TILDE) <= set(w.beta_tilde_value) else NOT_RUN
     else:
         verdict = _verdict(ok) if reading_ok else NOT_TESTABLE
     evidence = f"{task}, `{budget}`: {ev}" + ("" if reading_ok is None else f"; {reading}")
@@ -733,7 +740,12 @@ def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: f
     if not shared:
         return None, [(TABLE7_BETA_CLAIM, f"{task}: {n} beta-tilde values run, but no seed "
                        f"shared by all of them", NOT_RUN, _paper_table7(task))]
-    ev = ev[ev.seed.isin(shared)]
+    safer_runs, ev = ev, ev[ev.seed.isin(shared)]
+    want = set(get_budget(budget).train_seeds)
+    lack = {f"{b:g}": sorted(want - set(g.seed)) for b, g in safer_runs.groupby("beta_tilde_value")
+            if want - set(g.seed)} if budget in BUDGET_NAMES else {}
+    missing = "; ".join(f"beta-tilde {b} lacks seed(s) {', '.join(map(str, k))}"
+                        for b, k in lack.items())
     root = (Path(results_root) if results_root is not None else repo_root() / "results") \
         / budget / "runs" / task
     runs = ev[["label", "seed"]].drop_duplicates()
@@ -772,7 +784,7 @@ def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: f
             + "\n\n" + _markdown(body)
             + f"\n\nThe paper's Table 7 for {task}, by the threshold xi-tilde (beside the measured "
             f"xi-tilde above; 50 episodes x 5 seeds):\n\n" + _markdown(_paper_table7_beside(task)))
-    return text, table7_beta_claims(w, task, budget)
+    return text, table7_beta_claims(w, task, budget, missing)
 
 
 def _table7_xi_part(task: str, budget: str | None, safer: pd.DataFrame, bar: float | None,
@@ -782,7 +794,10 @@ def _table7_xi_part(task: str, budget: str | None, safer: pd.DataFrame, bar: flo
     the text (None below two xi-tilde values) and its claim row."""
     from . import paper
 
-    ev = safer[safer.label.str.fullmatch(_TABLE7_LABEL)] if not safer.empty else safer
+    # only where beta-tilde follows Eq. (65) does xi-tilde act; the plain SAFER record of the
+    # adopted defaults (fixed beta-tilde) is no point of this curve
+    ev = safer[safer.label.str.fullmatch(_TABLE7_LABEL) & safer.beta_tilde_schedule.eq("dual")] \
+        if not safer.empty else safer
     if not ev.empty:
         _refuse_twice(ev, "xi_adv", "xi-tilde", task)
     w = table7_worst_case(ev, bar) if not ev.empty else pd.DataFrame()

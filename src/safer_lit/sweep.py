@@ -300,6 +300,11 @@ def _table7_axis(task: str, method: str, seed: int, budget: str,
                          f"needs mstep.beta_tilde_schedule in {list(TABLE7_KNOB)}; job "
                          f"{plain.name} has " + ("no such field (no SAFER M-step)"
                                                  if schedule is None else repr(schedule)))
+    if not flat.get("mstep.adversarial_kl"):
+        # beta-tilde and xi-tilde belong to Eq. (8)'s KL term: without it every job is one job
+        raise ValueError(f"grid 'table7' varies beta-tilde or xi-tilde of the adversarial KL of "
+                         f"Eq. (8), which {method!r} does not have (mstep.adversarial_kl is "
+                         f"False); Table 7 is SAFER's ablation: --methods safer")
     knob = TABLE7_KNOB[schedule]
     # the grid sets the knob per job; a value for every job would make them one job
     given = {configs.resolve(config_class(method), k) for k in extra}
