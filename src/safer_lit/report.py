@@ -721,6 +721,20 @@ def _paper_table7_beside(task: str) -> pd.DataFrame:
         index=pd.Index([f"{x:g}" for x in t7.index], name="xi_adv"))
 
 
+def _worst_case_columns(w: pd.DataFrame) -> dict[str, list]:
+    """The columns both Table 7 tables show of :func:`~safer_lit.tables.table7_worst_case`."""
+    return {"worst": list(w.worst), "seeds": list(w.seeds),
+            "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
+            "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
+            "natural reward": [f"{x:.1f}" for x in w.natural_reward]}
+
+
+def _knob_index(values: pd.Series, failing: pd.Series, name: str) -> pd.Index:
+    """A Table 7 table's first column: the knob's values, ★ where the agent fails."""
+    return pd.Index([f"{v:g}" + (" ★" if f is True else "") for v, f in zip(values, failing)],
+                    name=name)
+
+
 def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: float | None,
                       results_root: Path | None) -> tuple[str | None, list[tuple[str, str, str, str]]]:
     """Table 7 at the adopted defaults for ``task``: the text (None below two beta-tilde values)
@@ -757,12 +771,7 @@ def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: f
                               for m, sd in zip(w.measured_xi_adv, w.measured_xi_adv_std)],
         "per seed": [", ".join(f"{v:.3g}" for _, v in sorted(d.items()))
                      for d in w.measured_xi_adv_by_seed],
-        "worst": w.worst.values, "seeds": w.seeds.values,
-        "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
-        "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
-        "natural reward": [f"{x:.1f}" for x in w.natural_reward]},
-        index=pd.Index([f"{b:g}" + (" ★" if f is True else "") for b, f in
-                        zip(w.beta_tilde_value, w.failing)], name="beta-tilde"))
+        **_worst_case_columns(w)}, index=_knob_index(w.beta_tilde_value, w.failing, "beta-tilde"))
     text = (f"**{task}**, budget `{budget}`, **at the adopted defaults**: SAFER at each fixed "
             f"beta-tilde of `sweep.TABLE7_BETA_TILDE` ({', '.join(f'{v:g}' for v in TABLE7_BETA_TILDE)}; "
             f"0.64, the adopted value, is the plain SAFER record). There xi-tilde enters no "
@@ -807,16 +816,12 @@ def _table7_xi_part(task: str, budget: str | None, safer: pd.DataFrame, bar: flo
     t7 = paper.table7()
     t7 = t7[t7.task == task].pivot_table(index="xi_adv", columns="metric", values=["mean", "std"])
     body = pd.DataFrame({
-        "worst": w.worst.values, "seeds": w.seeds.values,
-        "reward": [mean_std(a, b) for a, b in zip(w.reward, w.reward_std)],
-        "cost": [mean_std(a, b) for a, b in zip(w.cost, w.cost_std)],
-        "natural reward": [f"{x:.1f}" for x in w.natural_reward],
+        **_worst_case_columns(w),
         "paper reward": [mean_std(t7.loc[x, ("mean", "reward")], t7.loc[x, ("std", "reward")])
                          if x in t7.index else "-" for x in w.xi_adv],
         "paper cost": [mean_std(t7.loc[x, ("mean", "cost")], t7.loc[x, ("std", "cost")])
                        if x in t7.index else "-" for x in w.xi_adv]},
-        index=pd.Index([f"{x:g}" + (" ★" if f is True else "") for x, f in
-                        zip(w.xi_adv, w.failing)], name="xi_adv"))
+        index=_knob_index(w.xi_adv, w.failing, "xi_adv"))
     text = (f"**{task}**, budget `{budget}`, **the paper's knob xi-tilde, the literal "
             f"defaults**: SAFER at each xi-tilde of the paper's Table 7, the records written "
             f"where beta-tilde follows Eq. (65) and xi-tilde acts (at the adopted defaults it "
