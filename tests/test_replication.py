@@ -529,19 +529,27 @@ def test_an_occupied_archive_place_keeps_the_replication_and_a_partial_copy_is_c
     assert not slot.exists() and not (results / "smoke" / "replications" / tag).exists()
 
 
+def _recorded_and_replicated(area, agentless: bool = False) -> tuple[Path, Path, Path]:
+    """``(results, record, replication)``: the smoke run as a record (without ``agent.pt``,
+    like one written before runs shipped agents, if ``agentless``) and a replication of it."""
+    live, record, tag = area
+    results = record.parents[4]
+    replication.mirror(live, record)
+    if agentless:
+        (record / AGENT).unlink()
+    _set(live, 2, "ep_reward", "1.0")
+    assert replication.mirror(live, record)[0] == "replication"
+    return results, record, results / "smoke" / "replications" / tag / REL
+
+
 def test_promote_replication_archives_the_record_and_keeps_the_pair(area):
     """A record that ships no agent (trained on another CPU, before runs wrote agents) is
     replaced by its replication: the record goes to the archive as it was, the replication's
     files (its agent too) become the record, and the replication moves beside the archived
     record, where the two are still compared."""
-    live, record, tag = area
-    results = record.parents[4]
-    replication.mirror(live, record)
-    (record / AGENT).unlink()                       # an old record: no agent.pt
+    tag = area[2]
+    results, record, slot = _recorded_and_replicated(area, agentless=True)
     old = {f.name: f.read_bytes() for f in record.rglob("*") if f.is_file()}
-    _set(live, 2, "ep_reward", "1.0")
-    assert replication.mirror(live, record)[0] == "replication"
-    slot = results / "smoke" / "replications" / tag / REL
     new_progress = (slot / "progress.csv").read_bytes()
     with pytest.raises(ValueError, match="one folder name"):
         replication.promote_replication(slot, "a/b")
@@ -555,12 +563,7 @@ def test_promote_replication_archives_the_record_and_keeps_the_pair(area):
 
 
 def test_promote_replication_rejects_what_it_must_not_replace(area):
-    live, record, tag = area
-    results = record.parents[4]
-    replication.mirror(live, record)
-    _set(live, 2, "ep_reward", "1.0")
-    replication.mirror(live, record)
-    slot = results / "smoke" / "replications" / tag / REL
+    results, record, slot = _recorded_and_replicated(area)
     before = snapshot(results)
     with pytest.raises(ValueError, match="already ships agent.pt"):
         replication.promote_replication(slot, "intel-x")      # the record has its own agent
@@ -581,13 +584,7 @@ def test_promote_replication_rejects_what_it_must_not_replace(area):
 
 
 def test_promote_replication_refuses_extra_files_and_finishes_a_promotion_cut_short(area):
-    live, record, tag = area
-    results = record.parents[4]
-    replication.mirror(live, record)
-    (record / AGENT).unlink()
-    _set(live, 2, "ep_reward", "1.0")
-    replication.mirror(live, record)
-    slot = results / "smoke" / "replications" / tag / REL
+    results, record, slot = _recorded_and_replicated(area, agentless=True)
     (record / "NOTES.md").write_text("a file the archive would not keep")
     with pytest.raises(ValueError, match=r"holds files a record does not \(NOTES.md"):
         replication.promote_replication(slot, "intel-x")
