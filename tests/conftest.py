@@ -25,7 +25,26 @@ torch.set_num_threads(1)
 
 # -- one real smoke-budget run, shared by the agent-file and replication tests -------------
 
+import importlib.util  # noqa: E402
+from pathlib import Path as _Path  # noqa: E402
+
 import pytest  # noqa: E402
+
+
+def load_script(relpath: str):
+    """A script of the repository that is not in the package (``tools/``, ``benchmarks/``),
+    imported as a module from its path relative to the repository root."""
+    path = _Path(__file__).resolve().parents[1] / relpath
+    spec = importlib.util.spec_from_file_location(path.stem + "_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session")
+def script():
+    """:func:`load_script`, for the tests of ``tools/`` and ``benchmarks/``."""
+    return load_script
 
 
 @pytest.fixture(scope="session")

@@ -1,22 +1,15 @@
 """tools/critic_check.py: a trained agent's critics against the discounted return of its own
 episodes (issue 20's cost-critic probe)."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-TOOL = Path(__file__).parents[1] / "tools" / "critic_check.py"
-
 
 @pytest.fixture(scope="module")
-def tool():
-    spec = importlib.util.spec_from_file_location("critic_check_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def tool(script):
+    return script("tools/critic_check.py")
 
 
 def test_discounted_return_is_the_brute_force_sum(tool):

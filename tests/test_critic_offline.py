@@ -1,7 +1,6 @@
 """tools/critic_offline.py: a run's cost critic on its own replay buffer against the
 Monte-Carlo cost-to-go, as it is and after more TD updates (issue 20's offline probe)."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -11,15 +10,10 @@ import pytest
 
 from safer_lit import training
 
-TOOL = Path(__file__).parents[1] / "tools" / "critic_offline.py"
-
 
 @pytest.fixture(scope="module")
-def tool():
-    spec = importlib.util.spec_from_file_location("critic_offline_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def tool(script):
+    return script("tools/critic_offline.py")
 
 
 def brute_force(cost, episode, gamma):
