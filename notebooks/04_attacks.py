@@ -202,7 +202,9 @@ strength = evaluate.attack_strength(agent, eps=[scale * spec.epsilon
                                                 for scale in budget.attack_eps_scales],
                                     episodes=budget.eval_episodes, n_envs=budget.eval_envs,
                                     budget=budget, run_dir=run)
-strength.to_csv(OUT / "04_attacks_forms.csv", index=False)
+# The committed table leaves out the timing column: it is the machine's load, not a result,
+# and an evaluation read back from its cached file has none (`benchmarks/attack.py` times it).
+strength.drop(columns="seconds_per_episode").to_csv(OUT / "04_attacks_forms.csv", index=False)
 fig, axes = plt.subplots(1, 2, figsize=(9, 3), sharey=True)
 for ax, (name, rows) in zip(axes, strength.groupby("attack")):
     sns.lineplot(rows, x="eps", y="cost", hue="form", hue_order=list(attacks.FORM_NAMES),
@@ -218,9 +220,11 @@ strength.pivot_table(index=["attack", "eps"], columns="form", values=["cost", "r
 # %% [markdown]
 # Each point is the mean over the same `budget.eval_episodes` episodes. The gradient
 # curve re-uses section 4's evaluations (the same cached files), so its timing is not
-# measured here; `benchmarks/attack.py` times the forms against each other. The evaluation
-# default stays the paper's form: which form is strongest has to be measured on the
-# trained agents of Table 2, not on one agent of one budget.
+# measured here; `benchmarks/attack.py` times the forms against each other. Which form is
+# strongest has to be measured on the trained agents of Table 2, not on one agent of one
+# budget: that measurement (`docs/attacks.md`) chose the evaluation's attacker, which attacks
+# each run with every form of `evaluate.ADOPTED_FORMS` (sign and adam) and reports the
+# stronger; the paper's gradient form stays available as `form="gradient"`.
 
 # %% [markdown]
 # ## 6. The training-time schedule, Eq. (67)
