@@ -104,24 +104,24 @@ def test_setting_labels_and_file_names_of_the_forms():
 
 def test_committed_evaluations_read_as_the_gradient_form():
     """The records' evaluations (``results/<budget>/runs/``) written before the forms existed
-    read as ``gradient``; a record written since holds the adopted forms, and the tables read
+    read as ``gradient``; a run evaluated since (record, archived or re-run) holds the adopted forms, and the tables read
     it through those alone, also where notebook 04 compared other forms on its agent (its
     gradient curve). Every committed evaluation file (the archive and the re-runs in
     ``results/reruns/`` included) round-trips through its name."""
     files = sorted((REPO / "results").glob("**/eval/*.csv"))
-    records = [f for f in files if f.relative_to(REPO / "results").parts[0]
-               not in ("archive", "reruns")]
     forms_of: dict[Path, set[str]] = {}
     for f in files:
         fields = ev.parse_eval_file_name(f.name)
         form = fields.pop("form")
-        if f in records and fields["attack"] in ev.FORM_ATTACKS:
+        if fields["attack"] in ev.FORM_ATTACKS:
             forms_of.setdefault(f.parents[1], set()).add(form)
         assert ev.eval_file_name(form=form, **fields) == f.name   # the same name today
         attack = ev.setting_label(fields["attack"], form)
         assert set(pd.read_csv(f, usecols=["attack"]).attack) in ({fields["attack"]}, {attack}), f
+    # Runs evaluated before the forms existed. Records are replaced as they are re-run, but a
+    # replaced record keeps its files in results/archive/, so these never run out.
     old = [run for run, forms in forms_of.items() if forms == {"gradient"}]
-    assert len(old) > 40                                        # the records from before
+    assert len(old) > 40
     adopted = {f"{f}:{s}" for f, s in zip(ev.ADOPTED_FORMS, (10, 60))}
     for run, forms in forms_of.items():
         assert forms == {"gradient"} or forms >= set(ev.ADOPTED_FORMS), (run, forms)
