@@ -8,10 +8,8 @@ degenerate cases (lam* = 0, eta* = 0, K = 1, duplicate actions, infeasible).
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -434,12 +432,9 @@ def test_statuses_are_documented():
         assert name in estep.__doc__
 
 
-def test_benchmark_helpers_on_a_tiny_grid():
+def test_benchmark_helpers_on_a_tiny_grid(script):
     """The solver benchmark's harness (``benchmarks/estep.py``) on one tiny instance."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "estep.py"
-    spec = importlib.util.spec_from_file_location("benchmark_estep", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = script("benchmarks/estep.py")
     rows = bench.benchmark_solvers(16, 4, instances=1, repeats=1,
                                    solvers=("newton", "slsqp-cvpo", "cvxpy"))
     assert {r["solver"] for r in rows} == {"newton", "slsqp-cvpo", "cvxpy", "cvxpy-tight"}

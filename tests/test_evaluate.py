@@ -106,8 +106,8 @@ def test_committed_evaluations_read_as_the_gradient_form():
     """The records' evaluations (``results/<budget>/runs/``) written before the forms existed
     read as ``gradient``; a run evaluated since (record, archived or re-run) holds the adopted
     forms, and the tables read it through those alone, also where notebook 04 compared other
-    forms on its agent (its gradient curve). Every committed evaluation file (the archive and the re-runs in
-    ``results/reruns/`` included) round-trips through its name."""
+    forms on its agent (its gradient curve). Every committed evaluation file (the archive and
+    the re-runs in ``results/reruns/`` included) round-trips through its name."""
     files = sorted((REPO / "results").glob("**/eval/*.csv"))
     forms_of: dict[Path, set[str]] = {}
     for f in files:

@@ -1,7 +1,6 @@
 """tools/reruns.py: re-runs kept between sessions, and promoted into the records when a table is
 done (a re-run replaces a record of another config only when that record is archived)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -11,15 +10,12 @@ from safer_lit import configs
 from safer_lit.budgets import get_budget
 from safer_lit.learners import learner
 
-TOOL = Path(__file__).parents[1] / "tools" / "reruns.py"
 OLD = {k: configs.PREDATED["OffPolicyConfig"][k] for k in configs.ADOPTED}
 
 
 @pytest.fixture
-def reruns(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("reruns_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def reruns(tmp_path, monkeypatch, script):
+    mod = script("tools/reruns.py")
     monkeypatch.setattr(mod, "KEPT", tmp_path / "results" / "reruns")
     monkeypatch.setattr(mod, "repo_root", lambda: tmp_path)
     return mod

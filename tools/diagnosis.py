@@ -78,8 +78,7 @@ def table(root: Path, task: str, seeds: list[int]) -> pd.DataFrame:
                 "d": t.mr_cost <= 5, "e": t.mc_cost <= k.mc_cost / 3, "f": t.mr_cost <= k.mr_cost / 3}
         out.append({"label": label, "seeds": len(g), "reward": t.reward, "cost": t.cost,
                     "mc": t.mc_cost, "mr": t.mr_cost, "ctl_reward": k.reward, "ctl_cost": k.cost,
-                    "ctl_mc": k.mc_cost,
-                    "ctl_mr": k.mr_cost,
+                    "ctl_mc": k.mc_cost, "ctl_mr": k.mr_cost,
                     "screen": bool(t.reward >= 0.5 * k.reward and t.mc_cost < 2 / 3 * k.mc_cost),
                     "failing": bool(t.reward < 0.1 * k.reward),
                     "met": int(sum(cond.values())), "failed": "".join(n for n, v in cond.items() if not v),
@@ -101,8 +100,7 @@ def markdown(res: pd.DataFrame) -> str:
     for part in SHARED:
         res["label"] = res["label"].str.replace(part, "", regex=False)
     cols = [c for c in ("rank", "label", "reward", "cost", "mc", "mr", "ctl_reward", "ctl_cost",
-                        "ctl_mc",
-                        "ctl_mr", "screen", "failing", "met", "failed") if c in res]
+                        "ctl_mc", "ctl_mr", "screen", "failing", "met", "failed") if c in res]
     fmt = lambda v: f"{v:.1f}" if isinstance(v, float) else f"`{v}`" if isinstance(v, str) and "=" in v else str(v)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for _, r in res.iterrows()]
