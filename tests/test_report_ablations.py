@@ -192,7 +192,8 @@ def _beta_run(root, beta, seed, kl, mc, mr, natural=300, label=None, start=0, ra
 
 # per beta-tilde: the KL of seeds 0-2, the grid's seeds at `small` (a, 2a, 3a: dyadic, so their
 # means are exact and their std is a), MC and MR costs
-BETA_GRID = {0.16: ((0.25, 0.5, 0.75), 8, 1), 0.64: ((0.125, 0.25, 0.375), 2, 4),
+BETA_GRID = {0.16: ((0.25, 0.5, 0.75), 8, 1), 0.32: ((0.1875, 0.375, 0.5625), 6, 1),
+             0.64: ((0.125, 0.25, 0.375), 2, 4),
              1.28: ((0.0625, 0.125, 0.1875), 2, 0), 2.56: ((0.03125, 0.0625, 0.09375), 1, 0)}
 
 
@@ -248,14 +249,16 @@ def test_table7_beta_tilde_table_and_claim(tmp_path):
     w = tables.table7_beta_tilde(safer, runs, tables.failing_bar(ev))
     assert w[["beta_tilde_value", "measured_xi_adv", "worst", "cost", "seeds", "failing"]
              ].to_dict("list") == {
-        "beta_tilde_value": [0.16, 0.64, 1.28, 2.56], "measured_xi_adv": [0.5, 0.25, 0.125, 0.0625],
-        "worst": ["mc", "mr", "mc", "mc"], "cost": [8.0, 4.0, 2.0, 1.0], "seeds": [3, 3, 3, 3],
-        "failing": [False, False, False, False]}
+        "beta_tilde_value": [0.16, 0.32, 0.64, 1.28, 2.56],
+        "measured_xi_adv": [0.5, 0.375, 0.25, 0.125, 0.0625],
+        "worst": ["mc", "mc", "mr", "mc", "mc"], "cost": [8.0, 6.0, 4.0, 2.0, 1.0],
+        "seeds": [3, 3, 3, 3, 3], "failing": [False, False, False, False, False]}
     assert w.measured_xi_adv_by_seed.tolist() == [{0: 0.25, 1: 0.5, 2: 0.75},
+                                                  {0: 0.1875, 1: 0.375, 2: 0.5625},
                                                   {0: 0.125, 1: 0.25, 2: 0.375},
                                                   {0: 0.0625, 1: 0.125, 2: 0.1875},
                                                   {0: 0.03125, 1: 0.0625, 2: 0.09375}]
-    assert w.measured_xi_adv_std.tolist() == pytest.approx([0.25, 0.125, 0.0625, 0.03125])
+    assert w.measured_xi_adv_std.tolist() == pytest.approx([0.25, 0.1875, 0.125, 0.0625, 0.03125])
     # a run without its directory cannot be measured
     with pytest.raises(ValueError, match=r"no run directory for \('safer', 1\)"):
         tables.table7_beta_tilde(safer, runs[(runs.label != "safer") | (runs.seed != 1)], None)
@@ -267,8 +270,8 @@ def test_table7_beta_tilde_table_and_claim(tmp_path):
     assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: rank correlation 1.00; cost "
             f"1.00 at measured xi 0.0625 (beta-tilde 2.56) -> 8.00 at 0.5 (beta-tilde 0.16); "
             f"reading check holds: rank correlation of beta-tilde and measured xi-tilde -1.00 "
-            f"(<= -0.6; measured xi 0.5 at 0.16, 0.25 at 0.64, 0.125 at 1.28, 0.0625 at 2.56) | "
-            f"reproduced | holds (rank correlation 1.00; cost 1.70 at xi 0.03 -> 5.35 at 0.11) |"
+            f"(<= -0.6; measured xi 0.5 at 0.16, 0.375 at 0.32, 0.25 at 0.64, 0.125 at 1.28, "
+            f"0.0625 at 2.56) | reproduced | holds (rank correlation 1.00; cost 1.70 at xi 0.03 -> 5.35 at 0.11) |"
             ) in text
     # the plain SAFER run has a fixed beta-tilde, so it is no point of the xi-tilde curve
     assert f"| {report.TABLE7_CLAIM} | ball-circle: 0 xi-tilde value(s) run | not run" in text
@@ -282,15 +285,16 @@ def test_table7_beta_tilde_table_and_claim(tmp_path):
 def test_table7_reading_check_fails_when_measured_xi_rises_with_beta_tilde(tmp_path):
     # the rule alone would say reproduced (cost rises with the measured xi-tilde), but the
     # measured xi-tilde rises with beta-tilde: the reading fails, and with it the verdict
-    rising = {0.16: ((0.03125, 0.0625, 0.09375), 1, 0), 0.64: ((0.0625, 0.125, 0.1875), 2, 0),
+    rising = {0.16: ((0.03125, 0.0625, 0.09375), 1, 0), 0.32: ((0.046875, 0.09375, 0.140625), 1.5, 0),
+              0.64: ((0.0625, 0.125, 0.1875), 2, 0),
               1.28: ((0.125, 0.25, 0.375), 2, 4), 2.56: ((0.25, 0.5, 0.75), 8, 1)}
     _beta_runs(tmp_path, rising)
     text = report.table7_section(tmp_path)
     assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: rank correlation 1.00; cost "
             f"1.00 at measured xi 0.0625 (beta-tilde 0.16) -> 8.00 at 0.5 (beta-tilde 2.56); "
             f"reading check fails: rank correlation of beta-tilde and measured xi-tilde 1.00 "
-            f"(not <= -0.6; measured xi 0.0625 at 0.16, 0.125 at 0.64, 0.25 at 1.28, 0.5 at "
-            f"2.56) | {report.NOT_TESTABLE} |") in text
+            f"(not <= -0.6; measured xi 0.0625 at 0.16, 0.0938 at 0.32, 0.125 at 0.64, 0.25 at "
+            f"1.28, 0.5 at 2.56) | {report.NOT_TESTABLE} |") in text
     assert report.NOT_TESTABLE == "not testable at the adopted defaults"
 
 
@@ -347,8 +351,10 @@ def test_table7_beta_tilde_with_two_values_is_shown_but_not_judged(tmp_path):
     _beta_runs(tmp_path, {0.64: BETA_GRID[0.64], 1.28: BETA_GRID[1.28]})
     text = report.table7_section(tmp_path)
     assert "| 1.28 | 0.125 ± 0.062 | 0.0625, 0.125, 0.188 | mc | 3 |" in text
-    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: 2 non-failing beta-tilde "
-            f"value(s) run, 3 needed | not run at this budget |") in text
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: incomplete, beta-tilde 0.16 "
+            f"lacks seed(s) 0, 1, 2; beta-tilde 0.32 lacks seed(s) 0, 1, 2; beta-tilde 2.56 lacks "
+            f"seed(s) 0, 1, 2; so far: 2 non-failing beta-tilde value(s) run, 3 needed") in text
+    assert f"| {report.NOT_RUN} |" in text
 
 
 def _curve(rewards, costs):
@@ -483,3 +489,26 @@ def test_table7_beta_tilde_compares_only_the_seeds_every_value_has(tmp_path):
     _beta_run(other, 0.16, 0, 0.25, 8, 1)
     _beta_run(other, 0.64, 3, 0.125, 2, 4)
     assert "2 beta-tilde values run, but no seed shared by all of them" in report.table7_section(other)
+
+
+def test_table7_beta_tilde_counts_only_the_grid_and_fully_evaluated_seeds(tmp_path):
+    """The rule's verdict waits for every value of ``sweep.TABLE7_BETA_TILDE`` (one with no run
+    at all too), a seed counts for a value only once its natural, MC and MR evaluations are all
+    there, and a run at a beta-tilde outside the grid is no point of the rule."""
+    _beta_runs(tmp_path)
+    _beta_run(tmp_path, 3.2, 0, 0.01, 50, 50)               # outside the grid: ignored
+    text = report.table7_section(tmp_path)
+    assert "| 3.2 |" not in text and "0.01 at 3.2" not in text
+    assert "0.0625 at 2.56) | reproduced |" in text
+    # seed 2 of 0.32 without its MR evaluation: that seed does not count, so the verdict waits
+    run = tmp_path / "small" / "runs" / TASK / "safer+mstep.beta_tilde_value=0.32" / "seed2"
+    next((run / "eval").glob("mr_*.csv")).unlink()
+    text = report.table7_section(tmp_path)
+    assert "on the seeds every beta-tilde value has (0, 1)" in text
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: incomplete, beta-tilde 0.32 "
+            f"lacks seed(s) 2; so far: rank correlation") in text
+    # a grid value with no run at all (0.32 removed): not judged on the other four
+    shutil.rmtree(run.parent)
+    text = report.table7_section(tmp_path)
+    assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: incomplete, beta-tilde 0.32 "
+            f"lacks seed(s) 0, 1, 2; so far: rank correlation 1.00") in text

@@ -735,29 +735,39 @@ def _knob_index(values: pd.Series, failing: pd.Series, name: str) -> pd.Index:
                     name=name)
 
 
+_TABLE7_SETTINGS = ("natural", "mc", "mr")
+"""The evaluations a Table 7 run needs before its seed counts (the natural reward for the 10%
+rule, MC and MR for the worst case)."""
+
+
 def _table7_beta_part(task: str, budget: str | None, safer: pd.DataFrame, bar: float | None,
                       results_root: Path | None) -> tuple[str | None, list[tuple[str, str, str, str]]]:
     """Table 7 at the adopted defaults for ``task``: the text (None below two beta-tilde values)
     and its claim row."""
     from .sweep import TABLE7_BETA_TILDE
 
-    ev = safer[safer.label.str.fullmatch(_TABLE7_BETA_LABEL) & safer.beta_tilde_schedule.eq("fixed")] \
-        if not safer.empty else safer
+    # only the grid's values count: a stray run at another beta-tilde is no point of the rule
+    ev = safer[safer.label.str.fullmatch(_TABLE7_BETA_LABEL) & safer.beta_tilde_schedule.eq("fixed")
+               & safer.beta_tilde_value.isin(TABLE7_BETA_TILDE)] if not safer.empty else safer
     n = ev.beta_tilde_value.nunique() if not ev.empty else 0
     if budget is None or n < 2:
         return None, [(TABLE7_BETA_CLAIM, f"{task}: {n} beta-tilde value(s) run", NOT_RUN,
                        _paper_table7(task))]
     _refuse_twice(ev, "beta_tilde_value", "beta-tilde", task)
     # the decided rule sets the values side by side on the same seeds, and the plain SAFER
-    # record has more seeds than the grid: only the seeds every value has count
-    shared = set.intersection(*(set(g.seed) for _, g in ev.groupby("beta_tilde_value")))
+    # record has more seeds than the grid: only the seeds every value has count, a seed
+    # counting for a value once all three of its evaluations are there
+    evaluated = {b: {k for k, a in g.groupby("seed").attack if set(_TABLE7_SETTINGS) <= set(a)}
+                 for b, g in ev.groupby("beta_tilde_value")}
+    shared = set.intersection(*evaluated.values())
     if not shared:
         return None, [(TABLE7_BETA_CLAIM, f"{task}: {n} beta-tilde values run, but no seed "
                        f"shared by all of them", NOT_RUN, _paper_table7(task))]
-    safer_runs, ev = ev, ev[ev.seed.isin(shared)]
+    ev = ev[ev.seed.isin(shared)]
     want = set(get_budget(budget).train_seeds)
-    lack = {f"{b:g}": sorted(want - set(g.seed)) for b, g in safer_runs.groupby("beta_tilde_value")
-            if want - set(g.seed)} if budget in BUDGET_NAMES else {}
+    # the verdict waits for every value of the grid, a value with no run at all included
+    lack = {f"{b:g}": sorted(want - evaluated.get(b, set())) for b in TABLE7_BETA_TILDE
+            if want - evaluated.get(b, set())} if budget in BUDGET_NAMES else {}
     missing = "; ".join(f"beta-tilde {b} lacks seed(s) {', '.join(map(str, k))}"
                         for b, k in lack.items())
     root = (Path(results_root) if results_root is not None else repo_root() / "results") \
