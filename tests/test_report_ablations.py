@@ -512,3 +512,17 @@ def test_table7_beta_tilde_counts_only_the_grid_and_fully_evaluated_seeds(tmp_pa
     text = report.table7_section(tmp_path)
     assert (f"| {report.TABLE7_BETA_CLAIM} | ball-circle, `small`: incomplete, beta-tilde 0.32 "
             f"lacks seed(s) 0, 1, 2; so far: rank correlation 1.00") in text
+
+
+def test_rank_correlation_meets_a_bound_it_equals_exactly():
+    """Two swapped pairs on four ranks: Spearman's rho is exactly 1 - 6*4/60 = 3/5, which
+    Pearson's formula on the ranks computes as 0.5999999999999999; the rule's "at least 0.6"
+    holds (and the reading check's "at most -0.6" for the mirror image)."""
+    x = pd.Series([0.07, 0.089, 0.095, 0.11])
+    cost = pd.Series([21.5, 8.3, 39.3, 37.9])
+    assert float(x.rank().corr(cost.rank())) < 0.6                 # the float path alone
+    assert report._rank_correlation(x, cost) == 0.6
+    w = pd.DataFrame({"measured_xi_adv": x, "cost": cost, "beta_tilde_value": [1.28, 0.64, 0.32, 0.16]})
+    ok, ev = report._table7_rule(w, x="measured_xi_adv", key="beta_tilde_value")
+    assert ok is True and ev.startswith("rank correlation 0.60; cost 21.50 at measured xi 0.07")
+    assert report._rank_correlation(x, -cost) == -0.6

@@ -559,8 +559,12 @@ def table6_section(results_root: Path | None = None) -> str:
 # -----------------------------------------------------------------------------
 
 def _rank_correlation(x: pd.Series, y: pd.Series) -> float:
-    """Spearman's rank correlation (Pearson's on average ranks); NaN if either is constant."""
-    return float(x.rank().corr(y.rank()))
+    """Spearman's rank correlation (Pearson's on average ranks); NaN if either is constant.
+
+    Rounded to 12 decimals: on a few ranks it is a ratio of small integers, and the rules
+    compare it with a bound it can equal exactly (4 ranks with two swapped pairs give 3/5,
+    computed as 0.5999999999999999), so "at least 0.6" must not turn on the last bit."""
+    return round(float(x.rank().corr(y.rank())), 12)
 
 
 # the words a column is named by in the rules' evidence: (short, for values; long, for counts)
