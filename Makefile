@@ -33,8 +33,12 @@ repro: venv
 	$(BIN)/safer-lit notebooks run --budget $(BUDGET)
 	$(BIN)/safer-lit report
 
+# Two pytest workers (pytest-xdist) on the 2-core machine; --dist loadfile keeps each test file
+# on one worker (test_notebooks' notebooks share build/smoke/runs and its run lock).
+# PYTEST_WORKERS=0 runs the suite in this one process.
+PYTEST_WORKERS ?= 2
 test: venv
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile
 
 # Write the .ipynb twins next to the py:percent sources (git-ignored).
 notebooks: venv
