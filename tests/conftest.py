@@ -23,6 +23,17 @@ settings.load_profile("ci" if os.environ.get("CI", "").lower() in {"1", "true", 
 torch.set_num_threads(1)
 
 
+# The slowest files first: `make test` runs two xdist workers, one file each at a time
+# (--dist loadfile), and a long file scheduled last would leave one worker idle while the
+# other runs it (docs/CONVENTIONS.md, "Tests"). The sort is stable: the rest keep pytest's order.
+SLOW_FIRST = ("test_notebooks.py", "test_sweep.py", "test_zoo.py", "test_evaluate.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 # -- one real smoke-budget run, shared by the agent-file and replication tests -------------
 
 import importlib.util  # noqa: E402
