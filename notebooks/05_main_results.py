@@ -40,7 +40,6 @@ SEED = 0
 # %%
 import matplotlib.pyplot as plt
 import pandas as pd
-import seaborn as sns
 from safer_lit import envs, evaluate, offpolicy, plots, presets, sweep, tables
 from safer_lit.budgets import from_parameters
 from safer_lit.paths import results_dir, save_figure
@@ -95,23 +94,15 @@ speed_table
 # The table above is measured wall time: environment steps per second of training,
 # including the updates (one torch thread). Learning curves (training episodes, which use
 # the stochastic policy and, for the noisy baselines, the noisy observations), each run
-# smoothed by a running mean over 5 epochs, then mean ± sd over seeds:
+# smoothed by a running mean over 5 epochs, then mean ± sd over seeds
+# (`plots.plot_learning_curves`):
 
 # %%
 SMOOTH_EPOCHS = 5
-smooth = curves.sort_values("epoch").groupby(["task", "method", "seed"], group_keys=False)[
-    ["ep_reward", "ep_cost"]].transform(lambda x: x.rolling(SMOOTH_EPOCHS, min_periods=1).mean())
-smoothed = curves.assign(**smooth)
 for task in budget.train_tasks:
-    spec = envs.get_task(task)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
-    sub = smoothed[smoothed.task == task]
-    for ax, y in zip(axes, ("ep_reward", "ep_cost")):
-        sns.lineplot(sub, x="env_steps", y=y, hue="method", errorbar="sd", ax=ax)
-        ax.set(title=f"{spec.paper_name}: training {y[3:]}", xlabel="env steps")
-    axes[1].axhline(spec.cost_limit, color="k", ls="--", lw=1)
-    axes[1].set_yscale("symlog")
-    axes[1].set_ylim(bottom=0)      # costs are >= 0; the sd band may not be
+    plots.plot_learning_curves(axes, curves[curves.task == task], envs.get_task(task),
+                               SMOOTH_EPOCHS)
     plots.legend_outside(fig, axes)
     save_figure(fig, f"05_main_results_curves_{task}", budget.name)
 
@@ -166,14 +157,49 @@ if "ball-circle" in budget.train_tasks and {"cvpo-vanilla", "safer"} <= set(budg
     display(targets)
 
 # %%
-fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
-for ax, y in zip(axes, ("reward", "cost")):
-    sns.barplot(results, x="attack", y=y, hue="method", errorbar="sd", ax=ax)
-    ax.set(title=f"evaluation {y} ({', '.join(budget.train_tasks)})")
-axes[1].axhline(envs.get_task(budget.train_tasks[0]).cost_limit, color="k", ls="--", lw=1)
-axes[1].set_ylim(bottom=0)
-plots.legend_outside(fig, axes)
-save_figure(fig, "05_main_results_table2", budget.name)
+for task in budget.train_tasks:
+    spec = envs.get_task(task)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
+    plots.plot_evaluation_bars(axes, results[results.task == task], spec.cost_limit,
+                               spec.paper_name)
+    plots.legend_outside(fig, axes)
+    save_figure(fig, f"05_main_results_table2_{task}", budget.name)
+
+# %% [markdown]
+# ## 4. The other tasks' records
+#
+# This budget trains the tasks above. Off-policy runs of the other tasks, trained with
+# `safer-lit sweep --budget <budget> --tasks <task>` and committed under
+# `results/<budget>/runs/<task>/`, are read here as they are, not re-trained: their learning
+# curves, their evaluation, and Table 2's rows beside the paper's (the same rows as
+# `paper_repro.md`'s Table 2 section of the task, which adds the on-policy methods). Each
+# task's first printed line says which off-policy defaults its runs were trained at: a
+# task's records may predate the defaults this budget's runs use.
+
+# %%
+OFF_POLICY = tuple(budget.train_methods)
+other_tasks = tables.recorded_tasks(budget.name, OFF_POLICY, exclude=budget.train_tasks)
+print(f"other tasks with off-policy records at {budget.name!r}: {list(other_tasks) or 'none'}")
+other_results = []
+for task in other_tasks:
+    spec = envs.get_task(task)
+    runs = tables.load_progress(budget.name, task, OFF_POLICY)
+    episodes = tables.table2_evaluations(budget.name, task)
+    episodes = episodes[episodes.method.isin(OFF_POLICY)]
+    print(f"{spec.paper_name}: {len(runs)} runs. "
+          + tables.defaults_text(tables.run_defaults(budget.name, task, OFF_POLICY)))
+    print(tables.attacker_text(episodes, per_method=True))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
+    plots.plot_learning_curves(axes, tables.read_progress(runs), spec, SMOOTH_EPOCHS)
+    plots.legend_outside(fig, axes)
+    save_figure(fig, f"05_main_results_curves_{task}", budget.name)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
+    plots.plot_evaluation_bars(axes, episodes, spec.cost_limit, spec.paper_name, OFF_POLICY)
+    plots.legend_outside(fig, axes)
+    save_figure(fig, f"05_main_results_table2_{task}", budget.name)
+    other_results.append(episodes)
+if other_results:
+    display(tables.table2_beside_paper(pd.concat(other_results, ignore_index=True)))
 
 # %% [markdown]
 # ## Summary
@@ -183,8 +209,9 @@ save_figure(fig, "05_main_results_table2", budget.name)
 #   gives the same `progress.csv`.
 # * The tables above are this budget's measurements: training speed per method, learning
 #   curves, and natural / MC / MR reward and cost, set beside the paper's Table 5. MC and MR
-#   are, per run, the strongest form of `evaluate.ADOPTED_FORMS` (issue 26).
-#   `docs/offpolicy_findings.md` records which of the issue's targets were met at which
+#   are, per run, the strongest form of `evaluate.ADOPTED_FORMS` (issue 26). Section 4 draws
+#   the same curves and bars for every other task whose off-policy runs are committed at this
+#   budget. `docs/offpolicy_findings.md` records which of the issue's targets were met at which
 #   budget, and what was not reached.
 #
 # ## Exercises

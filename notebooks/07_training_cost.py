@@ -86,6 +86,13 @@ print(summary.text())
 assert not summary.failed, "a job failed; its traceback is in its run directory's failed.json"
 files = sweep.collect(jobs)
 runs = {(r.task, r.method, r.seed): r.path for r in files["runs"].itertuples()}
+# other tasks' committed runs (trained by `safer-lit sweep --tasks`), read as they are
+other_tasks = tables.recorded_tasks(budget.name, budget.onpolicy_methods,
+                                    exclude=budget.train_tasks, require=("safer", "adv-ppol"))
+for task in other_tasks:
+    runs.update(tables.load_progress(budget.name, task, (*budget.onpolicy_methods, "safer")))
+shown = (*budget.train_tasks, *other_tasks)
+print(f"Figure 2's tasks: {list(shown)} ({list(other_tasks) or 'none'} from committed records)")
 frame = plots.training_cost_frame(runs)
 frame.to_csv(results_dir(budget.name) / "07_training_cost_curves.csv", index=False)
 assert (frame.groupby(["task", "method", "seed"])["best_reward"].diff().dropna() >= 0).all(), \
@@ -100,13 +107,14 @@ last.groupby(["task", "method"])[["env_steps", "cum_cost", "best_reward"]].mean(
 #
 # Each run's best reward is a step function of its cumulative cost; the curves are the
 # mean and standard deviation over seeds on a common log-spaced grid of costs
-# (`plots.training_cost_curves`). Upper left is better.
+# (`plots.training_cost_curves`). Upper left is better. One panel per task this budget
+# trains, then one per other task whose SAFER and ADV-PPOL runs are committed at this budget
+# (the tasks of `paper_repro.md`'s Figure 2 section).
 
 # %%
 curves = plots.training_cost_curves(frame)
-fig, axes = plt.subplots(1, len(budget.train_tasks), figsize=(5.5 * len(budget.train_tasks), 3.8),
-                         squeeze=False)
-for ax, task in zip(axes[0], budget.train_tasks):
+fig, axes = plt.subplots(1, len(shown), figsize=(5.5 * len(shown), 3.8), squeeze=False)
+for ax, task in zip(axes[0], shown):
     plots.plot_training_cost(ax, curves[curves.task == task], envs.get_task(task).paper_name)
 fig.tight_layout()
 save_figure(fig, "07_training_cost_figure2", budget.name)
@@ -121,7 +129,7 @@ save_figure(fig, "07_training_cost_figure2", budget.name)
 
 # %%
 claims = []
-for task in budget.train_tasks:
+for task in shown:
     ok, evidence, data = report.figure2_claim(frame, task)
     if ok is None:                       # SAFER's or ADV-PPOL's runs are missing
         print(f"{task}: {evidence}")
@@ -206,14 +214,13 @@ tables.table2_beside_paper(results)   # Table 2's rules: ★ and the average
 # 3. Best reward against env steps instead of cumulative cost (cheap: the frame has both).
 import seaborn as sns
 
-fig, axes = plt.subplots(1, len(budget.train_tasks), figsize=(5.5 * len(budget.train_tasks), 3.4),
-                         squeeze=False)
-for ax, task in zip(axes[0], budget.train_tasks):
+fig, axes = plt.subplots(1, len(shown), figsize=(5.5 * len(shown), 3.4), squeeze=False)
+for ax, task in zip(axes[0], shown):
     sns.lineplot(frame[frame.task == task], x="env_steps", y="best_reward", hue="method",
                  errorbar="sd", ax=ax)
     ax.set(title=f"{envs.get_task(task).paper_name}: best reward against env steps")
 fig.tight_layout()
-level_steps = {t: report.figure2_level(frame, t) for t in budget.train_tasks}
+level_steps = {t: report.figure2_level(frame, t) for t in shown}
 steps_to = pd.DataFrame([{"task": t, "method": m, "env_steps": run.loc[run.best_reward >= level_steps[t],
                                                                       "env_steps"].min()}
                          for (t, m), run in frame.groupby(["task", "method"])])

@@ -526,3 +526,96 @@ def test_rank_correlation_meets_a_bound_it_equals_exactly():
     ok, ev = report._table7_rule(w, x="measured_xi_adv", key="beta_tilde_value")
     assert ok is True and ev.startswith("rank correlation 0.60; cost 21.50 at measured xi 0.07")
     assert report._rank_correlation(x, -cost) == -0.6
+
+
+def _progress(root, task, label, seed=0, rewards=(0.0,), costs=(0.0,), budget="small"):
+    """A ``progress.csv`` of ``rewards`` / ``costs`` under ``root/<budget>/runs/<task>/<label>/seed<k>``."""
+    d = root / budget / "runs" / task / label / f"seed{seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame({"epoch": range(1, len(rewards) + 1),
+                  "env_steps": [100 * (i + 1) for i in range(len(rewards))],
+                  "ep_reward": rewards, "ep_cost": costs}).to_csv(d / "progress.csv", index=False)
+    return d
+
+
+def test_recorded_tasks_in_the_papers_order_with_require_and_exclude(tmp_path):
+    _progress(tmp_path, "drone-run", "safer")
+    _progress(tmp_path, "car-circle", "safer")
+    _progress(tmp_path, "car-circle", "adv-ppol")
+    _progress(tmp_path, "ant-run", "adv-ppol")
+    _progress(tmp_path, "ball-circle", "safer+xi_adv=0.03")     # a Table 7 run, not SAFER's row
+    (tmp_path / "small" / "runs" / "ball-circle" / "safer" / "seed0").mkdir(parents=True)  # no csv
+    assert tables.recorded_tasks("small", ("safer",), tmp_path) == ("car-circle", "drone-run")
+    assert tables.recorded_tasks("small", ("safer",), tmp_path, exclude=("car-circle",)) \
+        == ("drone-run",)
+    assert tables.recorded_tasks("small", ("ppol", "adv-ppol"), tmp_path,
+                                 require=("safer", "adv-ppol")) == ("car-circle",)
+    assert tables.recorded_tasks("paper", ("safer",), tmp_path) == ()
+    with pytest.raises(ValueError, match="runs is empty"):
+        tables.read_progress({})
+
+
+def test_learning_curves_are_the_seed_mean_of_each_runs_running_mean(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from safer_lit import envs, plots
+
+    _progress(tmp_path, "car-circle", "safer", 0, rewards=(0, 30, 60, 90), costs=(8, 0, 4, 0))
+    _progress(tmp_path, "car-circle", "safer", 1, rewards=(10, 10, 10, 10), costs=(0, 0, 0, 40))
+    _progress(tmp_path, "car-circle", "cvpo-vanilla", 0, rewards=(5, 5, 5, 5), costs=(1, 1, 1, 1))
+    curves = tables.read_progress(tables.load_progress("small", "car-circle",
+                                                       ("safer", "cvpo-vanilla"), tmp_path))
+    assert sorted(set(zip(curves.method, curves.seed))) == [("cvpo-vanilla", 0), ("safer", 0),
+                                                            ("safer", 1)]
+    spec = envs.get_task("car-circle")
+    fig, axes = plt.subplots(1, 2)
+    plots.plot_learning_curves(axes, curves, spec, smooth_epochs=2)
+    # running means over 2 epochs: seed 0 (0, 15, 45, 75), seed 1 (10, 10, 10, 10); their mean
+    by_method = dict(zip([t.get_text() for t in axes[0].get_legend().get_texts()], axes[0].lines))
+    np.testing.assert_allclose(by_method["safer"].get_ydata(), [5, 12.5, 27.5, 42.5])
+    np.testing.assert_allclose(by_method["safer"].get_xdata(), [100, 200, 300, 400])
+    np.testing.assert_allclose(by_method["cvpo-vanilla"].get_ydata(), [5, 5, 5, 5])
+    # costs: seed 0 (8, 4, 2, 2), seed 1 (0, 0, 0, 20); the limit drawn across
+    costs = dict(zip([t.get_text() for t in axes[1].get_legend().get_texts()], axes[1].lines))
+    np.testing.assert_allclose(costs["safer"].get_ydata(), [4, 2, 1, 11])
+    drawn = [tuple(line.get_ydata()) for line in axes[1].lines if len(line.get_ydata())]
+    assert drawn[2:] == [(spec.cost_limit,) * 2]      # seaborn's empty lines are legend handles
+    assert axes[1].get_yscale() == "symlog"
+    plt.close(fig)
+    with pytest.raises(ValueError, match="epochs must be an int >= 1; got 0"):
+        plots.smoothed_curves(curves, 0)
+
+
+def test_evaluation_bars_are_the_means_per_attack_and_method():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safer_lit import plots
+
+    episodes = pd.DataFrame({"method": ["safer"] * 4 + ["cvpo-vanilla"] * 4,
+                             "attack": ["natural", "natural", "mc", "mc"] * 2,
+                             "reward": [300, 320, 250, 270, 400, 400, 390, 410],
+                             "cost": [0, 2, 4, 6, 0, 0, 30, 50]})
+    fig, axes = plt.subplots(1, 2)
+    plots.plot_evaluation_bars(axes, episodes, 5.0, "Car-Circle")
+    heights = [[bar.get_height() for bar in c] for c in axes[1].containers]
+    assert heights == [[1.0, 5.0], [0.0, 40.0]]          # hue safer, cvpo-vanilla; natural, mc
+    assert [[bar.get_height() for bar in c] for c in axes[0].containers] == [[310.0, 260.0],
+                                                                             [400.0, 400.0]]
+    assert axes[1].get_title() == "evaluation cost (Car-Circle)"
+    assert tuple(axes[1].lines[-1].get_ydata()) == (5.0, 5.0)          # the cost limit, last
+    plt.close(fig)
+    # Table 2's attack order and the given method order, whatever the rows' order
+    fig, axes = plt.subplots(1, 2)
+    plots.plot_evaluation_bars(axes, episodes.iloc[::-1], 5.0, "Car-Circle",
+                               methods=("cvpo-vanilla", "adv-cvpo", "safer"))
+    assert [t.get_text() for t in axes[1].get_xticklabels()] == ["natural", "mc"]
+    assert [[bar.get_height() for bar in c] for c in axes[1].containers] == [[0.0, 40.0],
+                                                                             [1.0, 5.0]]
+    plt.close(fig)

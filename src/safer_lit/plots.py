@@ -10,7 +10,7 @@ import numpy as np
 
 __all__ = ["set_style", "legend_outside", "plot_trajectory", "plot_policy_classes",
            "training_cost_frame", "training_cost_curves", "cost_to_reach", "plot_training_cost",
-           "plot_table7_measured"]
+           "smoothed_curves", "plot_learning_curves", "plot_evaluation_bars", "plot_table7_measured"]
 
 SAFE = "#4c9f70"
 UNSAFE = "#d1495b"
@@ -101,6 +101,63 @@ def plot_policy_classes(ax, v_c, v_r, labels, kappa: float, optimum=None):
     ax.set_ylabel(r"$V_r^\pi(\mu_0)$")
     ax.legend(loc="best", fontsize="small")
     return ax
+
+
+# -----------------------------------------------------------------------------
+# Table 2's runs: learning curves and the evaluation bars
+# -----------------------------------------------------------------------------
+
+def smoothed_curves(curves, epochs: int = 5):
+    """``curves`` (``progress.csv`` rows with ``method`` and ``seed``, and ``task`` when there
+    are several) with ``ep_reward`` and ``ep_cost`` replaced by each run's running mean over
+    ``epochs`` epochs (``min_periods=1``: the first epochs average what there is). Training
+    episodes are noisy at 5 episodes an epoch; the mean over seeds is taken after this."""
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise ValueError(f"epochs must be an int >= 1; got {epochs!r}")
+    keys = [k for k in ("task", "method", "seed") if k in curves.columns]
+    smooth = curves.sort_values("epoch").groupby(keys, group_keys=False)[
+        ["ep_reward", "ep_cost"]].transform(lambda x: x.rolling(epochs, min_periods=1).mean())
+    return curves.assign(**smooth)
+
+
+def plot_learning_curves(axes, curves, spec, smooth_epochs: int = 5):
+    """Training reward (``axes[0]``) and cost (``axes[1]``, symlog, with the task's cost limit)
+    against env steps: :func:`smoothed_curves`, then mean ± sd over seeds per method.
+    ``curves`` is one task's ``progress.csv`` rows with ``method`` and ``seed``
+    (:func:`safer_lit.sweep.collect`'s ``progress``, :func:`safer_lit.tables.read_progress`);
+    ``spec`` its :class:`safer_lit.envs.TaskSpec`. Returns ``axes``."""
+    import seaborn as sns
+
+    smoothed = smoothed_curves(curves, smooth_epochs)
+    for ax, y in zip(axes, ("ep_reward", "ep_cost")):
+        sns.lineplot(smoothed, x="env_steps", y=y, hue="method", errorbar="sd", ax=ax)
+        ax.set(title=f"{spec.paper_name}: training {y[3:]}", xlabel="env steps")
+    axes[1].axhline(spec.cost_limit, color="k", ls="--", lw=1)
+    axes[1].set_yscale("symlog")
+    axes[1].set_ylim(bottom=0)      # costs are >= 0; the sd band may not be
+    return axes
+
+
+def plot_evaluation_bars(axes, episodes, cost_limit: float, title: str, methods=None):
+    """Table 2 as bars: mean ± sd over episodes and seeds of the evaluation reward
+    (``axes[0]``) and cost (``axes[1]``, with ``cost_limit``) per attack (natural, MC, MR:
+    Table 2's order) and method, from per-episode rows (:data:`safer_lit.evaluate.COLUMNS`).
+    ``methods`` orders the bars (and so their colours), e.g. the learning curves' order;
+    by default the order in which methods first appear. Returns ``axes``."""
+    import seaborn as sns
+
+    from .tables import TABLE2_SETTINGS
+
+    present = set(episodes.method)
+    hue_order = [m for m in (methods or dict.fromkeys(episodes.method)) if m in present]
+    order = [a for a in TABLE2_SETTINGS if a in set(episodes.attack)]
+    for ax, y in zip(axes, ("reward", "cost")):
+        sns.barplot(episodes, x="attack", y=y, hue="method", order=order, hue_order=hue_order,
+                    errorbar="sd", ax=ax)
+        ax.set(title=f"evaluation {y} ({title})")
+    axes[1].axhline(cost_limit, color="k", ls="--", lw=1)
+    axes[1].set_ylim(bottom=0)
+    return axes
 
 
 # -----------------------------------------------------------------------------

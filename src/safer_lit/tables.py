@@ -33,8 +33,9 @@ __all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ON
            "table2_evaluations", "table2", "load_runs", "plain_runs", "paper_table2_form",
            "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
            "MEASURED_XI_COLUMN", "measured_xi_adv", "table7_beta_tilde", "TABLE7_RUN_FIELDS",
-           "failing_bar", "load_progress", "write_episodes", "evaluation_means",
-           "table2_beside_paper", "attacker_runs", "attacker_text", "ERAS", "run_defaults", "defaults_text"]
+           "failing_bar", "load_progress", "read_progress", "recorded_tasks", "write_episodes",
+           "evaluation_means", "table2_beside_paper", "attacker_runs", "attacker_text", "ERAS",
+           "run_defaults", "defaults_text"]
 
 
 # -----------------------------------------------------------------------------
@@ -186,6 +187,33 @@ def load_progress(budget: str, task: str, methods: tuple[str, ...],
         for f in sorted((root / budget / "runs" / task / method).glob("seed*/progress.csv")):
             runs[task, method, int(f.parent.name[4:])] = f.parent
     return runs
+
+
+def read_progress(runs: dict[tuple[str, str, int], Path]) -> pd.DataFrame:
+    """Every ``progress.csv`` row of ``runs`` (:func:`load_progress`'s mapping), with ``task``,
+    ``method`` and ``seed`` columns: the input of :func:`safer_lit.plots.plot_learning_curves`."""
+    if not runs:
+        raise ValueError("runs is empty: no progress.csv to read")
+    return pd.concat([pd.read_csv(Path(path) / "progress.csv").assign(task=task, method=method,
+                                                                      seed=seed)
+                      for (task, method, seed), path in runs.items()], ignore_index=True)
+
+
+def recorded_tasks(budget: str, methods: tuple[str, ...], results_root: Path | None = None,
+                   exclude: tuple[str, ...] = (), require: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The tasks, in the paper's order (:data:`safer_lit.envs.TASK_NAMES`), with a committed
+    plain run of any of ``methods`` that has a ``progress.csv`` under
+    ``results/<budget>/runs/`` (:func:`load_progress`), and one of every method of
+    ``require``; without those of ``exclude``. A notebook draws these beside the tasks its
+    budget trains: runs of other tasks trained by ``safer-lit sweep --tasks``."""
+    from .envs import TASK_NAMES
+
+    def found(task: str) -> bool:
+        methods_run = {m for _, m, _ in load_progress(budget, task, (*methods, *require),
+                                                      results_root)}
+        return bool(methods_run & set(methods)) and set(require) <= methods_run
+
+    return tuple(t for t in TASK_NAMES if t not in exclude and found(t))
 
 
 # -----------------------------------------------------------------------------
