@@ -102,7 +102,7 @@ SMOOTH_EPOCHS = 5
 for task in budget.train_tasks:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
     plots.plot_learning_curves(axes, curves[curves.task == task], envs.get_task(task),
-                               SMOOTH_EPOCHS)
+                               SMOOTH_EPOCHS, budget.train_methods)
     plots.legend_outside(fig, axes)
     save_figure(fig, f"05_main_results_curves_{task}", budget.name)
 
@@ -161,7 +161,7 @@ for task in budget.train_tasks:
     spec = envs.get_task(task)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
     plots.plot_evaluation_bars(axes, results[results.task == task], spec.cost_limit,
-                               spec.paper_name)
+                               spec.paper_name, budget.train_methods)
     plots.legend_outside(fig, axes)
     save_figure(fig, f"05_main_results_table2_{task}", budget.name)
 
@@ -170,14 +170,14 @@ for task in budget.train_tasks:
 #
 # This budget trains the tasks above. Off-policy runs of the other tasks, trained with
 # `safer-lit sweep --budget <budget> --tasks <task>` and committed under
-# `results/<budget>/runs/<task>/`, are read here as they are, not re-trained: their learning
-# curves, their evaluation, and Table 2's rows beside the paper's (the same rows as
-# `paper_repro.md`'s Table 2 section of the task, which adds the on-policy methods). Each
-# task's first printed line says which off-policy defaults its runs were trained at: a
-# task's records may predate the defaults this budget's runs use.
+# `results/<budget>/runs/<task>/`, are read here as they are, not re-trained: the learning
+# curves and evaluation of this budget's off-policy methods, and their Table 2 rows beside the
+# paper's (`paper_repro.md` has the task's full Table 2, on-policy methods included, from the
+# largest budget with runs). Each task's first printed line says which off-policy defaults its
+# runs were trained at: a task's records may predate the defaults this budget's runs use.
 
 # %%
-OFF_POLICY = tuple(budget.train_methods)
+OFF_POLICY = tuple(budget.train_methods)          # one order, so one colour per method
 other_tasks = tables.recorded_tasks(budget.name, OFF_POLICY, exclude=budget.train_tasks)
 print(f"other tasks with off-policy records at {budget.name!r}: {list(other_tasks) or 'none'}")
 other_results = []
@@ -188,11 +188,15 @@ for task in other_tasks:
     episodes = episodes[episodes.method.isin(OFF_POLICY)]
     print(f"{spec.paper_name}: {len(runs)} runs. "
           + tables.defaults_text(tables.run_defaults(budget.name, task, OFF_POLICY)))
-    print(tables.attacker_text(episodes, per_method=True))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
-    plots.plot_learning_curves(axes, tables.read_progress(runs), spec, SMOOTH_EPOCHS)
+    plots.plot_learning_curves(axes, tables.read_progress(runs), spec, SMOOTH_EPOCHS, OFF_POLICY)
     plots.legend_outside(fig, axes)
     save_figure(fig, f"05_main_results_curves_{task}", budget.name)
+    if episodes.empty:
+        print(f"{spec.paper_name}: no evaluation files yet (`safer-lit sweep` evaluates each run "
+              f"after training)")
+        continue
+    print(tables.attacker_text(episodes, per_method=True))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
     plots.plot_evaluation_bars(axes, episodes, spec.cost_limit, spec.paper_name, OFF_POLICY)
     plots.legend_outside(fig, axes)

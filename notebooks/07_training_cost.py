@@ -109,7 +109,8 @@ last.groupby(["task", "method"])[["env_steps", "cum_cost", "best_reward"]].mean(
 # mean and standard deviation over seeds on a common log-spaced grid of costs
 # (`plots.training_cost_curves`). Upper left is better. One panel per task this budget
 # trains, then one per other task whose SAFER and ADV-PPOL runs are committed at this budget
-# (the tasks of `paper_repro.md`'s Figure 2 section).
+# (`paper_repro.md`'s Figure 2 section reads the largest budget with such runs, by the same
+# test, `tables.recorded_tasks`).
 
 # %%
 curves = plots.training_cost_curves(frame)

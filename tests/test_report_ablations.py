@@ -573,7 +573,10 @@ def test_learning_curves_are_the_seed_mean_of_each_runs_running_mean(tmp_path):
                                                             ("safer", 1)]
     spec = envs.get_task("car-circle")
     fig, axes = plt.subplots(1, 2)
-    plots.plot_learning_curves(axes, curves, spec, smooth_epochs=2)
+    # rows in any order, and an index with repeated labels: each run is still its own mean
+    shuffled = pd.concat([curves.iloc[:6], curves.iloc[6:]]).sample(frac=1, random_state=0)
+    shuffled.index = [0] * len(shuffled)
+    plots.plot_learning_curves(axes, shuffled, spec, smooth_epochs=2)
     # running means over 2 epochs: seed 0 (0, 15, 45, 75), seed 1 (10, 10, 10, 10); their mean
     by_method = dict(zip([t.get_text() for t in axes[0].get_legend().get_texts()], axes[0].lines))
     np.testing.assert_allclose(by_method["safer"].get_ydata(), [5, 12.5, 27.5, 42.5])
@@ -588,6 +591,44 @@ def test_learning_curves_are_the_seed_mean_of_each_runs_running_mean(tmp_path):
     plt.close(fig)
     with pytest.raises(ValueError, match="epochs must be an int >= 1; got 0"):
         plots.smoothed_curves(curves, 0)
+    bad = _progress(tmp_path, "car-circle", "adv-cvpo")
+    pd.read_csv(bad / "progress.csv").drop(columns="ep_cost").to_csv(bad / "progress.csv")
+    with pytest.raises(ValueError, match=r"adv-cvpo/seed0/progress.csv lacks the columns \['ep_cost'\]"):
+        tables.read_progress({("car-circle", "adv-cvpo", 0): bad}, ("ep_reward", "ep_cost"))
+
+
+def test_curves_and_bars_of_one_task_colour_a_method_alike(tmp_path):
+    """Given one method list, a method keeps its colour in the curves and the bars even when
+    one figure lacks a method the other shows (here ADV-CVPO, trained but not evaluated)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+    from matplotlib.colors import to_rgb
+
+    from safer_lit import envs, plots
+
+    methods = ("cvpo-vanilla", "adv-cvpo", "safer")
+    for m in methods:
+        _progress(tmp_path, "car-circle", m, rewards=(1, 2), costs=(0, 0))
+    curves = tables.read_progress(tables.load_progress("small", "car-circle", methods, tmp_path))
+    episodes = pd.DataFrame({"method": ["safer", "cvpo-vanilla"], "attack": "natural",
+                             "reward": [1.0, 2.0], "cost": [0.0, 0.0]})
+    fig, axes = plt.subplots(2, 2)
+    plots.plot_learning_curves(axes[0], curves, envs.get_task("car-circle"), 1, methods)
+    plots.plot_evaluation_bars(axes[1], episodes, 5.0, "Car-Circle", methods)
+    line = {t.get_text(): h.get_color() for t, h in
+            zip(axes[0, 0].get_legend().get_texts(), axes[0, 0].get_legend().legend_handles)}
+    bar = {t.get_text(): h.get_facecolor() for t, h in
+           zip(axes[1, 0].get_legend().get_texts(), axes[1, 0].get_legend().legend_handles)}
+    palette = plots.method_palette(methods)
+    assert list(line) == list(methods) and list(bar) == ["cvpo-vanilla", "safer"]
+    for m in bar:      # seaborn draws bars at saturation 0.75 of the palette's colour
+        assert to_rgb(line[m]) == to_rgb(palette[m])
+        assert to_rgb(bar[m]) == pytest.approx(sns.desaturate(palette[m], 0.75))
+    assert to_rgb(bar["safer"]) != pytest.approx(sns.desaturate(palette["adv-cvpo"], 0.75))
+    plt.close(fig)
 
 
 def test_evaluation_bars_are_the_means_per_attack_and_method():

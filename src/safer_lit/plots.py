@@ -10,7 +10,8 @@ import numpy as np
 
 __all__ = ["set_style", "legend_outside", "plot_trajectory", "plot_policy_classes",
            "training_cost_frame", "training_cost_curves", "cost_to_reach", "plot_training_cost",
-           "smoothed_curves", "plot_learning_curves", "plot_evaluation_bars", "plot_table7_measured"]
+           "method_palette", "smoothed_curves", "plot_learning_curves", "plot_evaluation_bars",
+           "plot_table7_measured"]
 
 SAFE = "#4c9f70"
 UNSAFE = "#d1495b"
@@ -107,30 +108,54 @@ def plot_policy_classes(ax, v_c, v_r, labels, kappa: float, optimum=None):
 # Table 2's runs: learning curves and the evaluation bars
 # -----------------------------------------------------------------------------
 
+def method_palette(methods) -> dict:
+    """One colour per method of ``methods``, by position in that list, so that every figure of
+    a task given the same list colours a method alike, whichever methods each one shows."""
+    import seaborn as sns
+
+    methods = list(dict.fromkeys(methods))
+    return dict(zip(methods, sns.color_palette(n_colors=len(methods))))
+
+
+def _hues(frame, methods) -> tuple[list, dict | None]:
+    """``hue_order`` and ``palette`` for seaborn: ``methods`` present in ``frame`` with
+    :func:`method_palette` of all of ``methods``, or, without ``methods``, the order of first
+    appearance and seaborn's colours."""
+    present = set(frame.method)
+    if methods is None:
+        return list(dict.fromkeys(frame.method)), None
+    return [m for m in dict.fromkeys(methods) if m in present], method_palette(methods)
+
+
 def smoothed_curves(curves, epochs: int = 5):
     """``curves`` (``progress.csv`` rows with ``method`` and ``seed``, and ``task`` when there
     are several) with ``ep_reward`` and ``ep_cost`` replaced by each run's running mean over
-    ``epochs`` epochs (``min_periods=1``: the first epochs average what there is). Training
-    episodes are noisy at 5 episodes an epoch; the mean over seeds is taken after this."""
+    ``epochs`` epochs (``min_periods=1``: the first epochs average what there is), in the
+    rows' own order, on a fresh index. Training episodes are noisy at 5 episodes an epoch; the
+    mean over seeds is taken after this."""
     if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
         raise ValueError(f"epochs must be an int >= 1; got {epochs!r}")
+    curves = curves.reset_index(drop=True)
     keys = [k for k in ("task", "method", "seed") if k in curves.columns]
     smooth = curves.sort_values("epoch").groupby(keys, group_keys=False)[
         ["ep_reward", "ep_cost"]].transform(lambda x: x.rolling(epochs, min_periods=1).mean())
-    return curves.assign(**smooth)
+    return curves.assign(**smooth)      # aligned by index: each row gets its own run's mean
 
 
-def plot_learning_curves(axes, curves, spec, smooth_epochs: int = 5):
+def plot_learning_curves(axes, curves, spec, smooth_epochs: int = 5, methods=None):
     """Training reward (``axes[0]``) and cost (``axes[1]``, symlog, with the task's cost limit)
     against env steps: :func:`smoothed_curves`, then mean ± sd over seeds per method.
     ``curves`` is one task's ``progress.csv`` rows with ``method`` and ``seed``
     (:func:`safer_lit.sweep.collect`'s ``progress``, :func:`safer_lit.tables.read_progress`);
-    ``spec`` its :class:`safer_lit.envs.TaskSpec`. Returns ``axes``."""
+    ``spec`` its :class:`safer_lit.envs.TaskSpec`. ``methods`` orders and colours the lines
+    (:func:`method_palette`); without it, the order of first appearance. Returns ``axes``."""
     import seaborn as sns
 
     smoothed = smoothed_curves(curves, smooth_epochs)
+    hue_order, palette = _hues(smoothed, methods)
     for ax, y in zip(axes, ("ep_reward", "ep_cost")):
-        sns.lineplot(smoothed, x="env_steps", y=y, hue="method", errorbar="sd", ax=ax)
+        sns.lineplot(smoothed, x="env_steps", y=y, hue="method", hue_order=hue_order,
+                     palette=palette, errorbar="sd", ax=ax)
         ax.set(title=f"{spec.paper_name}: training {y[3:]}", xlabel="env steps")
     axes[1].axhline(spec.cost_limit, color="k", ls="--", lw=1)
     axes[1].set_yscale("symlog")
@@ -140,20 +165,19 @@ def plot_learning_curves(axes, curves, spec, smooth_epochs: int = 5):
 
 def plot_evaluation_bars(axes, episodes, cost_limit: float, title: str, methods=None):
     """Table 2 as bars: mean ± sd over episodes and seeds of the evaluation reward
-    (``axes[0]``) and cost (``axes[1]``, with ``cost_limit``) per attack (natural, MC, MR:
-    Table 2's order) and method, from per-episode rows (:data:`safer_lit.evaluate.COLUMNS`).
-    ``methods`` orders the bars (and so their colours), e.g. the learning curves' order;
-    by default the order in which methods first appear. Returns ``axes``."""
+    (``axes[0]``) and cost (``axes[1]``, with ``cost_limit``) per attack and method, from
+    per-episode rows (:data:`safer_lit.evaluate.COLUMNS`). Only Table 2's attacks are drawn,
+    in its order (natural, MC, MR); ``methods`` orders and colours the bars as
+    :func:`plot_learning_curves` does (a method not in it is not drawn). Returns ``axes``."""
     import seaborn as sns
 
     from .tables import TABLE2_SETTINGS
 
-    present = set(episodes.method)
-    hue_order = [m for m in (methods or dict.fromkeys(episodes.method)) if m in present]
+    hue_order, palette = _hues(episodes, methods)
     order = [a for a in TABLE2_SETTINGS if a in set(episodes.attack)]
     for ax, y in zip(axes, ("reward", "cost")):
         sns.barplot(episodes, x="attack", y=y, hue="method", order=order, hue_order=hue_order,
-                    errorbar="sd", ax=ax)
+                    palette=palette, errorbar="sd", ax=ax)
         ax.set(title=f"evaluation {y} ({title})")
     axes[1].axhline(cost_limit, color="k", ls="--", lw=1)
     axes[1].set_ylim(bottom=0)
@@ -175,23 +199,12 @@ def training_cost_frame(runs):
     training episode reward, "the maximum episodic rewards achieved from the start of
     training" (Section 5.1), computed the same way for every learner.
     """
-    from pathlib import Path
+    from .tables import read_progress
 
-    import pandas as pd
-
-    frames = []
-    for (task, method, seed), path in runs.items():
-        df = pd.read_csv(Path(path) / "progress.csv")
-        missing = {"epoch", "env_steps", "cum_cost", "ep_reward"} - set(df.columns)
-        if missing:
-            raise ValueError(f"{path}/progress.csv lacks the columns {sorted(missing)}")
-        df = df[["epoch", "env_steps", "cum_cost", "ep_reward"]].assign(
-            task=task, method=method, seed=seed, best_reward=df["ep_reward"].cummax())
-        frames.append(df)
-    if not frames:
-        raise ValueError("runs is empty: nothing to plot")
-    cols = ["task", "method", "seed", "epoch", "env_steps", "cum_cost", "ep_reward", "best_reward"]
-    return pd.concat(frames, ignore_index=True)[cols]
+    cols = ["task", "method", "seed", "epoch", "env_steps", "cum_cost", "ep_reward"]
+    frame = read_progress(runs, ("epoch", "env_steps", "cum_cost", "ep_reward"))[cols]
+    return frame.assign(best_reward=frame.groupby(["task", "method", "seed"], sort=False)
+                        ["ep_reward"].cummax())
 
 
 def training_cost_curves(frame, points: int = 60):

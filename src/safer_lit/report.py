@@ -36,7 +36,7 @@ from .paths import repo_root
 from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, attacker_text,
                      budget_with_runs, compare_with_paper, defaults_text, failing_bar, is_failing,
                      latest_table, load_evaluations, load_progress, mean_std, paper_table2_form,
-                     run_defaults, table2, table2_evaluations, table7_beta_tilde,
+                     recorded_tasks, run_defaults, table2, table2_evaluations, table7_beta_tilde,
                      table7_worst_case, table_value)
 
 __all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "BETA_XI_RANK_CORRELATION", "FIGURE2_LEVEL",
@@ -940,13 +940,14 @@ def figure2_section(results_root: Path | None = None) -> str:
     parts, claims = [], []
     claim = "at equal best reward SAFER's cumulative training cost is below ADV-PPOL's (Figure 2)"
     for task in ("ball-circle", "car-circle", "drone-run", "ant-run"):
-        found = next(((b, r) for b in reversed(BUDGET_NAMES) if b != "smoke"
-                      for r in [load_progress(b, task, (*ONPOLICY_METHODS, "safer"), results_root)]
-                      if {m for _, m, _ in r} >= {"safer", "adv-ppol"}), None)
-        if found is None:
+        # the largest budget with SAFER and ADV-PPOL runs (notebook 07 draws the same tasks)
+        budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke" and task in
+                       recorded_tasks(b, ("safer", "adv-ppol"), results_root,
+                                      require=("safer", "adv-ppol"))), None)
+        if budget is None:
             claims.append((claim, f"{task}: -", NOT_RUN, "-"))
             continue
-        budget, runs = found
+        runs = load_progress(budget, task, (*ONPOLICY_METHODS, "safer"), results_root)
         frame = training_cost_frame(runs)
         last = frame.sort_values("epoch").groupby(["method", "seed"]).tail(1)
         g = last.groupby("method")

@@ -189,14 +189,22 @@ def load_progress(budget: str, task: str, methods: tuple[str, ...],
     return runs
 
 
-def read_progress(runs: dict[tuple[str, str, int], Path]) -> pd.DataFrame:
+def read_progress(runs: dict[tuple[str, str, int], Path], columns: tuple[str, ...] = ()
+                  ) -> pd.DataFrame:
     """Every ``progress.csv`` row of ``runs`` (:func:`load_progress`'s mapping), with ``task``,
-    ``method`` and ``seed`` columns: the input of :func:`safer_lit.plots.plot_learning_curves`."""
+    ``method`` and ``seed`` columns; a file without one of ``columns`` raises ``ValueError``
+    naming it. The input of :func:`safer_lit.plots.plot_learning_curves` and
+    :func:`safer_lit.plots.training_cost_frame`."""
     if not runs:
         raise ValueError("runs is empty: no progress.csv to read")
-    return pd.concat([pd.read_csv(Path(path) / "progress.csv").assign(task=task, method=method,
-                                                                      seed=seed)
-                      for (task, method, seed), path in runs.items()], ignore_index=True)
+    frames = []
+    for (task, method, seed), path in runs.items():
+        df = pd.read_csv(Path(path) / "progress.csv")
+        missing = set(columns) - set(df.columns)
+        if missing:
+            raise ValueError(f"{path}/progress.csv lacks the columns {sorted(missing)}")
+        frames.append(df.assign(task=task, method=method, seed=seed))
+    return pd.concat(frames, ignore_index=True)
 
 
 def recorded_tasks(budget: str, methods: tuple[str, ...], results_root: Path | None = None,
