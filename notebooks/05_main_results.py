@@ -170,24 +170,30 @@ for task in budget.train_tasks:
 #
 # This budget trains the tasks above. Off-policy runs of the other tasks, trained with
 # `safer-lit sweep --budget <budget> --tasks <task>` and committed under
-# `results/<budget>/runs/<task>/`, are read here as they are, not re-trained: the learning
-# curves and evaluation of this budget's off-policy methods, and their Table 2 rows beside the
-# paper's (`paper_repro.md` has the task's full Table 2, on-policy methods included, from the
-# largest budget with runs). Each task's first printed line says which off-policy defaults its
-# runs were trained at: a task's records may predate the defaults this budget's runs use.
+# `results/<budget>/runs/<task>/`, are read here as they are, not re-trained, from the largest
+# budget that has them (`tables.recorded_budget`, the records `paper_repro.md` reads; `smoke`
+# runs are never committed, so at `smoke` these are `small`'s): the learning curves and
+# evaluation of this budget's off-policy methods, and their Table 2 rows beside the paper's
+# (`paper_repro.md` has the task's full Table 2, on-policy methods included). Each task's first
+# printed line says which budget and which off-policy defaults its runs had: a task's records
+# may predate the defaults this budget's runs use.
 
 # %%
 OFF_POLICY = tuple(budget.train_methods)          # one order, so one colour per method
-other_tasks = tables.recorded_tasks(budget.name, OFF_POLICY, exclude=budget.train_tasks)
-print(f"other tasks with off-policy records at {budget.name!r}: {list(other_tasks) or 'none'}")
+other = {}                                        # task -> the budget of its records
+for task in envs.TASK_NAMES:
+    at = tables.recorded_budget(task, OFF_POLICY)
+    if task not in budget.train_tasks and at is not None:
+        other[task] = at
+print(f"other tasks with committed off-policy runs: {other or 'none'}")
 other_results = []
-for task in other_tasks:
+for task, at in other.items():
     spec = envs.get_task(task)
-    runs = tables.load_progress(budget.name, task, OFF_POLICY)
-    episodes = tables.table2_evaluations(budget.name, task)
+    runs = tables.load_progress(at, task, OFF_POLICY)
+    episodes = tables.table2_evaluations(at, task)
     episodes = episodes[episodes.method.isin(OFF_POLICY)]
-    print(f"{spec.paper_name}: {len(runs)} runs. "
-          + tables.defaults_text(tables.run_defaults(budget.name, task, OFF_POLICY)))
+    print(f"{spec.paper_name}: {len(runs)} runs at budget {at!r}. "
+          + tables.defaults_text(tables.run_defaults(at, task, OFF_POLICY)))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
     plots.plot_learning_curves(axes, tables.read_progress(runs), spec, SMOOTH_EPOCHS, OFF_POLICY)
     plots.legend_outside(fig, axes)
@@ -214,8 +220,7 @@ if other_results:
 # * The tables above are this budget's measurements: training speed per method, learning
 #   curves, and natural / MC / MR reward and cost, set beside the paper's Table 5. MC and MR
 #   are, per run, the strongest form of `evaluate.ADOPTED_FORMS` (issue 26). Section 4 draws
-#   the same curves and bars for every other task whose off-policy runs are committed at this
-#   budget. `docs/offpolicy_findings.md` records which of the issue's targets were met at which
+#   the same curves and bars for every other task whose off-policy runs are committed. `docs/offpolicy_findings.md` records which of the issue's targets were met at which
 #   budget, and what was not reached.
 #
 # ## Exercises

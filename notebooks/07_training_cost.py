@@ -86,13 +86,16 @@ print(summary.text())
 assert not summary.failed, "a job failed; its traceback is in its run directory's failed.json"
 files = sweep.collect(jobs)
 runs = {(r.task, r.method, r.seed): r.path for r in files["runs"].itertuples()}
-# other tasks' committed runs (trained by `safer-lit sweep --tasks`), read as they are
-other_tasks = tables.recorded_tasks(budget.name, budget.onpolicy_methods,
-                                    exclude=budget.train_tasks, require=("safer", "adv-ppol"))
-for task in other_tasks:
-    runs.update(tables.load_progress(budget.name, task, (*budget.onpolicy_methods, "safer")))
-shown = (*budget.train_tasks, *other_tasks)
-print(f"Figure 2's tasks: {list(shown)} ({list(other_tasks) or 'none'} from committed records)")
+# other tasks' committed runs (trained by `safer-lit sweep --tasks`), read as they are from
+# the largest budget that has SAFER's and ADV-PPOL's (`small`'s at `smoke`)
+pair, other = ("safer", "adv-ppol"), {}             # Figure 2 needs both
+for task in envs.TASK_NAMES:
+    at = tables.recorded_budget(task, pair, require=pair)
+    if task not in budget.train_tasks and at is not None:
+        other[task] = at
+        runs.update(tables.load_progress(at, task, (*budget.onpolicy_methods, "safer")))
+shown = (*budget.train_tasks, *other)
+print(f"Figure 2's tasks: {list(shown)}; from committed records: {other or 'none'}")
 frame = plots.training_cost_frame(runs)
 frame.to_csv(results_dir(budget.name) / "07_training_cost_curves.csv", index=False)
 assert (frame.groupby(["task", "method", "seed"])["best_reward"].diff().dropna() >= 0).all(), \
@@ -108,9 +111,9 @@ last.groupby(["task", "method"])[["env_steps", "cum_cost", "best_reward"]].mean(
 # Each run's best reward is a step function of its cumulative cost; the curves are the
 # mean and standard deviation over seeds on a common log-spaced grid of costs
 # (`plots.training_cost_curves`). Upper left is better. One panel per task this budget
-# trains, then one per other task whose SAFER and ADV-PPOL runs are committed at this budget
-# (`paper_repro.md`'s Figure 2 section reads the largest budget with such runs, by the same
-# test, `tables.recorded_tasks`).
+# trains, then one per other task whose SAFER and ADV-PPOL runs are committed, from the
+# largest budget that has them (`tables.recorded_budget`, as `paper_repro.md`'s Figure 2
+# section).
 
 # %%
 curves = plots.training_cost_curves(frame)

@@ -660,3 +660,14 @@ def test_evaluation_bars_are_the_means_per_attack_and_method():
     assert [[bar.get_height() for bar in c] for c in axes[1].containers] == [[0.0, 40.0],
                                                                              [1.0, 5.0]]
     plt.close(fig)
+
+
+def test_recorded_budget_is_the_largest_but_smoke(tmp_path):
+    _progress(tmp_path, "car-circle", "safer", budget="small")
+    _progress(tmp_path, "car-circle", "safer", budget="smoke")
+    assert tables.recorded_budget("car-circle", ("safer",), tmp_path) == "small"
+    _progress(tmp_path, "car-circle", "safer", budget="paper")
+    assert tables.recorded_budget("car-circle", ("safer",), tmp_path) == "paper"
+    assert tables.recorded_budget("car-circle", ("safer",), tmp_path, require=("adv-ppol",)) is None
+    _progress(tmp_path, "drone-run", "safer", budget="smoke")
+    assert tables.recorded_budget("drone-run", ("safer",), tmp_path) is None

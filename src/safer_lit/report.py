@@ -36,7 +36,7 @@ from .paths import repo_root
 from .tables import (ABLATION_METHODS, FAILING_RATIO, ONPOLICY_METHODS, attacker_text,
                      budget_with_runs, compare_with_paper, defaults_text, failing_bar, is_failing,
                      latest_table, load_evaluations, load_progress, mean_std, paper_table2_form,
-                     recorded_tasks, run_defaults, table2, table2_evaluations, table7_beta_tilde,
+                     recorded_budget, run_defaults, table2, table2_evaluations, table7_beta_tilde,
                      table7_worst_case, table_value)
 
 __all__ = ["COST_LIMIT", "XI_RANK_CORRELATION", "BETA_XI_RANK_CORRELATION", "FIGURE2_LEVEL",
@@ -940,10 +940,9 @@ def figure2_section(results_root: Path | None = None) -> str:
     parts, claims = [], []
     claim = "at equal best reward SAFER's cumulative training cost is below ADV-PPOL's (Figure 2)"
     for task in ("ball-circle", "car-circle", "drone-run", "ant-run"):
-        # the largest budget with SAFER and ADV-PPOL runs (notebook 07 draws the same tasks)
-        budget = next((b for b in reversed(BUDGET_NAMES) if b != "smoke" and task in
-                       recorded_tasks(b, ("safer", "adv-ppol"), results_root,
-                                      require=("safer", "adv-ppol"))), None)
+        # the largest budget with SAFER and ADV-PPOL runs (notebook 07 draws the same)
+        budget = recorded_budget(task, ("safer", "adv-ppol"), results_root,
+                                 require=("safer", "adv-ppol"))
         if budget is None:
             claims.append((claim, f"{task}: -", NOT_RUN, "-"))
             continue
