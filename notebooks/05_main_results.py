@@ -220,7 +220,8 @@ if other_results:
 # * The tables above are this budget's measurements: training speed per method, learning
 #   curves, and natural / MC / MR reward and cost, set beside the paper's Table 5. MC and MR
 #   are, per run, the strongest form of `evaluate.ADOPTED_FORMS` (issue 26). Section 4 draws
-#   the same curves and bars for every other task whose off-policy runs are committed. `docs/offpolicy_findings.md` records which of the issue's targets were met at which
+#   the same curves and bars for every other task whose off-policy runs are committed.
+#   `docs/offpolicy_findings.md` records which of the issue's targets were met at which
 #   budget, and what was not reached.
 #
 # ## Exercises

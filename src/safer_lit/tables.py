@@ -34,8 +34,8 @@ __all__ = ["TABLE2_SETTINGS", "FAILING_RATIO", "SHADED", "ABLATION_METHODS", "ON
            "mean_std", "compare_with_paper", "budget_with_runs", "table7_worst_case",
            "MEASURED_XI_COLUMN", "measured_xi_adv", "table7_beta_tilde", "TABLE7_RUN_FIELDS",
            "failing_bar", "load_progress", "read_progress", "recorded_tasks", "recorded_budget",
-           "write_episodes", "evaluation_means", "table2_beside_paper", "attacker_runs", "attacker_text", "ERAS",
-           "run_defaults", "defaults_text"]
+           "write_episodes", "evaluation_means", "table2_beside_paper", "attacker_runs",
+           "attacker_text", "ERAS", "run_defaults", "defaults_text"]
 
 
 # -----------------------------------------------------------------------------
@@ -227,8 +227,10 @@ def recorded_tasks(budget: str, methods: tuple[str, ...], results_root: Path | N
 def recorded_budget(task: str, methods: tuple[str, ...], results_root: Path | None = None,
                     require: tuple[str, ...] = ()) -> str | None:
     """The largest budget but ``smoke`` (``paper`` before ``small``) at which ``task`` is one of
-    :func:`recorded_tasks` (of ``methods``, with ``require``), or ``None``: the records
-    ``paper_repro.md`` reads, and those a notebook draws for a task it does not train."""
+    :func:`recorded_tasks` (of ``methods``, with ``require``), or ``None``: the budget of
+    ``paper_repro.md``'s Figure 2 rows (its Table 2 sections take, alike, the largest with
+    evaluations, :func:`budget_with_runs`), and the records a notebook draws for a task it does
+    not train."""
     return next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
                  and task in recorded_tasks(b, methods, results_root, require=require)), None)
 
