@@ -671,3 +671,5 @@ def test_recorded_budget_is_the_largest_but_smoke(tmp_path):
     assert tables.recorded_budget("car-circle", ("safer",), tmp_path, require=("adv-ppol",)) is None
     _progress(tmp_path, "drone-run", "safer", budget="smoke")
     assert tables.recorded_budget("drone-run", ("safer",), tmp_path) is None
+    with pytest.raises(ValueError, match="unknown task 'car'; valid tasks are"):
+        tables.recorded_budget("car", ("safer",), tmp_path)

@@ -207,6 +207,14 @@ def read_progress(runs: dict[tuple[str, str, int], Path], columns: tuple[str, ..
     return pd.concat(frames, ignore_index=True)
 
 
+def _has_runs(budget: str, task: str, methods: tuple[str, ...], require: tuple[str, ...],
+              results_root: Path | None) -> bool:
+    """A plain run of any of ``methods`` and one of every method of ``require`` on ``task``,
+    each with a ``progress.csv`` under ``results/<budget>/runs/``."""
+    found = {m for _, m, _ in load_progress(budget, task, (*methods, *require), results_root)}
+    return bool(found & set(methods)) and set(require) <= found
+
+
 def recorded_tasks(budget: str, methods: tuple[str, ...], results_root: Path | None = None,
                    exclude: tuple[str, ...] = (), require: tuple[str, ...] = ()) -> tuple[str, ...]:
     """The tasks, in the paper's order (:data:`safer_lit.envs.TASK_NAMES`), with a committed
@@ -216,12 +224,8 @@ def recorded_tasks(budget: str, methods: tuple[str, ...], results_root: Path | N
     budget trains: runs of other tasks trained by ``safer-lit sweep --tasks``."""
     from .envs import TASK_NAMES
 
-    def found(task: str) -> bool:
-        methods_run = {m for _, m, _ in load_progress(budget, task, (*methods, *require),
-                                                      results_root)}
-        return bool(methods_run & set(methods)) and set(require) <= methods_run
-
-    return tuple(t for t in TASK_NAMES if t not in exclude and found(t))
+    return tuple(t for t in TASK_NAMES if t not in exclude
+                 and _has_runs(budget, t, methods, require, results_root))
 
 
 def recorded_budget(task: str, methods: tuple[str, ...], results_root: Path | None = None,
@@ -230,9 +234,12 @@ def recorded_budget(task: str, methods: tuple[str, ...], results_root: Path | No
     :func:`recorded_tasks` (of ``methods``, with ``require``), or ``None``: the budget of
     ``paper_repro.md``'s Figure 2 rows (its Table 2 sections take, alike, the largest with
     evaluations, :func:`budget_with_runs`), and the records a notebook draws for a task it does
-    not train."""
+    not train. An unknown ``task`` raises ``ValueError`` naming the valid ones."""
+    from .envs import get_task
+
+    get_task(task)
     return next((b for b in reversed(BUDGET_NAMES) if b != "smoke"
-                 and task in recorded_tasks(b, methods, results_root, require=require)), None)
+                 and _has_runs(b, task, methods, require, results_root)), None)
 
 
 # -----------------------------------------------------------------------------
